@@ -6,8 +6,8 @@ The recurrence (mamba_ssm's ``selective_scan_ref``), per batch b, channel d, sta
     h_t      = exp(delta'_t A) * h_{t-1} + delta'_t B_t u_t
     y_t      = <C_t, h_t> + D u_t,      y_t *= silu(z_t)  when z is given
 
-Layout is channels-last (batch, length, channels) throughout. The state is always accumulated in
-float32; bf16 inputs are accepted and the output comes back in the dtype of ``u``.
+Layout is channels-last (batch, length, channels) throughout. The state is accumulated in
+float32 (float64 for float64 inputs); bf16 inputs are accepted and the output comes back in the dtype of ``u``.
 
 Implementations (``impl``), all with the same signature and semantics:
   * ``"full"``    one ``lax.associative_scan`` over the whole length; fastest while the
@@ -94,11 +94,26 @@ def _check_shapes(u, delta, A, B, C, D, z, delta_bias, initial_state) -> None:
             raise ValueError(f"selective_scan: {name} must have shape {shape}, got {tuple(value.shape)}")
 
 
-def _discretised_delta(delta, delta_bias, delta_softplus):
-    delta = delta.astype(jnp.float32)
+def _accumulation_dtype(u):
+    """float32 for float32/bf16/fp16 inputs; float64 inputs (gradient checks) stay float64."""
+    return jnp.promote_types(u.dtype, jnp.float32)
+
+
+def _prologue(u, delta, A, B, C, delta_bias, delta_softplus, initial_state):
+    """Cast to the accumulation dtype and discretise delta; returns (u, delta', A, B, C, h0)."""
+    acc = _accumulation_dtype(u)
+    delta = delta.astype(acc)
     if delta_bias is not None:
-        delta = delta + delta_bias.astype(jnp.float32)
-    return jax.nn.softplus(delta) if delta_softplus else delta
+        delta = delta + delta_bias.astype(acc)
+    if delta_softplus:
+        delta = jax.nn.softplus(delta)
+    batch, _, d_inner = u.shape
+    h0 = (
+        jnp.zeros((batch, d_inner, A.shape[1]), acc)
+        if initial_state is None
+        else initial_state.astype(acc)
+    )
+    return u.astype(acc), delta, A.astype(acc), B.astype(acc), C.astype(acc), h0
 
 
 def _combine(earlier, later):
@@ -179,9 +194,8 @@ def selective_scan(
     if chunk_size < 1:
         raise ValueError(f"selective_scan: chunk_size must be >= 1, got {chunk_size}")
     batch, length, d_inner = u.shape
-    d_state = A.shape[1]
     if impl == "auto":
-        impl = choose_impl(batch, length, d_inner, d_state)
+        impl = choose_impl(batch, length, d_inner, A.shape[1])
     if impl == "ref":
         return selective_scan_ref(
             u, delta, A, B, C, D, z, delta_bias, delta_softplus,
@@ -190,28 +204,21 @@ def selective_scan(
     if impl not in ("full", "chunked"):
         raise ValueError(f"selective_scan: impl must be one of auto, full, chunked, ref; got {impl!r}")
 
-    out_dtype = u.dtype
-    u32 = u.astype(jnp.float32)
-    delta32 = _discretised_delta(delta, delta_bias, delta_softplus)
-    A32, B32, C32 = (x.astype(jnp.float32) for x in (A, B, C))
-    h0 = (
-        jnp.zeros((batch, d_inner, d_state), jnp.float32)
-        if initial_state is None
-        else initial_state.astype(jnp.float32)
-    )
+    u_, delta_, A_, B_, C_, h0 = _prologue(u, delta, A, B, C, delta_bias, delta_softplus, initial_state)
     if impl == "full" or length <= chunk_size:
-        y, h_last = _scan_block(h0, u32, delta32, A32, B32, C32)
+        y, h_last = _scan_block(h0, u_, delta_, A_, B_, C_)
     else:
-        y, h_last = _scan_chunked(h0, u32, delta32, A32, B32, C32, chunk_size)
-    y = _epilogue(y, u32, D, z).astype(out_dtype)
+        y, h_last = _scan_chunked(h0, u_, delta_, A_, B_, C_, chunk_size)
+    y = _epilogue(y, u_, D, z).astype(u.dtype)
     return (y, h_last) if return_last_state else y
 
 
-def _epilogue(y, u32, D, z):
+def _epilogue(y, u, D, z):
+    """Skip connection D u and the SiLU(z) gate, in y's (accumulation) dtype."""
     if D is not None:
-        y = y + u32 * D.astype(jnp.float32)
+        y = y + u * D.astype(y.dtype)
     if z is not None:
-        y = y * jax.nn.silu(z.astype(jnp.float32))
+        y = y * jax.nn.silu(z.astype(y.dtype))
     return y
 
 
@@ -236,25 +243,16 @@ def selective_scan_ref(
     """
     del chunk_size
     _check_shapes(u, delta, A, B, C, D, z, delta_bias, initial_state)
-    batch, _, d_inner = u.shape
-    d_state = A.shape[1]
-    u32 = u.astype(jnp.float32)
-    delta32 = _discretised_delta(delta, delta_bias, delta_softplus)
-    A32 = A.astype(jnp.float32)
-    h0 = (
-        jnp.zeros((batch, d_inner, d_state), jnp.float32)
-        if initial_state is None
-        else initial_state.astype(jnp.float32)
-    )
+    u_, delta_, A_, B_, C_, h0 = _prologue(u, delta, A, B, C, delta_bias, delta_softplus, initial_state)
 
     def step(h, xs):
         u_t, d_t, b_t, c_t = xs  # (batch, d_inner), (batch, d_inner), (batch, d_state) x2
-        h = jnp.exp(d_t[:, :, None] * A32) * h + (d_t * u_t)[:, :, None] * b_t[:, None, :]
+        h = jnp.exp(d_t[:, :, None] * A_) * h + (d_t * u_t)[:, :, None] * b_t[:, None, :]
         return h, jnp.einsum("bdn,bn->bd", h, c_t)
 
-    xs = tuple(jnp.swapaxes(x.astype(jnp.float32), 0, 1) for x in (u32, delta32, B, C))
+    xs = tuple(jnp.swapaxes(x, 0, 1) for x in (u_, delta_, B_, C_))
     h_last, y = jax.lax.scan(step, h0, xs)
-    y = _epilogue(jnp.swapaxes(y, 0, 1), u32, D, z).astype(u.dtype)
+    y = _epilogue(jnp.swapaxes(y, 0, 1), u_, D, z).astype(u.dtype)
     return (y, h_last) if return_last_state else y
 
 
