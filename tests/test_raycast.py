@@ -1,0 +1,131 @@
+"""Ray caster against MuJoCo's C mj_ray; camera and LiDAR geometry; culling."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from omega_jax import geometry, raycast, worlds
+from omega_jax.robot import RobotConfig
+
+ROBOT = RobotConfig()
+CYLINDER_DYNAMIC = dataclasses.replace(worlds.world_config("dynamic"), n_walls=10, n_movers=20, mover_geom="cylinder")
+
+
+def c_world(cfg):
+    m = mujoco.MjModel.from_xml_string(worlds.world_xml(cfg, ROBOT))
+    return m, mujoco.MjData(m), worlds.world_tables(cfg, m)
+
+
+def c_scene(m, d, tables):
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    return worlds.scene_from_poses(tables, f(d.geom_xpos), f(d.geom_xmat), f(m.geom_size))
+
+
+_cast = jax.jit(raycast.cast)
+_clearance = jax.jit(geometry.clearance, static_argnums=2)
+
+
+@pytest.mark.parametrize("cfg", [worlds.world_config("toy"), CYLINDER_DYNAMIC], ids=["toy", "cylinder-movers"])
+def test_cast_matches_mj_ray(cfg):
+    m, d, tables = c_world(cfg)
+    assert len(tables.scene_geoms["cylinder"]) > 0 and len(tables.scene_geoms["box"]) > 0
+    rng = np.random.default_rng(1)
+    hx, hy = cfg.half_extent
+    n_hits = {c: 0 for c in range(len(worlds.CLASS_NAMES))}
+    for seed in range(3):
+        layout = worlds.sample_layout(jax.random.key(seed), cfg, ROBOT)
+        worlds.layout_into_mujoco(m, d, tables, cfg, layout, t=2.3 * seed)
+        scene = c_scene(m, d, tables)
+        while True:  # an origin outside every obstacle
+            origin = rng.uniform([-hx, -hy, 0.05], [hx, hy, cfg.size[2] - 0.05])
+            if float(_clearance(scene, jnp.asarray(origin, jnp.float32), 0.01)[0]) > 0:
+                break
+        dirs = rng.normal(size=(600, 3))
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        ours = _cast(scene, jnp.asarray(origin, jnp.float32), jnp.asarray(dirs, jnp.float32))
+        ref, ref_cls, gid = np.empty(len(dirs)), np.empty(len(dirs), int), np.zeros(1, np.int32)
+        for i, v in enumerate(dirs):
+            ref[i] = mujoco.mj_ray(m, d, origin, v, None, 1, tables.robot_body, gid)
+            ref_cls[i] = tables.geom_class[gid[0]] if gid[0] >= 0 else 0
+        ref = np.where(ref < 0, np.inf, ref)
+        dist, cls = np.asarray(ours.dist), np.asarray(ours.cls)
+        np.testing.assert_array_equal(np.isfinite(dist), np.isfinite(ref))
+        hit = np.isfinite(ref)
+        np.testing.assert_allclose(dist[hit], ref[hit], atol=1e-3, rtol=0)
+        np.testing.assert_array_equal(cls, ref_cls)
+        for c in range(len(worlds.CLASS_NAMES)):
+            n_hits[c] += int(np.sum(cls == c))
+    assert all(n > 0 for n in n_hits.values()), n_hits  # every kind of object was actually hit
+
+
+def _box_room(half: float, height: float) -> geometry.Scene:
+    """Four walls enclosing [-half, half]^2 plus a floor, as a Scene built by hand."""
+    t = 0.1
+    pos = np.array([[half + t, 0, height / 2], [-half - t, 0, height / 2], [0, half + t, height / 2], [0, -half - t, height / 2]])
+    size = np.array([[t, half + 2 * t, height / 2]] * 2 + [[half + 2 * t, t, height / 2]] * 2)
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    empty = geometry.Prims(f(np.zeros((0, 3))), f(np.zeros((0, 3, 3))), f(np.zeros((0, 3))), jnp.zeros(0, jnp.int32), jnp.zeros(0, bool))
+    return geometry.Scene(
+        plane=geometry.Prims(f([[0, 0, 0]]), f(np.eye(3)[None]), f([[0, 0, 0.1]]), jnp.array([1]), jnp.array([True])),
+        box=geometry.Prims(f(pos), f(np.tile(np.eye(3), (4, 1, 1))), f(size), jnp.full(4, 2), jnp.ones(4, bool)),
+        capsule=empty,
+        cylinder=empty,
+    )
+
+
+def test_depth_camera_sees_a_wall_at_constant_depth():
+    cam = raycast.DepthCamera(width=16, height=10, max_range=20.0, cull_k=None)
+    scene = _box_room(3.0, 4.0)
+    pos, rot = jnp.array([0.0, 0.0, 1.5]), jnp.eye(3)
+    cloud = raycast.scan(cam, scene, pos, rot)
+    depth = np.asarray(raycast.depth_image(cam, cloud))
+    assert depth.shape == (10, 16)
+    # Pinhole depth to a fronto-parallel wall is the same for every pixel.
+    np.testing.assert_allclose(depth, 3.0 - cam.offset[0], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(cloud.points)[:, 0], 3.0, atol=1e-4)
+    assert np.all(np.asarray(cloud.cls) == 2)
+    dirs = cam.directions()
+    half_h = np.degrees(np.arctan2(np.abs(dirs[:, 1]), dirs[:, 0]).max())
+    half_v = np.degrees(np.arctan2(np.abs(dirs[:, 2]), dirs[:, 0]).max())
+    # Outermost pixel centres lie half a pixel inside the field of view.
+    np.testing.assert_allclose(half_h, np.degrees(np.arctan(np.tan(np.radians(43.5)) * 15 / 16)), atol=1e-4)
+    np.testing.assert_allclose(half_v, np.degrees(np.arctan(np.tan(np.radians(29.0)) * 9 / 10)), atol=1e-4)
+    # Top-left pixel looks left (+y) and up (+z).
+    assert dirs[0, 1] > 0 and dirs[0, 2] > 0
+
+
+def test_lidar_ranges_in_a_square_room():
+    lidar = raycast.Lidar(n_azimuth=72, n_elevation=1, elevation_deg=(0.0, 0.0), max_range=20.0, offset=(0.0, 0.0, 0.0))
+    yaw = 0.3
+    rot = jnp.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]], jnp.float32)
+    cloud = raycast.scan(lidar, _box_room(2.0, 3.0), jnp.array([0.0, 0.0, 1.0]), rot)
+    az = np.linspace(-np.pi, np.pi, 72, endpoint=False) + yaw
+    expected = 2.0 / np.maximum(np.abs(np.cos(az)), np.abs(np.sin(az)))
+    np.testing.assert_allclose(np.asarray(cloud.dist), expected, atol=1e-4)
+    # Points are in the robot frame: their norm is the range.
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(cloud.points), axis=1), expected, atol=1e-4)
+
+
+def test_frustum_culling_only_drops_unseen_primitives():
+    cfg = worlds.world_config("static")
+    m, d, tables = c_world(cfg)
+    layout = worlds.sample_layout(jax.random.key(3), cfg, ROBOT)
+    worlds.layout_into_mujoco(m, d, tables, cfg, layout)
+    scene = c_scene(m, d, tables)
+    cam = raycast.DepthCamera(width=32, height=20)
+    full = dataclasses.replace(cam, cull_k=None)
+    pos = jnp.asarray(layout.start).at[2].set(1.0)
+    rots = [jnp.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]], jnp.float32) for a in (0.0, 1.0, 2.5)]
+    scan = jax.jit(raycast.scan, static_argnums=0)
+    same = []
+    for rot in rots:
+        culled, exact = scan(cam, scene, pos, rot), scan(full, scene, pos, rot)
+        a, b = np.asarray(culled.dist), np.asarray(exact.dist)
+        # Culling removes primitives, so it can only lengthen rays, never invent hits.
+        assert np.all(a >= b - 1e-5)
+        same.append(np.mean(np.isclose(a, b, atol=1e-4) | (np.isinf(a) & np.isinf(b))))
+    assert np.mean(same) > 0.99, same
