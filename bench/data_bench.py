@@ -5,7 +5,7 @@
 
 Reported: wall time of ``synth.write_dataset`` for the dataset (cold: includes JAX compilation, as a user sees
 it), the warm time of one scan's ray casting (64 x azimuths rays against the scene, median of repeats), the time
-of ``data.load_sample`` and of ``data.augment`` per sample (median over the indexed frames), of
+of ``data.load_sample`` and of ``data.augment`` per sample (median over the train frames), of
 ``kitti.label_pyramid`` on a full 256 x 256 x 32 label, and, when the real sample is found, the IoU of
 ``voxelize_points`` against each real ``voxels/*.bin`` (grid origin z = -2.2 m, the sample's v1.0 shift).
 """
@@ -67,7 +67,7 @@ def main(args: Args) -> dict:
         results["generate_s"] = time.perf_counter() - start
 
         scene = synth.make_scene(np.random.default_rng(0), length=60.0, ground=-lidar.height)
-        arrays, _, _ = synth._pack_scene(scene)
+        arrays, _, _ = synth.pack_scene(scene)
         dirs = jnp.asarray(synth.ray_directions(lidar))
         cast = lambda: jax.block_until_ready(synth.cast_rays(jnp.zeros(3), dirs, *arrays, max_range=lidar.max_range))  # noqa: E731
         cast()
@@ -75,7 +75,7 @@ def main(args: Args) -> dict:
         results["rays"] = int(dirs.shape[0])
         results["primitives"] = int(sum(a.shape[0] for a in arrays))
 
-        frames = data.index_split(tmp, "train", label_config) + data.index_split(tmp, "valid", label_config)
+        frames = data.index_split(tmp, "train", label_config)
         results["load_sample_s"] = statistics.median(
             _median_seconds(lambda f=f: data.load_sample(f, label_config), 1) for f in frames
         )

@@ -40,7 +40,7 @@ VOXEL_SIZE = 0.2
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
-    """Grid, point cap and frame selection of the pipeline.
+    """Grid, point cap, crop and label pyramid of the pipeline.
 
     origin: metres, the grid's lower corner in the LiDAR frame (v1.0 data such as the mini sample needs
     z = -2.2, see its README). max_points: the point cap after cropping (real scans keep 52k-59k points).

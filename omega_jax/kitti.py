@@ -17,6 +17,7 @@ import tempfile
 from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 import yaml
@@ -149,8 +150,8 @@ def load_label_config(path: str | os.PathLike | None = None) -> LabelConfig:
     missing = {"labels", "color_map", "learning_map", "learning_map_inv", "split"} - set(data)
     if missing:
         raise ValueError(f"{source}: label config lacks the key(s) {sorted(missing)}")
-    def frozen(d: dict, value=int) -> _ReadOnly:
-        return _ReadOnly({int(k): value(v) for k, v in d.items()})
+    def frozen(d: dict, value=int) -> Mapping:
+        return MappingProxyType({int(k): value(v) for k, v in d.items()})
 
     inv = frozen(data["learning_map_inv"])
     if sorted(inv) != list(range(len(inv))):
@@ -160,27 +161,8 @@ def load_label_config(path: str | os.PathLike | None = None) -> LabelConfig:
         color_map=frozen(data["color_map"], lambda c: tuple(int(x) for x in c)),
         learning_map=frozen(data["learning_map"]),
         learning_map_inv=inv,
-        split=_ReadOnly({k: tuple(int(s) for s in v) for k, v in data["split"].items()}),
+        split=MappingProxyType({k: tuple(int(s) for s in v) for k, v in data["split"].items()}),
     )
-
-
-class _ReadOnly(Mapping):
-    """An immutable dict, so that a frozen LabelConfig really is frozen."""
-
-    def __init__(self, data: dict):
-        self._data = dict(data)
-
-    def __getitem__(self, key):
-        return self._data[key]
-
-    def __iter__(self):
-        return iter(self._data)
-
-    def __len__(self):
-        return len(self._data)
-
-    def __repr__(self):
-        return f"_ReadOnly({self._data!r})"
 
 
 # ----------------------------------------------------------------------------------------------------------------

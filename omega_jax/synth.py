@@ -40,7 +40,9 @@ __all__ = [
     "LidarConfig",
     "SynthConfig",
     "Scene",
+    "SceneBuilder",
     "make_scene",
+    "pack_scene",
     "ray_directions",
     "cast_rays",
     "seen_through",
@@ -126,7 +128,7 @@ class Scene:
     sphere_order: np.ndarray
 
 
-class _SceneBuilder:
+class SceneBuilder:
     """Collects primitives with their label, instance id and paint order."""
 
     def __init__(self):
@@ -141,17 +143,17 @@ class _SceneBuilder:
 
     def build(self) -> Scene:
         fields = {}
-        for kind, width, prefix in (("box", 6, "box"), ("cylinder", 5, "cylinder"), ("sphere", 4, "sphere")):
+        for kind, plural, width in (("box", "boxes", 6), ("cylinder", "cylinders", 5), ("sphere", "spheres", 4)):
             rows = self.parts[kind]
-            fields["boxes" if kind == "box" else f"{kind}s"] = np.array([r[0] for r in rows], np.float32).reshape(-1, width)
-            for i, name in ((1, "label"), (2, "instance"), (3, "order")):
-                fields[f"{prefix}_{name}"] = np.array([r[i] for r in rows], np.int32)
+            fields[plural] = np.array([r[0] for r in rows], np.float32).reshape(-1, width)
+            for i, name in enumerate(("label", "instance", "order"), start=1):
+                fields[f"{kind}_{name}"] = np.array([r[i] for r in rows], np.int32)
         return Scene(**fields)
 
 
 def make_scene(rng: np.random.Generator, length: float, ground: float) -> Scene:
     """A random street along +x over x in [-10, length + 10] m; ``ground`` is the road height in metres."""
-    b, x_lo, x_hi = _SceneBuilder(), -10.0, length + 10.0
+    b, x_lo, x_hi = SceneBuilder(), -10.0, length + 10.0
     half_road = rng.uniform(3.0, 4.5)
     walk = rng.uniform(2.0, 3.5)
     b.add("box", (x_lo, -half_road, ground - 0.4, x_hi, half_road, ground), ROAD, 0)
@@ -171,7 +173,7 @@ def make_scene(rng: np.random.Generator, length: float, ground: float) -> Scene:
     return b.build()
 
 
-def _street_side(b: _SceneBuilder, rng, side, half_road, outer, ground, x_lo, x_hi) -> None:
+def _street_side(b: SceneBuilder, rng, side, half_road, outer, ground, x_lo, x_hi) -> None:
     """Buildings with fenced gaps, parked cars, trees, bushes, poles with signs and people on one side."""
     setback = outer + rng.uniform(3.0, 8.0)
     x = x_lo
@@ -381,7 +383,7 @@ def _fill_from_points(label: np.ndarray, points: np.ndarray, raw: np.ndarray, or
     view[:] = np.where((view == 0) & (best > 0), best, view)
 
 
-def _pack_scene(scene: Scene) -> tuple[tuple[jax.Array, ...], np.ndarray, np.ndarray]:
+def pack_scene(scene: Scene) -> tuple[tuple[jax.Array, ...], np.ndarray, np.ndarray]:
     """Padded device arrays (boxes, cylinders, spheres) for :func:`cast_rays`, and the raw label and instance id
     of each padded primitive in cast_rays' index order."""
     kinds = [
@@ -407,7 +409,7 @@ def generate_sequence(config: SynthConfig, sequence: int, labelled: bool, out: P
         raise ValueError(f"speed {config.speed} m must be a non-negative multiple of the voxel size {vs} m")
     rng = np.random.default_rng([config.seed, sequence])
     scene = make_scene(rng, length=config.speed * (config.frames - 1) + 51.2, ground=-lidar.height)
-    scene_arrays, labels, instances = _pack_scene(scene)
+    scene_arrays, labels, instances = pack_scene(scene)
     dirs = jnp.asarray(ray_directions(lidar))
     origin = np.asarray(KITTI_ORIGIN)
     shape = kitti.GRID_SHAPE

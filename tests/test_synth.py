@@ -158,7 +158,7 @@ def test_ray_casting_matches_marching_reference():
 
 
 def test_rasterize_brackets_sampled_occupancy():
-    scene_builder = synth._SceneBuilder()
+    scene_builder = synth.SceneBuilder()
     scene_builder.add("box", (0.33, 0.1, 0.05, 1.07, 0.5, 0.9), synth.CAR, 0)
     scene_builder.add("cylinder", (1.5, 1.0, 0.25, 0.1, 1.3), synth.POLE, 1)
     scene_builder.add("sphere", (0.6, 1.3, 0.7, 0.45), synth.VEGETATION, 2)
