@@ -43,8 +43,8 @@ __all__ = [
     "write_voxel_mask",
     "read_voxel_labels",
     "write_voxel_labels",
-    "downsample_labels",
     "label_pyramid",
+    "downsample_labels",
     "dataset_root",
     "sequence_dir",
     "prediction_path",
@@ -293,33 +293,51 @@ def write_voxel_labels(path: str | os.PathLike, labels: np.ndarray) -> Path:
 # Multi-scale targets
 
 
-def downsample_labels(label: np.ndarray, factor: int) -> np.ndarray:
-    """Occupied-biased majority pooling of a completion label (design/occmamba.md 3.3).
-
-    label: uint8 (X, Y, Z) with values 0..19 or 255 (ignore/invalid); each axis divisible by ``factor``.
-    Returns uint8 (X/f, Y/f, Z/f): per f^3 block the most frequent class among 1..19 (ties -> the smallest id,
-    as LMSCNet's np.unique + argmax), else 0 if any voxel is empty, else 255.
-    """
-    label = np.asarray(label)
-    if any(n % factor for n in label.shape) or label.ndim != 3:
-        raise ValueError(f"downsample_labels: shape {label.shape} is not divisible by factor {factor}")
-    bad = (label > NUM_CLASSES - 1) & (label != IGNORE)
-    if bad.any():
-        raise ValueError(f"downsample_labels: values must be 0..{NUM_CLASSES - 1} or {IGNORE}, got {np.unique(label[bad])[:10]}")
+def _block_histograms(label: np.ndarray, factor: int) -> np.ndarray:
+    """int32 (X/f, Y/f, Z/f, 21) class counts of every f^3 block; bin 20 counts the 255s."""
     x, y, z = (n // factor for n in label.shape)
     blocks = label.reshape(x, factor, y, factor, z, factor).transpose(0, 2, 4, 1, 3, 5).reshape(-1, factor**3)
-    # Bin 20 stands for 255, so one bincount gives every block's histogram at once.
     code = np.where(blocks == IGNORE, NUM_CLASSES, blocks).astype(np.int64)
     code += np.arange(blocks.shape[0])[:, None] * (NUM_CLASSES + 1)
-    counts = np.bincount(code.reshape(-1), minlength=blocks.shape[0] * (NUM_CLASSES + 1)).reshape(-1, NUM_CLASSES + 1)
-    semantic = counts[:, 1:NUM_CLASSES]
-    out = np.where(semantic.any(axis=1), semantic.argmax(axis=1) + 1, np.where(counts[:, 0] > 0, 0, IGNORE))
-    return out.astype(np.uint8).reshape(x, y, z)
+    counts = np.bincount(code.reshape(-1), minlength=blocks.shape[0] * (NUM_CLASSES + 1))
+    return counts.astype(np.int32).reshape(x, y, z, NUM_CLASSES + 1)
+
+
+def _majority(counts: np.ndarray, volume: int) -> np.ndarray:
+    """Pooled labels from (..., 21) block histograms of ``volume`` voxels each."""
+    # A block holds a real class unless its empty and ignored voxels fill it: cheaper than any() over 19 bins.
+    has_class = counts[..., 0] + counts[..., NUM_CLASSES] < volume
+    out = np.where(has_class, counts[..., 1:NUM_CLASSES].argmax(axis=-1) + 1, np.where(counts[..., 0] > 0, 0, IGNORE))
+    return out.astype(np.uint8)
 
 
 def label_pyramid(label: np.ndarray, factors: tuple[int, ...] = (2, 4, 8)) -> dict[int, np.ndarray]:
-    """{f: downsample_labels(label, f)} for each factor; each level pools the full-resolution label."""
-    return {f: downsample_labels(label, f) for f in factors}
+    """Occupied-biased majority pooling of a completion label at each factor (design/occmamba.md 3.3).
+
+    label: uint8 (X, Y, Z) with values 0..19 or 255 (ignore/invalid). factors: increasing, each dividing the next
+    and every axis. Returns {f: uint8 (X/f, Y/f, Z/f)}: per f^3 block of the full-resolution label the most
+    frequent class among 1..19 (ties -> the smallest id, as LMSCNet's np.unique + argmax), else 0 if any voxel
+    is empty, else 255. Block histograms add, so coarser levels sum the finer level's counts.
+    """
+    label = np.asarray(label)
+    chain = all(b % a == 0 for a, b in zip(factors, factors[1:])) and list(factors) == sorted(set(factors))
+    if label.ndim != 3 or not factors or not chain or any(n % factors[-1] for n in label.shape):
+        raise ValueError(f"label_pyramid: shape {label.shape} and factors {tuple(factors)} do not divide evenly")
+    bad = (label > NUM_CLASSES - 1) & (label != IGNORE)
+    if bad.any():
+        raise ValueError(f"label_pyramid: values must be 0..{NUM_CLASSES - 1} or {IGNORE}, got {np.unique(label[bad])[:10]}")
+    counts, previous, levels = _block_histograms(label, factors[0]), factors[0], {}
+    for f in factors:
+        if f > previous:
+            r, (x, y, z, c) = f // previous, counts.shape
+            counts = counts.reshape(x // r, r, y // r, r, z // r, r, c).sum(axis=(1, 3, 5))
+        levels[f], previous = _majority(counts, f**3), f
+    return levels
+
+
+def downsample_labels(label: np.ndarray, factor: int) -> np.ndarray:
+    """One level of :func:`label_pyramid`: uint8 (X/f, Y/f, Z/f) from a completion label (X, Y, Z)."""
+    return label_pyramid(label, (factor,))[factor]
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -221,12 +221,23 @@ def test_downsample_matches_reference_loop(factor):
 def test_downsample_ties_and_errors():
     block = np.array([3, 3, 5, 5, 0, 0, 0, 255], np.uint8).reshape(2, 2, 2)
     assert kitti.downsample_labels(block, 2)[0, 0, 0] == 3  # tie between 3 and 5 -> smaller id; empty loses
-    with pytest.raises(ValueError, match="not divisible"):
+    with pytest.raises(ValueError, match="do not divide evenly"):
         kitti.downsample_labels(np.zeros((6, 6, 6), np.uint8), 4)
+    with pytest.raises(ValueError, match="do not divide evenly"):
+        kitti.label_pyramid(np.zeros((8, 8, 8), np.uint8), (2, 3))
     with pytest.raises(ValueError, match=r"values must be 0..19 or 255, got \[20\]"):
         kitti.downsample_labels(np.full((2, 2, 2), 20, np.uint8), 2)
-    pyramid = kitti.label_pyramid(np.ones((16, 16, 16), np.uint8))
-    assert {f: v.shape for f, v in pyramid.items()} == {2: (8, 8, 8), 4: (4, 4, 4), 8: (2, 2, 2)}
+
+
+def test_pyramid_levels_each_pool_the_full_resolution():
+    rng = np.random.default_rng(7)
+    grid = rng.choice([0, 0, 0, 0, 255, 255, 3, 9, 13], size=(32, 32, 16)).astype(np.uint8)
+    pyramid = kitti.label_pyramid(grid)
+    assert {f: v.shape for f, v in pyramid.items()} == {2: (16, 16, 8), 4: (8, 8, 4), 8: (4, 4, 2)}
+    for f, level in pyramid.items():
+        np.testing.assert_array_equal(level, reference_majority(grid, f))
+    # Pooling the pooled label again is not the same thing (majority of majorities): the levels do not chain.
+    assert not np.array_equal(pyramid[4], reference_majority(pyramid[2], 2))
 
 
 def make_test_dataset(root, config, frames=(0, 5)):
