@@ -235,13 +235,19 @@ def make_dataset(
     batch_size: int,
     train: bool,
     seed: int = 0,
+    epochs: int | None = 1,
 ) -> grain.MapDataset:
-    """Batched grain MapDataset: train shuffles frames and applies :func:`augment` (deterministic for ``seed``).
+    """Batched grain MapDataset over ``epochs`` passes (None: endless).
 
-    Batches stack every key along a new leading axis and drop the remainder, so every batch has the same shape.
-    It runs in the calling process; ``.to_iter_dataset().mp_prefetch(...)`` adds worker processes.
+    Train reshuffles the frames every epoch and applies :func:`augment` with a generator drawn per element, all
+    deterministic for ``seed``. Batches stack every key along a new leading axis and drop the remainder, so every
+    batch has the same shape. It runs in the calling process; ``.to_iter_dataset().mp_prefetch(...)`` adds
+    worker processes.
     """
     ds = grain.MapDataset.source(SSCSource(frames, label_config, config))
     if train:
-        ds = ds.shuffle(seed=seed).random_map(functools.partial(augment, config=config), seed=seed)
+        ds = ds.shuffle(seed=seed)
+    ds = ds.repeat(epochs)
+    if train:
+        ds = ds.random_map(functools.partial(augment, config=config), seed=seed)
     return ds.batch(batch_size, drop_remainder=True)

@@ -227,6 +227,9 @@ def test_grain_batches_are_static_and_deterministic(root, config):
     assert all(np.array_equal(batches[i][k], again[i][k]) for i in range(2) for k in batches[i])
     order = sorted((int(s), int(f)) for b in batches for s, f in zip(b["sequence"], b["frame"]))
     assert order == [(0, 0), (0, 5), (8, 0), (8, 5)]
+    two = data.make_dataset(frames, config, cfg, batch_size=1, train=True, seed=3, epochs=2)
+    seen = [(int(two[i]["sequence"][0]), int(two[i]["frame"][0])) for i in range(len(two))]
+    assert len(seen) == 8 and sorted(seen[:4]) == sorted(seen[4:]) == order and seen[:4] != seen[4:]
     plain = data.make_dataset(frames, config, cfg, batch_size=3, train=False)
     assert len(plain) == 1 and plain[0]["frame"].tolist() == [0, 5, 0]
     np.testing.assert_array_equal(plain[0]["label"][0], data.load_sample(frames[0], config, cfg)["label"])

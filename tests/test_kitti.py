@@ -283,7 +283,9 @@ def test_every_real_file_reads_and_rewrites_identically(tmp_path, config):
     assert len(scans) == 11
     for scan in scans:
         points = kitti.read_scan(scan)
-        labels = kitti.read_point_labels(SEQ08 / "labels" / f"{scan.stem}.label", num_points=len(points))
+        label_file = SEQ08 / "labels" / f"{scan.stem}.label"
+        labels = kitti.read_point_labels(label_file, num_points=len(points))
+        assert kitti.write_point_labels(tmp_path / "l.label", labels).read_bytes() == label_file.read_bytes()
         assert 120_000 < len(points) < 130_000
         semantic, _ = kitti.split_point_labels(labels)
         assert config.to_learning(semantic, source=str(scan)).max() <= 19
