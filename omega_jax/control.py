@@ -34,9 +34,9 @@ class ControlConfig:
     ground_kp: float = 4.0
     ground_kv: float = 3.0
     max_tilt: float = 0.5  # rad: the ground thrust leans at most this far from vertical
-    min_lift: float = 0.15  # fraction of the weight kept as thrust on the ground (attitude authority)
+    min_lift: float = 0.3  # fraction of the weight kept as thrust on the ground (attitude authority)
     max_lift: float = 0.8  # fraction of the weight the ground thrust may lift: the wheels stay loaded
-    heading_gain: float = 1.0  # 1/s: lateral position error that turns the desired heading
+    heading_gain: float = 1.5  # 1/s: lateral position error that turns the desired heading
     heading_speed: float = 0.05  # m/s: below this the reference yaw is kept instead of the heading of motion
 
 

@@ -250,6 +250,9 @@ def layout_into_mujoco(
 
     For C-side references (``mj_ray``, ``mj_collision``) and debug rendering.
     """
+    # The compiler marked the walls "same orientation as their body" (identity quat); C kinematics would then
+    # ignore the yaw written below. MJX always uses geom_quat.
+    m.geom_sameframe[tables.wall_geoms] = 0
     m.geom_pos[tables.wall_geoms, :2] = np.asarray(layout.wall_xy)
     m.geom_pos[tables.wall_geoms, 2] = cfg.wall_half[2]
     m.geom_quat[tables.wall_geoms] = np.asarray(_yaw_quat(layout.wall_yaw))
