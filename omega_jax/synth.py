@@ -50,6 +50,7 @@ __all__ = [
     "generate_sequence",
     "write_dataset",
     "LABELLED_SEQUENCES",
+    "TEST_SEQUENCES",
 ]
 
 # Sequences get the official numbers in this order, so that 2 sequences already give a train and a valid one.
