@@ -15,9 +15,11 @@ Implementations (``impl``), all with the same signature and semantics:
   * ``"chunked"`` ``lax.scan`` over chunks of ``chunk_size`` tokens carrying h, an associative scan
                   inside each chunk, the chunk body under ``jax.checkpoint``: memory
                   O(length * d_inner + length / chunk * d_inner * d_state).
-  * ``"ref"``     a plain sequential ``lax.scan`` (test reference; slow).
-  * ``"auto"``    picks ``"full"`` or ``"chunked"`` by size (see ``choose_impl``). This is the one
-                  dispatch point; a fused GPU kernel slots in here.
+  * ``"chunked_sequential"`` the same chunks with a sequential ``lax.scan`` inside: the fastest on
+                  CPU, where the associative scan's extra work and memory traffic dominate.
+  * ``"ref"``     one sequential ``lax.scan`` over the whole length (the test reference; its
+                  backward stores every state).
+  * ``"auto"``    ``choose_impl``: by backend and size. This is the one dispatch point.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from flax import nnx
 __all__ = [
     "Mamba",
     "MambaLayer",
+    "IMPLS",
     "choose_impl",
     "instance_norm",
     "raster_order",
@@ -39,12 +42,13 @@ __all__ = [
     "selective_scan_ref",
 ]
 
-ScanImpl = Literal["auto", "full", "chunked", "ref"]
+ScanImpl = Literal["auto", "full", "chunked", "chunked_sequential", "ref"]
+IMPLS = ("auto", "full", "chunked", "chunked_sequential", "ref")
 
 # The full associative scan keeps about 17 (batch, length, d_inner, d_state) fp32 tensors alive
 # for forward+backward (XLA temp memory measured on CPU; about 4 on GPU, see design/ssm.md 7.1).
 _FULL_SCAN_LIVE_TENSORS = 17
-# Budget for the full scan where the backend reports no memory limit (CPU): 4 GiB.
+# Budget for the full scan where the backend reports no memory limit: 4 GiB.
 _DEFAULT_FULL_SCAN_BUDGET = 4 * 2**30
 
 
@@ -54,8 +58,7 @@ _DEFAULT_FULL_SCAN_BUDGET = 4 * 2**30
 
 
 def _device_memory_budget() -> int:
-    """Bytes the full scan may use: half the default device's memory limit, or 4 GiB on CPU."""
-    stats = None
+    """Bytes the full scan may use: half the default device's memory limit, or 4 GiB if unknown."""
     try:
         stats = jax.devices()[0].memory_stats()
     except Exception:  # noqa: BLE001 - backends without memory stats raise various errors
@@ -65,8 +68,25 @@ def _device_memory_budget() -> int:
     return _DEFAULT_FULL_SCAN_BUDGET
 
 
-def choose_impl(batch: int, length: int, d_inner: int, d_state: int, budget_bytes: int | None = None) -> str:
-    """Pick ``"full"`` when its temporaries fit ``budget_bytes`` (default: half the device), else ``"chunked"``."""
+def choose_impl(
+    batch: int,
+    length: int,
+    d_inner: int,
+    d_state: int,
+    *,
+    backend: str | None = None,
+    budget_bytes: int | None = None,
+) -> str:
+    """The implementation ``impl="auto"`` runs for these sizes on ``backend`` (default: JAX's).
+
+    On CPU the sequential scan does far less work than the associative one (measured 5-10x
+    faster, BENCHMARKS.md), so CPU gets checkpointed chunks with a sequential inner scan. On
+    accelerators the full associative scan runs while its temporaries fit ``budget_bytes``
+    (default: half the device memory), the chunked one beyond.
+    """
+    backend = backend or jax.default_backend()
+    if backend == "cpu":
+        return "chunked_sequential"
     if budget_bytes is None:
         budget_bytes = _device_memory_budget()
     need = _FULL_SCAN_LIVE_TENSORS * batch * length * d_inner * d_state * 4
@@ -116,6 +136,20 @@ def _prologue(u, delta, A, B, C, delta_bias, delta_softplus, initial_state):
     return u.astype(acc), delta, A.astype(acc), B.astype(acc), C.astype(acc), h0
 
 
+def _epilogue(y, u, D, z):
+    """Skip connection D u and the SiLU(z) gate, in y's (accumulation) dtype."""
+    if D is not None:
+        y = y + u * D.astype(y.dtype)
+    if z is not None:
+        y = y * jax.nn.silu(z.astype(y.dtype))
+    return y
+
+
+# Block scans: h0 (batch, d_inner, d_state); u, delta (batch, T, d_inner); A (d_inner, d_state);
+# B, C (batch, T, d_state), all in the accumulation dtype. Each returns <C_t, h_t> (batch, T,
+# d_inner) and h_T.
+
+
 def _combine(earlier, later):
     """Compose affine maps h -> a h + b: apply ``earlier`` first, then ``later``."""
     a_e, b_e = earlier
@@ -123,21 +157,26 @@ def _combine(earlier, later):
     return a_l * a_e, a_l * b_e + b_l
 
 
-def _scan_block(h0, u, delta, A, B, C):
-    """Associative scan of one block of tokens from state h0.
-
-    h0: (batch, d_inner, d_state) fp32; u, delta: (batch, T, d_inner) fp32; A: (d_inner, d_state);
-    B, C: (batch, T, d_state) fp32. Returns <C_t, h_t> (batch, T, d_inner) and h_T.
-    """
+def _associative_block(h0, u, delta, A, B, C):
     a = jnp.exp(delta[..., None] * A)  # (batch, T, d_inner, d_state)
     b = (delta * u)[..., None] * B[:, :, None, :]
     a_cum, h_local = jax.lax.associative_scan(_combine, (a, b), axis=1)
     h = a_cum * h0[:, None] + h_local
-    y = jnp.einsum("btdn,btn->btd", h, C)
-    return y, h[:, -1]
+    return jnp.einsum("btdn,btn->btd", h, C), h[:, -1]
 
 
-def _scan_chunked(h0, u, delta, A, B, C, chunk_size):
+def _sequential_block(h0, u, delta, A, B, C):
+    def step(h, xs):
+        u_t, d_t, b_t, c_t = xs  # (batch, d_inner) x2, (batch, d_state) x2
+        h = jnp.exp(d_t[:, :, None] * A) * h + (d_t * u_t)[:, :, None] * b_t[:, None, :]
+        return h, jnp.einsum("bdn,bn->bd", h, c_t)
+
+    h_last, y = jax.lax.scan(step, h0, tuple(jnp.swapaxes(x, 0, 1) for x in (u, delta, B, C)))
+    return jnp.swapaxes(y, 0, 1), h_last
+
+
+def _chunked(block, h0, u, delta, A, B, C, chunk_size):
+    """``block`` over consecutive chunks under ``jax.checkpoint``, carrying the state between them."""
     batch, length, d_inner = u.shape
     n_chunks = -(-length // chunk_size)
     pad = n_chunks * chunk_size - length
@@ -151,7 +190,8 @@ def _scan_chunked(h0, u, delta, A, B, C, chunk_size):
 
     @jax.checkpoint
     def body(h, xs):
-        y, h_last = _scan_block(h, *xs[:2], A, *xs[2:])
+        u_c, delta_c, B_c, C_c = xs
+        y, h_last = block(h, u_c, delta_c, A, B_c, C_c)
         return h_last, y
 
     h_last, y = jax.lax.scan(body, h0, tuple(to_chunks(x) for x in (u, delta, B, C)))
@@ -181,45 +221,31 @@ def selective_scan(
       u, delta, z: (batch, length, d_inner). A: (d_inner, d_state), negative for a decaying state.
       B, C: (batch, length, d_state). D, delta_bias: (d_inner,).
       delta_softplus: apply softplus to delta + delta_bias.
-      chunk_size: tokens per chunk of the ``"chunked"`` implementation.
+      chunk_size: tokens per chunk of the chunked implementations.
       initial_state: (batch, d_inner, d_state) state before the first token (zeros if None).
       return_last_state: also return the state after the last token.
-      impl: ``"auto"``, ``"full"``, ``"chunked"`` or ``"ref"`` (see the module docstring).
+      impl: one of ``IMPLS`` (see the module docstring); ``"auto"`` asks ``choose_impl``.
 
     Returns:
       y (batch, length, d_inner) in u's dtype, and with ``return_last_state`` the final state
-      (batch, d_inner, d_state) in float32.
+      (batch, d_inner, d_state) in the accumulation dtype (float32 unless the inputs are float64).
     """
     _check_shapes(u, delta, A, B, C, D, z, delta_bias, initial_state)
     if chunk_size < 1:
         raise ValueError(f"selective_scan: chunk_size must be >= 1, got {chunk_size}")
+    if impl not in IMPLS:
+        raise ValueError(f"selective_scan: impl must be one of {', '.join(IMPLS)}; got {impl!r}")
     batch, length, d_inner = u.shape
     if impl == "auto":
         impl = choose_impl(batch, length, d_inner, A.shape[1])
-    if impl == "ref":
-        return selective_scan_ref(
-            u, delta, A, B, C, D, z, delta_bias, delta_softplus,
-            initial_state=initial_state, return_last_state=return_last_state,
-        )
-    if impl not in ("full", "chunked"):
-        raise ValueError(f"selective_scan: impl must be one of auto, full, chunked, ref; got {impl!r}")
-
     u_, delta_, A_, B_, C_, h0 = _prologue(u, delta, A, B, C, delta_bias, delta_softplus, initial_state)
-    if impl == "full" or length <= chunk_size:
-        y, h_last = _scan_block(h0, u_, delta_, A_, B_, C_)
+    block = _sequential_block if impl in ("ref", "chunked_sequential") else _associative_block
+    if impl in ("ref", "full") or length <= chunk_size:
+        y, h_last = block(h0, u_, delta_, A_, B_, C_)
     else:
-        y, h_last = _scan_chunked(h0, u_, delta_, A_, B_, C_, chunk_size)
+        y, h_last = _chunked(block, h0, u_, delta_, A_, B_, C_, chunk_size)
     y = _epilogue(y, u_, D, z).astype(u.dtype)
     return (y, h_last) if return_last_state else y
-
-
-def _epilogue(y, u, D, z):
-    """Skip connection D u and the SiLU(z) gate, in y's (accumulation) dtype."""
-    if D is not None:
-        y = y + u * D.astype(y.dtype)
-    if z is not None:
-        y = y * jax.nn.silu(z.astype(y.dtype))
-    return y
 
 
 def selective_scan_ref(
@@ -241,19 +267,10 @@ def selective_scan_ref(
 
     ``chunk_size`` is accepted for signature compatibility and ignored.
     """
-    del chunk_size
-    _check_shapes(u, delta, A, B, C, D, z, delta_bias, initial_state)
-    u_, delta_, A_, B_, C_, h0 = _prologue(u, delta, A, B, C, delta_bias, delta_softplus, initial_state)
-
-    def step(h, xs):
-        u_t, d_t, b_t, c_t = xs  # (batch, d_inner), (batch, d_inner), (batch, d_state) x2
-        h = jnp.exp(d_t[:, :, None] * A_) * h + (d_t * u_t)[:, :, None] * b_t[:, None, :]
-        return h, jnp.einsum("bdn,bn->bd", h, c_t)
-
-    xs = tuple(jnp.swapaxes(x, 0, 1) for x in (u_, delta_, B_, C_))
-    h_last, y = jax.lax.scan(step, h0, xs)
-    y = _epilogue(jnp.swapaxes(y, 0, 1), u_, D, z).astype(u.dtype)
-    return (y, h_last) if return_last_state else y
+    return selective_scan(
+        u, delta, A, B, C, D, z, delta_bias, delta_softplus, chunk_size=chunk_size,
+        initial_state=initial_state, return_last_state=return_last_state, impl="ref",
+    )
 
 
 # ----------------------------------------------------------------------------------------------

@@ -95,10 +95,10 @@ def test_chunked_equals_full_equals_reference(batch, length, d_inner, d_state, c
         assert rel_err(ref, np_ref) <= 1e-5
         full = scan(**kw, delta_softplus=softplus, impl="full")
         assert rel_err(full, ref) <= 1e-5, (use, softplus)
-        for chunk in chunks:
-            out = scan(**kw, delta_softplus=softplus, impl="chunked", chunk_size=chunk)
+        for impl, chunk in itertools.product(("chunked", "chunked_sequential"), chunks):
+            out = scan(**kw, delta_softplus=softplus, impl=impl, chunk_size=chunk)
             assert out.shape == (batch, length, d_inner)
-            assert rel_err(out, ref) <= 1e-5, (use, softplus, chunk)
+            assert rel_err(out, ref) <= 1e-5, (use, softplus, impl, chunk)
 
 
 def test_each_option_changes_the_output():
@@ -112,7 +112,7 @@ def test_each_option_changes_the_output():
         assert rel_err(out, base) > 1e-2, option
 
 
-@pytest.mark.parametrize("impl", ["full", "chunked", "ref"])
+@pytest.mark.parametrize("impl", ["full", "chunked", "chunked_sequential", "ref"])
 def test_state_continuation(impl):
     inputs = make_inputs(1, 2, 90, 5, 6)
     kw = select(inputs, OPTIONS)
@@ -140,9 +140,10 @@ def test_initial_state_is_used():
 
 
 def test_auto_dispatch():
-    assert ssm.choose_impl(1, 1024, 64, 16) == "full"
+    assert ssm.choose_impl(1, 1024, 64, 16, backend="cpu") == "chunked_sequential"
+    assert ssm.choose_impl(1, 1024, 64, 16, backend="tpu", budget_bytes=2**30) == "full"
     # The largest OccMamba layer (262,144 tokens, d_inner 32, batch 6) must take the chunked path.
-    assert ssm.choose_impl(6, 262_144, 32, 16, budget_bytes=16 * 2**30) == "chunked"
+    assert ssm.choose_impl(6, 262_144, 32, 16, backend="tpu", budget_bytes=16 * 2**30) == "chunked"
     inputs = make_inputs(3, 1, 50, 4, 4)
     kw = select(inputs, OPTIONS)
     assert rel_err(scan(**kw, impl="auto"), scan_ref(**kw)) <= 1e-5
@@ -177,7 +178,9 @@ def scan_loss(fn, weights, **fn_kw):
     return loss
 
 
-@pytest.mark.parametrize("impl,chunk", [("full", 1024), ("chunked", 16), ("chunked", 13)])
+@pytest.mark.parametrize(
+    "impl,chunk", [("full", 1024), ("chunked", 16), ("chunked", 13), ("chunked_sequential", 16)]
+)
 def test_gradients_match_reference(impl, chunk):
     inputs = make_inputs(5, 2, 45, 6, 4)
     args = tuple(inputs[k] for k in GRAD_ARGS)
@@ -211,7 +214,7 @@ def test_bf16_inputs_close_to_fp32():
     kw = select(inputs, OPTIONS)
     ref = scan_ref(**kw, delta_softplus=True)
     low = {k: v.astype(jnp.bfloat16) if k not in ("A", "D", "delta_bias") else v for k, v in kw.items()}
-    for impl in ("full", "chunked"):
+    for impl in ("full", "chunked", "chunked_sequential"):
         out = scan(**low, delta_softplus=True, impl=impl, chunk_size=64)
         assert out.dtype == jnp.bfloat16
         assert rel_err(out, ref) < 1e-2, impl
@@ -221,7 +224,7 @@ def test_large_delta_is_finite():
     inputs = make_inputs(8, 1, 300, 8, 16)
     kw = select(inputs, OPTIONS)
     kw["delta"] = jnp.abs(kw["delta"]) * 1e4  # exp(delta A) underflows to 0: a full reset, never NaN
-    for impl in ("full", "chunked", "ref"):
+    for impl in ("full", "chunked", "chunked_sequential", "ref"):
         y, h = scan(**kw, delta_softplus=True, impl=impl, chunk_size=64, return_last_state=True)
         assert np.all(np.isfinite(y)) and np.all(np.isfinite(h)), impl
         g = jax.jit(jax.grad(lambda d: scan(**{**kw, "delta": d}, delta_softplus=True, impl=impl).sum()))(
@@ -230,8 +233,9 @@ def test_large_delta_is_finite():
         assert np.all(np.isfinite(g)), impl
 
 
-def test_memory_of_largest_occmamba_layer():
-    """Forward+backward of the chunked scan at 262,144 tokens x d_inner 32 x batch 6 fits 2 GiB of temporaries."""
+@pytest.mark.parametrize("impl", ["chunked", "chunked_sequential"])
+def test_memory_of_largest_occmamba_layer(impl):
+    """Forward+backward of the chunked scans at 262,144 tokens x d_inner 32 x batch 6 fit 2 GiB of temporaries."""
     batch, length, d_inner, d_state = 6, 262_144, 32, 16
     spec = jax.ShapeDtypeStruct
     seq = spec((batch, length, d_inner), jnp.float32)
@@ -240,7 +244,7 @@ def test_memory_of_largest_occmamba_layer():
     args = (seq, seq, spec((d_inner, d_state), jnp.float32), states, states, vec, seq, vec)
 
     def loss(*a):
-        return jnp.sum(ssm.selective_scan(*a, delta_softplus=True, impl="chunked", chunk_size=1024))
+        return jnp.sum(ssm.selective_scan(*a, delta_softplus=True, impl=impl, chunk_size=1024))
 
     compiled = jax.jit(jax.grad(loss, argnums=tuple(range(8)))).lower(*args).compile()
     temp = compiled.memory_analysis().temp_size_in_bytes
