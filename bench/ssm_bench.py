@@ -14,6 +14,7 @@ bandwidth; the backward floor adds reading dy and writing du, ddelta, dz, dB, dC
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -25,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import tyro
 
-from omega_jax import ssm
+from omega_jax import ssm, ssm_pallas
 
 D_STATE = 16
 
@@ -51,21 +52,35 @@ CASES = (
     Case("vol2m", 1, 2_097_152, 256),
 )
 
+def _portable(impl, **kw):
+    return functools.partial(ssm.selective_scan, impl=impl, **kw)
+
+
 VARIANTS = {
-    "sequential": dict(impl="ref"),
-    "full": dict(impl="full"),
-    "chunked256": dict(impl="chunked", chunk_size=256),
-    "chunked1024": dict(impl="chunked", chunk_size=1024),
-    "chunked4096": dict(impl="chunked", chunk_size=4096),
-    "chunked_seq1024": dict(impl="chunked_sequential", chunk_size=1024),
-    "auto": dict(impl="auto"),
+    "sequential": _portable("ref"),
+    "full": _portable("full"),
+    "chunked256": _portable("chunked", chunk_size=256),
+    "chunked1024": _portable("chunked", chunk_size=1024),
+    "chunked4096": _portable("chunked", chunk_size=4096),
+    "chunked_seq1024": _portable("chunked_sequential", chunk_size=1024),
+    "auto": _portable("auto"),
+    "pallas": _portable("pallas"),
+    # Tilings of the fused kernel (defaults: chunk 256, sub 8, block_d 32, 4 warps).
+    **{
+        f"pallas_{name}": functools.partial(ssm_pallas.selective_scan_pallas, **kw)
+        for name, kw in {
+            "c128": dict(chunk=128), "c512": dict(chunk=512), "c1024": dict(chunk=1024),
+            "s4": dict(sub=4), "s16": dict(sub=16), "bd16": dict(block_d=16), "bd64": dict(block_d=64),
+            "w2": dict(num_warps=2), "w8": dict(num_warps=8),
+        }.items()
+    },
 }
 
 
 @dataclasses.dataclass(frozen=True)
 class Args:
     cases: tuple[str, ...] = tuple(c.name for c in CASES)
-    variants: tuple[str, ...] = tuple(VARIANTS)
+    variants: tuple[str, ...] = ("sequential", "full", "chunked1024", "chunked4096", "chunked_seq1024", "auto")
     repeats: int = 5
     quick: bool = False
     """Lengths / 8, two repeats: a smoke run of the six OccMamba layers."""
@@ -133,10 +148,10 @@ def timed(fn, args, repeats, max_seconds):
 
 
 def bench_variant(case: Case, variant: str, args: Args, budget: int, bandwidth: float, data):
-    opts = VARIANTS[variant]
+    scan = VARIANTS[variant]
 
     def forward(*a):
-        return ssm.selective_scan(*a, delta_softplus=True, **opts)
+        return scan(*a, delta_softplus=True)
 
     def loss(*a):
         return jnp.vdot(forward(*a), a[0])

@@ -10,6 +10,8 @@ Layout is channels-last (batch, length, channels) throughout. The state is accum
 float32 (float64 for float64 inputs); bf16 inputs are accepted and the output comes back in the dtype of ``u``.
 
 Implementations (``impl``), all with the same signature and semantics:
+  * ``"pallas"``  the fused kernel of ``omega_jax.ssm_pallas`` (Triton on GPU, interpret mode
+                  elsewhere): states stay in registers, its own backward; the default on GPU.
   * ``"full"``    one ``lax.associative_scan`` over the whole length; fastest while the
                   (batch, length, d_inner, d_state) temporaries fit in memory.
   * ``"chunked"`` ``lax.scan`` over chunks of ``chunk_size`` tokens carrying h, an associative scan
@@ -31,6 +33,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from omega_jax.ssm_pallas import selective_scan_pallas
+
 __all__ = [
     "Mamba",
     "MambaLayer",
@@ -42,8 +46,8 @@ __all__ = [
     "selective_scan_ref",
 ]
 
-ScanImpl = Literal["auto", "full", "chunked", "chunked_sequential", "ref"]
-IMPLS = ("auto", "full", "chunked", "chunked_sequential", "ref")
+ScanImpl = Literal["auto", "pallas", "full", "chunked", "chunked_sequential", "ref"]
+IMPLS = ("auto", "pallas", "full", "chunked", "chunked_sequential", "ref")
 
 # The full associative scan keeps about 17 (batch, length, d_inner, d_state) fp32 tensors alive
 # for forward+backward (XLA temp memory measured on CPU; about 4 on GPU, see design/ssm.md 7.1).
@@ -79,12 +83,14 @@ def choose_impl(
 ) -> str:
     """The implementation ``impl="auto"`` runs for these sizes on ``backend`` (default: JAX's).
 
-    On CPU the sequential scan does far less work than the associative one (measured 5-10x
-    faster, BENCHMARKS.md), so CPU gets checkpointed chunks with a sequential inner scan. On
-    accelerators the full associative scan runs while its temporaries fit ``budget_bytes``
-    (default: half the device memory), the chunked one beyond.
+    GPUs get the fused Pallas kernel. On CPU the sequential scan does far less work than the
+    associative one (measured 5-10x faster, BENCHMARKS.md), so CPU gets checkpointed chunks with
+    a sequential inner scan. Other accelerators run the full associative scan while its
+    temporaries fit ``budget_bytes`` (default: half the device memory), the chunked one beyond.
     """
     backend = backend or jax.default_backend()
+    if backend == "gpu":
+        return "pallas"
     if backend == "cpu":
         return "chunked_sequential"
     if budget_bytes is None:
@@ -221,7 +227,7 @@ def selective_scan(
       u, delta, z: (batch, length, d_inner). A: (d_inner, d_state), negative for a decaying state.
       B, C: (batch, length, d_state). D, delta_bias: (d_inner,).
       delta_softplus: apply softplus to delta + delta_bias.
-      chunk_size: tokens per chunk of the chunked implementations.
+      chunk_size: tokens per chunk of the chunked implementations (the kernel tiles on its own).
       initial_state: (batch, d_inner, d_state) state before the first token (zeros if None).
       return_last_state: also return the state after the last token.
       impl: one of ``IMPLS`` (see the module docstring); ``"auto"`` asks ``choose_impl``.
@@ -238,6 +244,11 @@ def selective_scan(
     batch, length, d_inner = u.shape
     if impl == "auto":
         impl = choose_impl(batch, length, d_inner, A.shape[1])
+    if impl == "pallas":
+        return selective_scan_pallas(
+            u, delta, A, B, C, D, z, delta_bias, delta_softplus,
+            initial_state=initial_state, return_last_state=return_last_state,
+        )
     u_, delta_, A_, B_, C_, h0 = _prologue(u, delta, A, B, C, delta_bias, delta_softplus, initial_state)
     block = _sequential_block if impl in ("ref", "chunked_sequential") else _associative_block
     if impl in ("ref", "full") or length <= chunk_size:

@@ -141,6 +141,7 @@ def test_initial_state_is_used():
 
 def test_auto_dispatch():
     assert ssm.choose_impl(1, 1024, 64, 16, backend="cpu") == "chunked_sequential"
+    assert ssm.choose_impl(6, 262_144, 32, 16, backend="gpu") == "pallas"
     assert ssm.choose_impl(1, 1024, 64, 16, backend="tpu", budget_bytes=2**30) == "full"
     # The largest OccMamba layer (262,144 tokens, d_inner 32, batch 6) must take the chunked path.
     assert ssm.choose_impl(6, 262_144, 32, 16, backend="tpu", budget_bytes=16 * 2**30) == "chunked"

@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The selective-scan checks and benchmarks for one GPU session (see BENCHMARKS.md):
+# compiled kernel tests, a tiling sweep of the fused kernel, then the full table.
+# Usage on the GPU machine, from the repository root: bash bench/run_gpu_ssm.sh OUT_DIR [PHASES]
+# PHASES: any of tests, tune, table (default: all three).
+set -uo pipefail
+out=${1:?usage: run_gpu_ssm.sh OUT_DIR [PHASES]}
+phases=${2:-"tests tune table"}
+mkdir -p "$out"
+export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
+python3 -c 'import jax; print("jax", jax.__version__, jax.devices())'
+for phase in $phases; do
+  case $phase in
+    tests)
+      timeout 420 python3 -m pytest -x -q -p no:cacheprovider tests/test_ssm_pallas.py tests/test_ssm.py 2>&1 | tee "$out/gpu_tests.log" | tail -n 15 ;;
+    tune)
+      python3 bench/ssm_bench.py --cases bev65k --json "$out/ssm_tune.json" --variants \
+        full chunked4096 pallas pallas_c128 pallas_c512 pallas_c1024 pallas_s4 pallas_s16 pallas_bd16 pallas_bd64 pallas_w2 pallas_w8 \
+        2>&1 | tee "$out/ssm_tune.md" ;;
+    table)
+      python3 bench/ssm_bench.py --max-seconds 5 --json "$out/ssm_gpu.json" --variants \
+        sequential full chunked1024 chunked4096 pallas 2>&1 | tee "$out/ssm_gpu.md" ;;
+  esac
+done

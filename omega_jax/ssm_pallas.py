@@ -1,0 +1,379 @@
+"""Fused selective scan in Pallas (GPU through Triton; interpret mode elsewhere), with its own backward.
+
+Same semantics as ``ssm.selective_scan``. The (batch, length, d_inner, d_state) states never touch
+memory: each program owns one batch element, ``block_d`` channels and one chunk of ``chunk``
+tokens, keeps its (block_d, d_state) state in registers and walks its chunk ``sub`` tokens at a
+time (the inner steps unrolled so their loads issue together). Chunks run in parallel in three
+phases, the chunked form of the scan (design/ssm.md 1.3-1.4):
+
+  forward   1. each chunk scans from a zero state -> its end state and sum of delta'
+            2. a tiny associative scan over the chunks (plain JAX) -> every chunk's start state
+            3. each chunk rescans from its true start state and writes y (D skip and SiLU(z) gate
+               fused); under differentiation it also saves the state every ``sub`` tokens
+  backward  1. each chunk runs the reverse recurrence g_t = C_t dy_t + a_{t+1} g_{t+1} from zero
+            2. a reverse associative scan over the chunks -> the gradient entering each chunk
+            3. each chunk, ``sub`` tokens at a time from the last, recomputes its states from the
+               saved ones, runs the reverse recurrence and forms every gradient; reductions over
+               channels (dB, dC) and over time (dA, dD, d delta_bias) are written as per-program
+               partial sums and added in JAX, so results are deterministic (no atomics).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+
+__all__ = ["KernelConfig", "selective_scan_pallas"]
+
+f32 = jnp.float32
+
+
+@dataclasses.dataclass(frozen=True)
+class KernelConfig:
+    """Static shape of the kernels. ``length`` is the true sequence length (the input is padded to whole chunks)."""
+
+    length: int
+    chunk: int
+    sub: int
+    block_d: int
+    softplus: bool
+    has_z: bool
+    interpret: bool
+    num_warps: int = 4
+
+
+# ----------------------------------------------------------------------------------------------
+# Per-token pieces shared by the kernels (all on (block_d,) and (block_d, d_state) register values)
+# ----------------------------------------------------------------------------------------------
+
+
+def _softplus(x):
+    return jnp.where(x > 20.0, x, jnp.log1p(jnp.exp(jnp.minimum(x, 20.0))))
+
+
+def _sigmoid(x):
+    return 1.0 / (1.0 + jnp.exp(-x))
+
+
+def _delta(cfg: KernelConfig, delta_ref, bias, t, chunk_index):
+    """(delta + bias, delta') of token t of this chunk; delta' = 0 on the padding past ``length``."""
+    raw = delta_ref[t, :].astype(f32) + bias
+    d = _softplus(raw) if cfg.softplus else raw
+    if cfg.length % cfg.chunk:
+        d = jnp.where(chunk_index * cfg.chunk + t < cfg.length, d, 0.0)
+    return raw, d
+
+
+def _gated_dy(cfg: KernelConfig, dout_ref, z_ref, t):
+    dout = dout_ref[t, :].astype(f32)
+    if not cfg.has_z:
+        return dout
+    z = z_ref[t, :].astype(f32)
+    return dout * z * _sigmoid(z)
+
+
+def _row(ref, t):
+    return ref[t, :].astype(f32)
+
+
+# ----------------------------------------------------------------------------------------------
+# Kernels. Block shapes: sequences (chunk, block_d), B/C rows (chunk, d_state), A (block_d, d_state).
+# ----------------------------------------------------------------------------------------------
+
+
+def _chunk_summary_kernel(cfg, u_ref, delta_ref, bias_ref, A_ref, B_ref, h_end_ref, dsum_ref):
+    """Forward phase 1: the chunk's end state from a zero start, and its sum of delta'."""
+    k = pl.program_id(2)
+    A, bias = A_ref[...].astype(f32), bias_ref[...].astype(f32)
+
+    def body(j, carry):
+        h, dsum = carry
+        for s in range(cfg.sub):
+            t = j * cfg.sub + s
+            _, d = _delta(cfg, delta_ref, bias, t, k)
+            h = jnp.exp(d[:, None] * A) * h + (d * _row(u_ref, t))[:, None] * _row(B_ref, t)[None, :]
+            dsum = dsum + d
+        return h, dsum
+
+    zeros = jnp.zeros(A.shape, f32), jnp.zeros(bias.shape, f32)
+    h, dsum = jax.lax.fori_loop(0, cfg.chunk // cfg.sub, body, zeros)
+    h_end_ref[...] = h
+    dsum_ref[...] = dsum
+
+
+def _output_kernel(cfg, save_states, u_ref, delta_ref, bias_ref, A_ref, B_ref, C_ref, D_ref, z_ref, h0_ref,
+                   y_ref, *states_ref):
+    """Forward phase 3: rescan from the chunk's start state, write y; optionally the state every ``sub`` tokens."""
+    k = pl.program_id(2)
+    A, bias, Dv = A_ref[...].astype(f32), bias_ref[...].astype(f32), D_ref[...].astype(f32)
+
+    def body(j, h):
+        if save_states:
+            states_ref[0][j, :, :] = h
+        for s in range(cfg.sub):
+            t = j * cfg.sub + s
+            u = _row(u_ref, t)
+            _, d = _delta(cfg, delta_ref, bias, t, k)
+            h = jnp.exp(d[:, None] * A) * h + (d * u)[:, None] * _row(B_ref, t)[None, :]
+            y = jnp.sum(h * _row(C_ref, t)[None, :], axis=1) + Dv * u
+            if cfg.has_z:
+                z = _row(z_ref, t)
+                y = y * z * _sigmoid(z)
+            y_ref[t, :] = y.astype(y_ref.dtype)
+        return h
+
+    jax.lax.fori_loop(0, cfg.chunk // cfg.sub, body, h0_ref[...].astype(f32))
+
+
+def _reverse_summary_kernel(cfg, dout_ref, z_ref, C_ref, delta_ref, bias_ref, A_ref, q_ref):
+    """Backward phase 1: run g_t = C_t dy_t + a_{t+1} g_{t+1} from zero; q = a_first g_first."""
+    k = pl.program_id(2)
+    A, bias = A_ref[...].astype(f32), bias_ref[...].astype(f32)
+    n_sub = cfg.chunk // cfg.sub
+
+    def body(i, carry):
+        j = n_sub - 1 - i
+        for s in reversed(range(cfg.sub)):
+            t = j * cfg.sub + s
+            _, d = _delta(cfg, delta_ref, bias, t, k)
+            g = _row(C_ref, t)[None, :] * _gated_dy(cfg, dout_ref, z_ref, t)[:, None] + carry
+            carry = jnp.exp(d[:, None] * A) * g
+        return carry
+
+    q_ref[...] = jax.lax.fori_loop(0, n_sub, body, jnp.zeros(A.shape, f32))
+
+
+def _gradient_kernel(cfg, u_ref, delta_ref, bias_ref, A_ref, B_ref, C_ref, D_ref, z_ref, dout_ref, states_ref,
+                     g_in_ref, du_ref, ddelta_ref, dB_ref, dC_ref, dA_ref, dD_ref, dbias_ref, *dz_ref):
+    """Backward phase 3: every gradient of the chunk, ``sub`` tokens at a time from the last."""
+    k = pl.program_id(2)
+    A, bias, Dv = A_ref[...].astype(f32), bias_ref[...].astype(f32), D_ref[...].astype(f32)
+    n_sub = cfg.chunk // cfg.sub
+
+    def body(i, carry):
+        G, dA, dD, dbias = carry
+        j = n_sub - 1 - i
+        # Recompute the sub-block's states forward from the saved one (kept as unrolled values).
+        h = [states_ref[j, :, :]]
+        tokens = []
+        for s in range(cfg.sub):
+            t = j * cfg.sub + s
+            u, (raw, d), Bt = _row(u_ref, t), _delta(cfg, delta_ref, bias, t, k), _row(B_ref, t)
+            a = jnp.exp(d[:, None] * A)
+            h.append(a * h[-1] + (d * u)[:, None] * Bt[None, :])
+            tokens.append((t, u, raw, d, Bt, a))
+        for s in reversed(range(cfg.sub)):
+            t, u, raw, d, Bt, a = tokens[s]
+            Ct, dout = _row(C_ref, t), dout_ref[t, :].astype(f32)
+            if cfg.has_z:
+                z = _row(z_ref, t)
+                sz = _sigmoid(z)
+                y_pre = jnp.sum(h[s + 1] * Ct[None, :], axis=1) + Dv * u
+                dz_ref[0][t, :] = (dout * y_pre * sz * (1.0 + z * (1.0 - sz))).astype(dz_ref[0].dtype)
+                dy = dout * z * sz
+            else:
+                dy = dout
+            g = Ct[None, :] * dy[:, None] + G
+            a_h_g = a * h[s] * g  # a_t h_{t-1} g_t
+            Bg = jnp.sum(Bt[None, :] * g, axis=1)
+            dd = jnp.sum(A * a_h_g, axis=1) + u * Bg
+            if cfg.softplus:
+                dd = dd * _sigmoid(raw)
+            if cfg.length % cfg.chunk:
+                dd = jnp.where(k * cfg.chunk + t < cfg.length, dd, 0.0)
+            du_ref[t, :] = (d * Bg + Dv * dy).astype(du_ref.dtype)
+            ddelta_ref[t, :] = dd.astype(ddelta_ref.dtype)
+            dB_ref[t, :] = jnp.sum((d * u)[:, None] * g, axis=0)
+            dC_ref[t, :] = jnp.sum(h[s + 1] * dy[:, None], axis=0)
+            dA = dA + d[:, None] * a_h_g
+            dD = dD + u * dy
+            dbias = dbias + dd
+            G = a * g
+        return G, dA, dD, dbias
+
+    init = (g_in_ref[...], jnp.zeros(A.shape, f32), jnp.zeros(bias.shape, f32), jnp.zeros(bias.shape, f32))
+    _, dA, dD, dbias = jax.lax.fori_loop(0, n_sub, body, init)
+    dA_ref[...] = dA
+    dD_ref[...] = dD
+    dbias_ref[...] = dbias
+
+
+# ----------------------------------------------------------------------------------------------
+# Launch helpers
+# ----------------------------------------------------------------------------------------------
+
+
+class _Specs:
+    """BlockSpecs on the grid (batch, channel block j, chunk k)."""
+
+    def __init__(self, cfg: KernelConfig, d_state: int):
+        T, BD, N, S = cfg.chunk, cfg.block_d, d_state, cfg.sub
+        self.seq = pl.BlockSpec((None, T, BD), lambda b, j, k: (b, k, j))
+        self.rows = pl.BlockSpec((None, T, N), lambda b, j, k: (b, k, 0))
+        self.A = pl.BlockSpec((BD, N), lambda b, j, k: (j, 0))
+        self.vec = pl.BlockSpec((BD,), lambda b, j, k: (j,))
+        self.chunk_state = pl.BlockSpec((None, None, BD, N), lambda b, j, k: (b, k, j, 0))
+        self.chunk_vec = pl.BlockSpec((None, None, BD), lambda b, j, k: (b, k, j))
+        self.sub_states = pl.BlockSpec((None, T // S, BD, N), lambda b, j, k: (b, k, j, 0))
+        self.partial_rows = pl.BlockSpec((None, None, T, N), lambda b, j, k: (b, j, k, 0))
+
+
+def _launch(kernel, cfg: KernelConfig, grid, inputs, in_specs, out_shapes, out_specs):
+    params = None
+    if not cfg.interpret:
+        from jax.experimental.pallas import triton as plgpu
+
+        params = plgpu.CompilerParams(num_warps=cfg.num_warps, num_stages=1)
+    return pl.pallas_call(
+        kernel, out_shape=out_shapes, grid=grid, in_specs=in_specs, out_specs=out_specs,
+        interpret=cfg.interpret, compiler_params=params,
+    )(*inputs)
+
+
+def _combine(earlier, later):
+    a_e, b_e = earlier
+    a_l, b_l = later
+    return a_l * a_e, a_l * b_e + b_l
+
+
+def _shapes(cfg: KernelConfig, u, A):
+    batch, padded, d_inner = u.shape
+    return batch, padded, d_inner, A.shape[1], padded // cfg.chunk, d_inner // cfg.block_d
+
+
+def _forward(cfg: KernelConfig, save_states: bool, u, delta, A, B, C, D, z, bias, h0):
+    batch, padded, d_inner, N, K, nD = _shapes(cfg, u, A)
+    sp, grid = _Specs(cfg, N), (batch, nD, K)
+    h_end, dsum = _launch(
+        functools.partial(_chunk_summary_kernel, cfg), cfg, grid,
+        (u, delta, bias, A, B), (sp.seq, sp.seq, sp.vec, sp.A, sp.rows),
+        (jax.ShapeDtypeStruct((batch, K, d_inner, N), f32), jax.ShapeDtypeStruct((batch, K, d_inner), f32)),
+        (sp.chunk_state, sp.chunk_vec),
+    )
+    decay = jnp.exp(A.astype(f32) * dsum[..., None])  # prod of a_t over each chunk
+    a_cum, h_cum = jax.lax.associative_scan(_combine, (decay, h_end), axis=1)
+    ends = a_cum * h0[:, None] + h_cum
+    starts = jnp.concatenate([h0[:, None], ends[:, :-1]], axis=1)
+    out_shapes = [jax.ShapeDtypeStruct(u.shape, u.dtype)]
+    out_specs = [sp.seq]
+    if save_states:
+        out_shapes.append(jax.ShapeDtypeStruct((batch, padded // cfg.sub, d_inner, N), f32))
+        out_specs.append(sp.sub_states)
+    outs = _launch(
+        functools.partial(_output_kernel, cfg, save_states), cfg, grid,
+        (u, delta, bias, A, B, C, D, z, starts),
+        (sp.seq, sp.seq, sp.vec, sp.A, sp.rows, sp.rows, sp.vec, sp.seq, sp.chunk_state),
+        tuple(out_shapes), tuple(out_specs),
+    )
+    states = outs[1] if save_states else None
+    return outs[0], ends[:, -1], states, decay
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _fused_scan(cfg, u, delta, A, B, C, D, z, bias, h0):
+    y, h_last, _, _ = _forward(cfg, False, u, delta, A, B, C, D, z, bias, h0)
+    return y, h_last
+
+
+def _fused_scan_fwd(cfg, u, delta, A, B, C, D, z, bias, h0):
+    y, h_last, states, decay = _forward(cfg, True, u, delta, A, B, C, D, z, bias, h0)
+    return (y, h_last), (u, delta, A, B, C, D, z, bias, h0, states, decay)
+
+
+def _fused_scan_bwd(cfg, residuals, cotangents):
+    u, delta, A, B, C, D, z, bias, h0, states, decay = residuals
+    dout, dh_last = cotangents
+    batch, padded, d_inner, N, K, nD = _shapes(cfg, u, A)
+    sp, grid = _Specs(cfg, N), (batch, nD, K)
+    q = _launch(
+        functools.partial(_reverse_summary_kernel, cfg), cfg, grid,
+        (dout, z, C, delta, bias, A), (sp.seq, sp.seq, sp.rows, sp.seq, sp.vec, sp.A),
+        jax.ShapeDtypeStruct((batch, K, d_inner, N), f32), sp.chunk_state,
+    )
+    # Reverse scan over chunks: G_{k-1} = decay_k G_k + q_k, starting from G_{K-1} = dh_last.
+    a_cum, q_cum = jax.lax.associative_scan(_combine, (decay[:, ::-1], q[:, ::-1]), axis=1)
+    g_before = (a_cum * dh_last.astype(f32)[:, None] + q_cum)[:, ::-1]  # [k] = G_{k-1}
+    g_in = jnp.concatenate([g_before[:, 1:], dh_last.astype(f32)[:, None]], axis=1)
+    seq_out = jax.ShapeDtypeStruct(u.shape, u.dtype)
+    out_shapes = [
+        seq_out, jax.ShapeDtypeStruct(delta.shape, delta.dtype),
+        jax.ShapeDtypeStruct((batch, nD, padded, N), f32), jax.ShapeDtypeStruct((batch, nD, padded, N), f32),
+        jax.ShapeDtypeStruct((batch, K, d_inner, N), f32),
+        jax.ShapeDtypeStruct((batch, K, d_inner), f32), jax.ShapeDtypeStruct((batch, K, d_inner), f32),
+    ]
+    out_specs = [sp.seq, sp.seq, sp.partial_rows, sp.partial_rows, sp.chunk_state, sp.chunk_vec, sp.chunk_vec]
+    if cfg.has_z:
+        out_shapes.append(jax.ShapeDtypeStruct(z.shape, z.dtype))
+        out_specs.append(sp.seq)
+    outs = _launch(
+        functools.partial(_gradient_kernel, cfg), cfg, grid,
+        (u, delta, bias, A, B, C, D, z, dout, states, g_in),
+        (sp.seq, sp.seq, sp.vec, sp.A, sp.rows, sp.rows, sp.vec, sp.seq, sp.seq, sp.sub_states, sp.chunk_state),
+        tuple(out_shapes), tuple(out_specs),
+    )
+    du, ddelta, dB, dC, dA, dD, dbias = outs[:7]
+    dz = outs[7] if cfg.has_z else jnp.zeros_like(z)
+    return (
+        du, ddelta, dA.sum((0, 1)).astype(A.dtype), dB.sum(1).astype(B.dtype), dC.sum(1).astype(C.dtype),
+        dD.sum((0, 1)).astype(D.dtype), dz, dbias.sum((0, 1)).astype(bias.dtype), g_before[:, 0].astype(h0.dtype),
+    )
+
+
+_fused_scan.defvjp(_fused_scan_fwd, _fused_scan_bwd)
+
+
+def _pow2_at_most(n: int, cap: int) -> int:
+    """The largest power of two that divides n and is at most cap."""
+    p = 1
+    while p * 2 <= cap and n % (p * 2) == 0:
+        p *= 2
+    return p
+
+
+def _next_pow2(n: int) -> int:
+    return 1 << max(0, (n - 1).bit_length())
+
+
+def selective_scan_pallas(
+    u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False, *,
+    initial_state=None, return_last_state=False, chunk: int = 256, sub: int = 8, block_d: int = 32,
+    num_warps: int = 4, interpret: bool | None = None,
+):
+    """The fused kernel behind ``selective_scan(..., impl="pallas")``; shapes as there.
+
+    ``chunk`` tokens per program, ``sub`` tokens unrolled per step (and the spacing of the states
+    saved for the backward), ``block_d`` channels per program; all powers of two, adjusted down to
+    the problem. ``interpret`` defaults to True off GPU (Pallas interpret mode, for tests on CPU).
+    """
+    batch, length, d_inner = u.shape
+    d_state = A.shape[1]
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    sub = min(_next_pow2(sub), _next_pow2(length))
+    chunk = max(sub, min(_next_pow2(chunk), _next_pow2(length)))
+    cfg = KernelConfig(
+        length=length, chunk=chunk, sub=sub, block_d=_pow2_at_most(d_inner, block_d),
+        softplus=bool(delta_softplus), has_z=z is not None, interpret=interpret, num_warps=num_warps,
+    )
+    acc = jnp.promote_types(u.dtype, f32)
+    n_pad = _next_pow2(d_state) - d_state  # Triton blocks are powers of two
+    l_pad = -length % chunk
+    seq_pad = ((0, 0), (0, l_pad), (0, 0))
+    rows_pad = ((0, 0), (0, l_pad), (0, n_pad))
+    # Padding states get A = -1 and zero B, C, h0: they stay zero and add nothing.
+    A_p = jnp.pad(A.astype(f32), ((0, 0), (0, n_pad)), constant_values=-1.0)
+    h0 = jnp.zeros((batch, d_inner, d_state), acc) if initial_state is None else initial_state.astype(acc)
+    y, h_last = _fused_scan(
+        cfg,
+        jnp.pad(u, seq_pad), jnp.pad(delta, seq_pad), A_p, jnp.pad(B, rows_pad), jnp.pad(C, rows_pad),
+        jnp.zeros((d_inner,), f32) if D is None else D.astype(f32),
+        jnp.pad(u if z is None else z, seq_pad),
+        jnp.zeros((d_inner,), f32) if delta_bias is None else delta_bias.astype(f32),
+        jnp.pad(h0, ((0, 0), (0, 0), (0, n_pad))),
+    )
+    y = y[:, :length]
+    return (y, h_last[..., :d_state]) if return_last_state else y
