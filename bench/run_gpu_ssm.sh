@@ -2,7 +2,7 @@
 # The selective-scan checks and benchmarks for one GPU session (see BENCHMARKS.md):
 # compiled kernel tests, a tiling sweep of the fused kernel, then the full table.
 # Usage on the GPU machine, from the repository root: bash bench/run_gpu_ssm.sh OUT_DIR [PHASES]
-# PHASES: any of tests, tune, table (default: all three).
+# PHASES: any of tests (kernel and portable), kernel_tests, tune, table (default: tests tune table).
 set -uo pipefail
 out=${1:?usage: run_gpu_ssm.sh OUT_DIR [PHASES]}
 phases=${2:-"tests tune table"}
@@ -13,12 +13,15 @@ for phase in $phases; do
   case $phase in
     tests)
       timeout 420 python3 -m pytest -x -q -p no:cacheprovider tests/test_ssm_pallas.py tests/test_ssm.py 2>&1 | tee "$out/gpu_tests.log" | tail -n 15 ;;
+    kernel_tests)
+      timeout 300 python3 -m pytest -x -q -p no:cacheprovider tests/test_ssm_pallas.py 2>&1 | tee "$out/gpu_kernel_tests.log" | tail -n 5 ;;
     tune)
       python3 bench/ssm_bench.py --cases bev65k --json "$out/ssm_tune.json" --variants \
-        full chunked4096 pallas pallas_c128 pallas_c512 pallas_c1024 pallas_s4 pallas_s16 pallas_bd16 pallas_bd64 pallas_w2 pallas_w8 \
+        full chunked4096 pallas pallas_c128 pallas_c512 pallas_s4 pallas_bd64 pallas_w1 pallas_w2 \
+        pallas_bd64_w2 pallas_bd128_w2 pallas_bd64_w1 pallas_bd64_w2_s4 \
         2>&1 | tee "$out/ssm_tune.md" ;;
     table)
       python3 bench/ssm_bench.py --max-seconds 5 --json "$out/ssm_gpu.json" --variants \
-        sequential full chunked1024 chunked4096 pallas 2>&1 | tee "$out/ssm_gpu.md" ;;
+        sequential full chunked1024 chunked4096 pallas pallas_bd64_w2 2>&1 | tee "$out/ssm_gpu.md" ;;
   esac
 done

@@ -71,7 +71,9 @@ VARIANTS = {
         for name, kw in {
             "c128": dict(chunk=128), "c512": dict(chunk=512), "c1024": dict(chunk=1024),
             "s4": dict(sub=4), "s16": dict(sub=16), "bd16": dict(block_d=16), "bd64": dict(block_d=64),
-            "w2": dict(num_warps=2), "w8": dict(num_warps=8),
+            "w1": dict(num_warps=1), "w2": dict(num_warps=2), "w8": dict(num_warps=8),
+            "bd64_w2": dict(block_d=64, num_warps=2), "bd128_w2": dict(block_d=128, num_warps=2),
+            "bd64_w1": dict(block_d=64, num_warps=1), "bd64_w2_s4": dict(block_d=64, num_warps=2, sub=4),
         }.items()
     },
 }

@@ -68,16 +68,29 @@ def _delta(cfg: KernelConfig, delta_ref, bias, t, chunk_index):
     return raw, d
 
 
-def _gated_dy(cfg: KernelConfig, dout_ref, z_ref, t):
-    dout = dout_ref[t, :].astype(f32)
-    if not cfg.has_z:
-        return dout
-    z = z_ref[t, :].astype(f32)
-    return dout * z * _sigmoid(z)
-
-
 def _row(ref, t):
     return ref[t, :].astype(f32)
+
+
+def _load_sub_block(cfg: KernelConfig, j, k, bias, refs: dict):
+    """Every row of sub-block j, loaded before any arithmetic so the loads are in flight together.
+
+    ``refs`` maps names to refs (u, delta, B, C, z, dout); returns one dict per token with the
+    same names (delta as delta' and raw = delta + bias) plus ``t``.
+    """
+    tokens = []
+    for s in range(cfg.sub):
+        t = j * cfg.sub + s
+        row = {name: _row(ref, t) for name, ref in refs.items() if name != "delta"}
+        row["raw"], row["delta"] = _delta(cfg, refs["delta"], bias, t, k)
+        row["t"] = t
+        tokens.append(row)
+    return tokens
+
+
+def _silu_parts(z):
+    sz = _sigmoid(z)
+    return z * sz, sz
 
 
 # ----------------------------------------------------------------------------------------------
@@ -92,10 +105,9 @@ def _chunk_summary_kernel(cfg, u_ref, delta_ref, bias_ref, A_ref, B_ref, h_end_r
 
     def body(j, carry):
         h, dsum = carry
-        for s in range(cfg.sub):
-            t = j * cfg.sub + s
-            _, d = _delta(cfg, delta_ref, bias, t, k)
-            h = jnp.exp(d[:, None] * A) * h + (d * _row(u_ref, t))[:, None] * _row(B_ref, t)[None, :]
+        for tok in _load_sub_block(cfg, j, k, bias, dict(u=u_ref, delta=delta_ref, B=B_ref)):
+            d = tok["delta"]
+            h = jnp.exp(d[:, None] * A) * h + (d * tok["u"])[:, None] * tok["B"][None, :]
             dsum = dsum + d
         return h, dsum
 
@@ -110,20 +122,18 @@ def _output_kernel(cfg, save_states, u_ref, delta_ref, bias_ref, A_ref, B_ref, C
     """Forward phase 3: rescan from the chunk's start state, write y; optionally the state every ``sub`` tokens."""
     k = pl.program_id(2)
     A, bias, Dv = A_ref[...].astype(f32), bias_ref[...].astype(f32), D_ref[...].astype(f32)
+    refs = dict(u=u_ref, delta=delta_ref, B=B_ref, C=C_ref, **(dict(z=z_ref) if cfg.has_z else {}))
 
     def body(j, h):
         if save_states:
             states_ref[0][j, :, :] = h
-        for s in range(cfg.sub):
-            t = j * cfg.sub + s
-            u = _row(u_ref, t)
-            _, d = _delta(cfg, delta_ref, bias, t, k)
-            h = jnp.exp(d[:, None] * A) * h + (d * u)[:, None] * _row(B_ref, t)[None, :]
-            y = jnp.sum(h * _row(C_ref, t)[None, :], axis=1) + Dv * u
+        for tok in _load_sub_block(cfg, j, k, bias, refs):
+            d, u = tok["delta"], tok["u"]
+            h = jnp.exp(d[:, None] * A) * h + (d * u)[:, None] * tok["B"][None, :]
+            y = jnp.sum(h * tok["C"][None, :], axis=1) + Dv * u
             if cfg.has_z:
-                z = _row(z_ref, t)
-                y = y * z * _sigmoid(z)
-            y_ref[t, :] = y.astype(y_ref.dtype)
+                y = y * _silu_parts(tok["z"])[0]
+            y_ref[tok["t"], :] = y.astype(y_ref.dtype)
         return h
 
     jax.lax.fori_loop(0, cfg.chunk // cfg.sub, body, h0_ref[...].astype(f32))
@@ -134,14 +144,13 @@ def _reverse_summary_kernel(cfg, dout_ref, z_ref, C_ref, delta_ref, bias_ref, A_
     k = pl.program_id(2)
     A, bias = A_ref[...].astype(f32), bias_ref[...].astype(f32)
     n_sub = cfg.chunk // cfg.sub
+    refs = dict(dout=dout_ref, delta=delta_ref, C=C_ref, **(dict(z=z_ref) if cfg.has_z else {}))
 
     def body(i, carry):
-        j = n_sub - 1 - i
-        for s in reversed(range(cfg.sub)):
-            t = j * cfg.sub + s
-            _, d = _delta(cfg, delta_ref, bias, t, k)
-            g = _row(C_ref, t)[None, :] * _gated_dy(cfg, dout_ref, z_ref, t)[:, None] + carry
-            carry = jnp.exp(d[:, None] * A) * g
+        for tok in reversed(_load_sub_block(cfg, n_sub - 1 - i, k, bias, refs)):
+            dy = tok["dout"] * _silu_parts(tok["z"])[0] if cfg.has_z else tok["dout"]
+            g = tok["C"][None, :] * dy[:, None] + carry
+            carry = jnp.exp(tok["delta"][:, None] * A) * g
         return carry
 
     q_ref[...] = jax.lax.fori_loop(0, n_sub, body, jnp.zeros(A.shape, f32))
@@ -153,28 +162,26 @@ def _gradient_kernel(cfg, u_ref, delta_ref, bias_ref, A_ref, B_ref, C_ref, D_ref
     k = pl.program_id(2)
     A, bias, Dv = A_ref[...].astype(f32), bias_ref[...].astype(f32), D_ref[...].astype(f32)
     n_sub = cfg.chunk // cfg.sub
+    refs = dict(u=u_ref, delta=delta_ref, B=B_ref, C=C_ref, dout=dout_ref, **(dict(z=z_ref) if cfg.has_z else {}))
 
     def body(i, carry):
         G, dA, dD, dbias = carry
         j = n_sub - 1 - i
+        tokens = _load_sub_block(cfg, j, k, bias, refs)
         # Recompute the sub-block's states forward from the saved one (kept as unrolled values).
         h = [states_ref[j, :, :]]
-        tokens = []
-        for s in range(cfg.sub):
-            t = j * cfg.sub + s
-            u, (raw, d), Bt = _row(u_ref, t), _delta(cfg, delta_ref, bias, t, k), _row(B_ref, t)
-            a = jnp.exp(d[:, None] * A)
-            h.append(a * h[-1] + (d * u)[:, None] * Bt[None, :])
-            tokens.append((t, u, raw, d, Bt, a))
+        for tok in tokens:
+            d = tok["delta"]
+            tok["a"] = jnp.exp(d[:, None] * A)
+            h.append(tok["a"] * h[-1] + (d * tok["u"])[:, None] * tok["B"][None, :])
         for s in reversed(range(cfg.sub)):
-            t, u, raw, d, Bt, a = tokens[s]
-            Ct, dout = _row(C_ref, t), dout_ref[t, :].astype(f32)
+            tok = tokens[s]
+            t, u, d, a, Bt, Ct, dout = (tok[n] for n in ("t", "u", "delta", "a", "B", "C", "dout"))
             if cfg.has_z:
-                z = _row(z_ref, t)
-                sz = _sigmoid(z)
+                silu, sz = _silu_parts(tok["z"])
                 y_pre = jnp.sum(h[s + 1] * Ct[None, :], axis=1) + Dv * u
-                dz_ref[0][t, :] = (dout * y_pre * sz * (1.0 + z * (1.0 - sz))).astype(dz_ref[0].dtype)
-                dy = dout * z * sz
+                dz_ref[0][t, :] = (dout * y_pre * sz * (1.0 + tok["z"] * (1.0 - sz))).astype(dz_ref[0].dtype)
+                dy = dout * silu
             else:
                 dy = dout
             g = Ct[None, :] * dy[:, None] + G
@@ -182,7 +189,7 @@ def _gradient_kernel(cfg, u_ref, delta_ref, bias_ref, A_ref, B_ref, C_ref, D_ref
             Bg = jnp.sum(Bt[None, :] * g, axis=1)
             dd = jnp.sum(A * a_h_g, axis=1) + u * Bg
             if cfg.softplus:
-                dd = dd * _sigmoid(raw)
+                dd = dd * _sigmoid(tok["raw"])
             if cfg.length % cfg.chunk:
                 dd = jnp.where(k * cfg.chunk + t < cfg.length, dd, 0.0)
             du_ref[t, :] = (d * Bg + Dv * dy).astype(du_ref.dtype)

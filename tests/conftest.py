@@ -7,6 +7,8 @@ import pytest
 
 jax.config.update("jax_compilation_cache_dir", os.environ.get("OMEGA_JAX_CACHE", os.path.expanduser("~/.cache/omega_jax/jax")))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+# Tests compare against float32/float64 references: no TF32 matrix products on GPUs.
+jax.config.update("jax_default_matmul_precision", "highest")
 
 
 def pytest_addoption(parser):
