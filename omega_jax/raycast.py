@@ -166,7 +166,7 @@ class Lidar:
     elevation_deg: tuple[float, float] = (-15.0, 15.0)
     max_range: float = 10.0
     offset: tuple[float, float, float] = (0.0, 0.0, 0.1)
-    cull_k: tuple[tuple[str, int], ...] | None = (("box", 32), ("capsule", 64), ("cylinder", 24))
+    cull_k: tuple[tuple[str, int], ...] | None = (("box", 48), ("capsule", 128), ("cylinder", 48))
 
     def directions(self) -> np.ndarray:
         """(n_elevation * n_azimuth, 3) unit beam directions in the body frame, elevation-major."""

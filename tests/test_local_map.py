@@ -102,3 +102,21 @@ def test_prediction_columns_and_vmap():
     batch = jax.vmap(lambda c: lm.empty_map(CFG, c))(centres)
     assert batch.logodds.shape == (2,) + CFG.shape
     np.testing.assert_allclose(batch.origin[1] - batch.origin[0], 1.0, atol=1e-5)
+
+
+def test_lidar_cloud_in_a_room_marks_its_walls(integrate):
+    from omega_jax import raycast
+    from test_raycast import _box_room
+
+    lidar = raycast.Lidar(n_azimuth=90, n_elevation=3, elevation_deg=(-5.0, 5.0), max_range=CFG.max_range, cull_k=None)
+    yaw = 0.4
+    rot = jnp.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]], jnp.float32)
+    cloud = raycast.scan(lidar, _box_room(1.25, 3.0), CENTRE, rot)  # walls mid-voxel, off the voxel boundaries
+    m = lm.integrate_cloud(CFG, lm.empty_map(CFG, CENTRE), CENTRE, rot, lidar.offset, lidar.directions(), cloud.dist)
+    # Every return, taken to the world frame, lands in an occupied voxel on a wall; the robot's own voxel is free.
+    world = np.asarray(CENTRE) + np.asarray(cloud.points) @ np.asarray(rot).T
+    assert np.all(np.asarray(cloud.hit))
+    assert np.all(np.asarray(lm.query(CFG, m, jnp.asarray(world))))
+    assert np.allclose(np.abs(world[:, :2]).max(axis=1), 1.25, atol=1e-4)
+    flat, _ = lm.voxel_index(CFG, m, CENTRE)
+    assert float(m.logodds.ravel()[flat]) < 0

@@ -110,22 +110,25 @@ def test_lidar_ranges_in_a_square_room():
     np.testing.assert_allclose(np.linalg.norm(np.asarray(cloud.points), axis=1), expected, atol=1e-4)
 
 
-def test_frustum_culling_only_drops_unseen_primitives():
-    cfg = worlds.world_config("static")
+@pytest.mark.parametrize("name", ["static", "dynamic"])
+def test_culling_only_drops_unseen_primitives(name):
+    cfg = worlds.world_config(name)
     m, d, tables = c_world(cfg)
-    layout = worlds.sample_layout(jax.random.key(3), cfg, ROBOT)
-    worlds.layout_into_mujoco(m, d, tables, cfg, layout)
-    scene = c_scene(m, d, tables)
-    cam = raycast.DepthCamera(width=32, height=20)
-    full = dataclasses.replace(cam, cull_k=None)
-    pos = jnp.asarray(layout.start).at[2].set(1.0)
-    rots = [jnp.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]], jnp.float32) for a in (0.0, 1.0, 2.5)]
+    rng = np.random.default_rng(4)
     scan = jax.jit(raycast.scan, static_argnums=0)
-    same = []
-    for rot in rots:
-        culled, exact = scan(cam, scene, pos, rot), scan(full, scene, pos, rot)
-        a, b = np.asarray(culled.dist), np.asarray(exact.dist)
-        # Culling removes primitives, so it can only lengthen rays, never invent hits.
-        assert np.all(a >= b - 1e-5)
-        same.append(np.mean(np.isclose(a, b, atol=1e-4) | (np.isinf(a) & np.isinf(b))))
-    assert np.mean(same) > 0.99, same
+    same = {"camera": [], "lidar": []}
+    for seed in range(3):
+        layout = worlds.sample_layout(jax.random.key(seed), cfg, ROBOT)
+        worlds.layout_into_mujoco(m, d, tables, cfg, layout, t=float(seed))
+        scene = c_scene(m, d, tables)
+        pos = jnp.asarray([*rng.uniform(-8, 8, 2), 1.0], jnp.float32)
+        a = rng.uniform(0, 2 * np.pi)
+        rot = jnp.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]], jnp.float32)
+        for kind, sensor in (("camera", raycast.DepthCamera(width=32, height=20)), ("lidar", raycast.Lidar(n_azimuth=90))):
+            culled = np.asarray(scan(sensor, scene, pos, rot).dist)
+            exact = np.asarray(scan(dataclasses.replace(sensor, cull_k=None), scene, pos, rot).dist)
+            # Culling removes primitives, so it can only lengthen rays, never invent hits.
+            assert np.all(culled >= exact - 1e-5)
+            same[kind].append(np.mean(np.isclose(culled, exact, atol=1e-4) | (np.isinf(culled) & np.isinf(exact))))
+    for kind, fractions in same.items():
+        assert min(fractions) > 0.99, (kind, fractions)
