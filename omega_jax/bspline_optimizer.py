@@ -1,0 +1,434 @@
+"""Gradient-based B-spline optimisation (EGO-Planner's back end) with a pluggable collision term.
+
+Cost (one pure function; every gradient by ``jax.grad``):
+    J = ls Js + lc' Jc + lf Jf + lt Jt + ln Jn          (rebound stage)
+    J = ls Js + lfit Jfit + lf Jf + ln Jn               (refine stage, after time re-allocation)
+Js jerk of the control polygon; Jc the collision term (EGO's {p, v} barrier or the ESDF baseline's
+distance penalty: a ``CollisionTerm``); Jf per-axis velocity/acceleration excess (velocity part over
+dt^2, as EGO codes it); Jt distance of the end point to the goal (EGO-Swarm free end); Jn the ground
+curvature excess on consecutive ground points (angle by atan2(|a x b|, a . b), never arccos).
+
+Variables: control points 3..n-1 (the first three encode the start state); ground points keep z on
+the floor (``jnp.where`` on the variable, so their z gradient is exactly zero).
+
+Solver: ``optax.lbfgs`` with its zoom line search inside ``lax.while_loop``, stopped by the LBFGS-Lite
+criterion |g| < eps max(1, |x|), the iteration cap, or a rebound (a point newly in collision once the
+curve is smooth enough). Outer ``while_loop``: rebound -> new pairs and resume; converged -> check the
+curve for collisions: hit in the first segment fails, another hit restarts with lc' doubled (at most
+``max_restarts``), none succeeds. Then time re-allocation if the feasibility ratio exceeds 1 + tol.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Protocol
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from omega_jax.bspline import derivative_control_points, evaluate_bspline, num_valid, retime_bspline
+from omega_jax.occupancy_map import OccupancyMap, floor_height, is_occupied
+
+__all__ = [
+    "CollisionTerm",
+    "CostTerms",
+    "OptimizerConfig",
+    "OptResult",
+    "Problem",
+    "assemble",
+    "check_trajectory",
+    "cost_terms",
+    "curvature_cost",
+    "feasibility_cost",
+    "feasibility_ratio",
+    "fitness_cost",
+    "ground_curvatures",
+    "minimize_lbfgs",
+    "optimize",
+    "smoothness_cost",
+    "terminal_cost",
+]
+
+RUNNING, SUCCESS, FAILED = 0, 1, 2
+_EPS = 1e-9
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerConfig:
+    """Back-end parameters (m, s, m/s, m/s^2, 1/m); EGO-Planner defaults where it has one, except
+    g_epsilon: EGO's 0.01 (relative to |x|, the whole curve) stops early enough that ulp-level
+    differences (batched vs single kernels) move the result by decimetres; 0.001 makes it reproducible."""
+
+    v_max: float = 2.0
+    a_max: float = 3.0
+    kappa_max: float = 1.0
+    ground_judge: float = 0.1
+    lambda_smooth: float = 1.0
+    lambda_collision: float = 0.5
+    lambda_feasibility: float = 0.1
+    lambda_terminal: float = 1.0
+    lambda_curvature: float = 1.0
+    lambda_fitness: float = 1.0
+    lbfgs_memory: int = 16
+    max_iterations: int = 150
+    g_epsilon: float = 0.001
+    linesearch_steps: int = 12
+    refine_iterations: int = 40
+    refine_g_epsilon: float = 0.001
+    max_rounds: int = 6
+    max_restarts: int = 3
+    feasibility_tolerance: float = 0.05
+    goal_tolerance: float = 0.3
+    check_samples: int = 1024
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """What the cost needs besides the variables: fixed rows ``base`` (N, 3), ``free`` (N,) and ``mask``
+    (N,) rows, ``dt`` s, ``goal`` (3,) m, ``z_ground`` () m, and refine ``reference`` (N, 3) knots."""
+
+    base: jax.Array
+    free: jax.Array
+    mask: jax.Array
+    dt: jax.Array
+    goal: jax.Array
+    z_ground: jax.Array
+    reference: jax.Array
+
+    def replace(self, **changes) -> Problem:
+        return dataclasses.replace(self, **changes)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class CostTerms:
+    """Unweighted cost terms, each ()."""
+
+    smoothness: jax.Array
+    collision: jax.Array
+    feasibility: jax.Array
+    terminal: jax.Array
+    curvature: jax.Array
+    fitness: jax.Array
+
+
+class CollisionTerm(Protocol):
+    """A collision model: a differentiable cost and how it reacts to rebounds and restarts.
+
+    ``data`` is the model's pytree (pairs and guide, or a distance field); ``rows`` (N,) marks the
+    control points the collision cost acts on; ``ground`` (N,) the frozen-z points.
+    """
+
+    def cost(self, data: Any, m: OccupancyMap, q: jax.Array, rows: jax.Array) -> jax.Array: ...
+
+    def new_hits(self, data: Any, m: OccupancyMap, q: jax.Array, rows: jax.Array) -> jax.Array: ...
+
+    def on_rebound(self, data: Any, m: OccupancyMap, q: jax.Array, rows: jax.Array, ground: jax.Array) -> tuple[Any, jax.Array]: ...
+
+    def on_restart(self, data: Any, m: OccupancyMap, q: jax.Array, rows: jax.Array, ground: jax.Array) -> tuple[Any, jax.Array]: ...
+
+
+# ----------------------------------------------------------------------------------------------
+# Cost terms
+# ----------------------------------------------------------------------------------------------
+
+
+def assemble(x: jax.Array, problem: Problem, ground: jax.Array) -> jax.Array:
+    """Control points (N, 3) from variables x (N, 3): fixed rows from ``base``, ground z on the floor."""
+    q = jnp.where(problem.free[:, None], x, problem.base)
+    return q.at[:, 2].set(jnp.where(ground, problem.z_ground, q[:, 2]))
+
+
+def _rows(mask: jax.Array, lo: int, hi_from_end: int) -> jax.Array:
+    """(N,) bool: lo <= i <= n - 1 - hi_from_end."""
+    i = jnp.arange(mask.shape[0])
+    return (i >= lo) & (i <= num_valid(mask) - 1 - hi_from_end)
+
+
+def smoothness_cost(q: jax.Array, mask: jax.Array) -> jax.Array:
+    """Sum of squared jerk differences |Q_i+3 - 3Q_i+2 + 3Q_i+1 - Q_i|^2 over valid windows (m^2)."""
+    jerk = q[3:] - 3 * q[2:-1] + 3 * q[1:-2] - q[:-3]
+    valid = _rows(mask, 0, 3)[:-3]
+    return jnp.sum(jnp.where(valid[:, None], jerk**2, 0.0))
+
+
+def feasibility_cost(q: jax.Array, mask: jax.Array, dt: jax.Array, v_max: float, a_max: float) -> jax.Array:
+    """EGO's per-axis hinge^2 on |V| - v_max (divided by dt^2) and |A| - a_max."""
+    vel, acc, _ = derivative_control_points(q, dt)
+    v_ex = jnp.maximum(jnp.abs(vel) - v_max, 0.0) ** 2
+    a_ex = jnp.maximum(jnp.abs(acc) - a_max, 0.0) ** 2
+    v_rows = _rows(mask, 0, 1)[:-1]
+    a_rows = _rows(mask, 0, 2)[:-2]
+    return jnp.sum(jnp.where(v_rows[:, None], v_ex, 0.0)) / dt**2 + jnp.sum(jnp.where(a_rows[:, None], a_ex, 0.0))
+
+
+def terminal_cost(q: jax.Array, mask: jax.Array, goal: jax.Array) -> jax.Array:
+    """|p(T) - goal|^2 with p(T) = (Q_n-3 + 4 Q_n-2 + Q_n-1) / 6 (m^2)."""
+    n = num_valid(mask)
+    end = (q[n - 3] + 4 * q[n - 2] + q[n - 1]) / 6.0
+    return jnp.sum((end - goal) ** 2)
+
+
+def ground_curvatures(q: jax.Array, mask: jax.Array, ground: jax.Array):
+    """Turning rate kappa_i = phi_i / ((|a| + |b|) / 2) (N-2,) 1/m at vertex Q_i+1 of the xy segments
+    a = Q_i+1 - Q_i, b = Q_i+2 - Q_i+1, phi = atan2(|a x b|, a . b); and which triples are all-ground
+    and valid. The mean length (TABV divides by |a|) keeps the short, slow segments of a start from
+    rest from reading as sharp turns."""
+    a = (q[1:-1] - q[:-2])[:, :2]
+    b = (q[2:] - q[1:-1])[:, :2]
+    cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    dot = jnp.sum(a * b, -1)
+    # Degenerate (zero-length) segments: feed atan2 a safe (0, 1) so neither value nor gradient is NaN.
+    degenerate = cross**2 + dot**2 < 1e-12
+    phi = jnp.arctan2(jnp.where(degenerate, 0.0, jnp.abs(cross)), jnp.where(degenerate, 1.0, dot))
+    mean_length = 0.5 * (jnp.sqrt(jnp.sum(a * a, -1) + 1e-6) + jnp.sqrt(jnp.sum(b * b, -1) + 1e-6))
+    kappa = phi / mean_length
+    triple = ground[:-2] & ground[1:-1] & ground[2:] & _rows(mask, 0, 2)[:-2]
+    return kappa, triple
+
+
+def curvature_cost(q: jax.Array, mask: jax.Array, ground: jax.Array, kappa_max: float) -> jax.Array:
+    """Sum over ground triples of max(0, kappa - kappa_max)^2 (1/m^2)."""
+    kappa, triple = ground_curvatures(q, mask, ground)
+    return jnp.sum(jnp.where(triple, jnp.maximum(kappa - kappa_max, 0.0) ** 2, 0.0))
+
+
+def fitness_cost(q: jax.Array, mask: jax.Array, reference: jax.Array) -> jax.Array:
+    """EGO's anisotropic fit of knots (Q_i-1 + 4Q_i + Q_i+1)/6 to reference knots r_i-1 (tangential error
+    1/25 as costly as lateral), i = 2..n-3; reference (N, 3), tangent from its neighbours."""
+    knots = (q[:-2] + 4 * q[1:-1] + q[2:]) / 6.0  # knot i-1 for i = 1..N-2
+    err = knots[1:] - reference[1:-2]  # i = 2..N-2 vs r_i-1
+    tangent = reference[2:-1] - reference[:-3]
+    tangent = tangent / jnp.sqrt(jnp.sum(tangent**2, -1, keepdims=True) + _EPS)
+    along = jnp.sum(err * tangent, -1)
+    lateral = jnp.sum(err**2, -1) - along**2
+    rows = _rows(mask, 2, 2)[2:-1]
+    return jnp.sum(jnp.where(rows, along**2 / 25.0 + lateral, 0.0))
+
+
+def cost_terms(x, problem: Problem, ground, cfg: OptimizerConfig, term: CollisionTerm, data, m: OccupancyMap, refine: bool):
+    """All terms of the cost at variables x (N, 3). ``refine`` (static) selects the fitness stage."""
+    q = assemble(x, problem, ground)
+    mask = problem.mask
+    zero = jnp.zeros((), q.dtype)
+    collision = zero if refine else term.cost(data, m, q, problem.free)
+    return CostTerms(
+        smoothness=smoothness_cost(q, mask),
+        collision=collision,
+        feasibility=feasibility_cost(q, mask, problem.dt, cfg.v_max, cfg.a_max),
+        terminal=zero if refine else terminal_cost(q, mask, problem.goal),
+        curvature=curvature_cost(q, mask, ground, cfg.kappa_max),
+        fitness=fitness_cost(q, mask, problem.reference) if refine else zero,
+    )
+
+
+def _weighted(terms: CostTerms, cfg: OptimizerConfig, lambda_collision) -> jax.Array:
+    return (
+        cfg.lambda_smooth * terms.smoothness
+        + lambda_collision * terms.collision
+        + cfg.lambda_feasibility * terms.feasibility
+        + cfg.lambda_terminal * terms.terminal
+        + cfg.lambda_curvature * terms.curvature
+        + cfg.lambda_fitness * terms.fitness
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Solver
+# ----------------------------------------------------------------------------------------------
+
+
+def minimize_lbfgs(fun, x0: jax.Array, stop_fn, max_iterations: int, g_epsilon: float, memory: int, linesearch_steps: int):
+    """Minimise scalar ``fun`` from x0 with optax L-BFGS + zoom line search in a ``lax.while_loop``.
+
+    ``stop_fn(x, iteration) -> bool`` may end the run early (the rebound). Returns (x, iterations,
+    stopped_by_stop_fn).
+    """
+    opt = optax.lbfgs(memory_size=memory, linesearch=optax.scale_by_zoom_linesearch(linesearch_steps, initial_guess_strategy="one"))
+    value_and_grad = optax.value_and_grad_from_state(fun)
+
+    def cond(c):
+        _, _, it, converged, stopped = c
+        return (it < max_iterations) & ~converged & ~stopped
+
+    def body(c):
+        x, state, it, _, _ = c
+        value, grad = value_and_grad(x, state=state)
+        converged = jnp.sqrt(jnp.sum(grad**2)) < g_epsilon * jnp.maximum(1.0, jnp.sqrt(jnp.sum(x**2)))
+        updates, new_state = opt.update(grad, state, x, value=value, grad=grad, value_fn=fun)
+        new_x = optax.apply_updates(x, updates)
+        finite = jnp.all(jnp.isfinite(new_x))
+        new_x = jnp.where(converged | ~finite, x, new_x)
+        return new_x, new_state, it + 1, converged | ~finite, stop_fn(new_x, it)
+
+    init = (x0, opt.init(x0), jnp.int32(0), jnp.array(False), jnp.array(False))
+    x, _, it, _, stopped = jax.lax.while_loop(cond, body, init)
+    return x, it, stopped
+
+
+# ----------------------------------------------------------------------------------------------
+# Checks
+# ----------------------------------------------------------------------------------------------
+
+
+def check_trajectory(m: OccupancyMap, q: jax.Array, mask: jax.Array, dt: jax.Array, samples: int):
+    """Sample the curve at ``samples`` uniform times: (any sample occupied, one occupied at t <= dt)."""
+    t = jnp.linspace(0.0, 1.0, samples) * (num_valid(mask) - 3) * dt
+    pos, _, _ = evaluate_bspline(q, mask, dt, t)
+    hit = is_occupied(m, pos)
+    return jnp.any(hit), jnp.any(hit & (t <= dt))
+
+
+def feasibility_ratio(q: jax.Array, mask: jax.Array, dt: jax.Array, v_max: float, a_max: float) -> jax.Array:
+    """EGO's max(max|V_axis| / v_max, sqrt(max|A_axis| / a_max)) over valid derivative points."""
+    vel, acc, _ = derivative_control_points(q, dt)
+    v = jnp.max(jnp.where(_rows(mask, 0, 1)[:-1, None], jnp.abs(vel), 0.0))
+    a = jnp.max(jnp.where(_rows(mask, 0, 2)[:-2, None], jnp.abs(acc), 0.0))
+    return jnp.maximum(v / v_max, jnp.sqrt(a / a_max))
+
+
+# ----------------------------------------------------------------------------------------------
+# Outer loop
+# ----------------------------------------------------------------------------------------------
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class _Outer:
+    x: jax.Array
+    ground: jax.Array
+    data: Any
+    lambda_collision: jax.Array
+    rounds: jax.Array
+    rebounds: jax.Array
+    restarts: jax.Array
+    iterations: jax.Array
+    status: jax.Array
+
+    def replace(self, **changes) -> _Outer:
+        return dataclasses.replace(self, **changes)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class OptResult:
+    """Optimised curve: control_points (N, 3) m, mask (N,), dt s, ground (N,) frozen-z points, success,
+    collision_free, feasible, reached (end within goal_tolerance), terms (CostTerms), cost (weighted), iterations, rebounds, restarts."""
+
+    control_points: jax.Array
+    mask: jax.Array
+    dt: jax.Array
+    ground: jax.Array
+    success: jax.Array
+    collision_free: jax.Array
+    feasible: jax.Array
+    reached: jax.Array
+    terms: CostTerms
+    cost: jax.Array
+    iterations: jax.Array
+    rebounds: jax.Array
+    restarts: jax.Array
+
+
+def _rebound_round(cfg, term, problem, m, st: _Outer) -> _Outer:
+    rows = problem.free
+
+    def fun(x):
+        return _weighted(cost_terms(x, problem, st.ground, cfg, term, st.data, m, False), cfg, st.lambda_collision)
+
+    n_inner = jnp.maximum(num_valid(problem.mask) - 6, 1)
+
+    def stop_fn(x, it):
+        q = assemble(x, problem, st.ground)
+        smooth_enough = smoothness_cost(q, problem.mask) / n_inner < 0.1
+        return (it > 3) & smooth_enough & jnp.any(term.new_hits(st.data, m, q, rows))
+
+    x, iters, rebound = minimize_lbfgs(fun, st.x, stop_fn, cfg.max_iterations, cfg.g_epsilon, cfg.lbfgs_memory, cfg.linesearch_steps)
+    q = assemble(x, problem, st.ground)
+    st = st.replace(x=q, rounds=st.rounds + 1, iterations=st.iterations + iters)
+
+    def after_rebound(s):
+        data, ground = term.on_rebound(s.data, m, q, rows, s.ground)
+        return s.replace(data=data, ground=ground, rebounds=s.rebounds + 1)
+
+    def after_convergence(s):
+        hit, hit_early = check_trajectory(m, q, problem.mask, problem.dt, cfg.check_samples)
+        data, ground = term.on_restart(s.data, m, q, rows, s.ground)
+        restart = hit & ~hit_early & (s.restarts < cfg.max_restarts)
+        status = jnp.where(hit, jnp.where(restart, RUNNING, FAILED), SUCCESS)
+        restarted = s.replace(data=data, ground=ground, restarts=s.restarts + 1, lambda_collision=2.0 * s.lambda_collision)
+        out = jax.tree.map(lambda a, b: jnp.where(restart, a, b), restarted, s)
+        return out.replace(status=status.astype(jnp.int32))
+
+    st = jax.lax.cond(rebound, after_rebound, after_convergence, st)
+    return st.replace(status=jnp.where((st.status == RUNNING) & (st.rounds >= cfg.max_rounds), FAILED, st.status))
+
+
+def _refine(cfg, term, problem, m, q, ground, start_vel, start_acc):
+    """Time re-allocation: stretch dt by the feasibility ratio, re-fit, polish with the fitness cost."""
+    ratio = feasibility_ratio(q, problem.mask, problem.dt, cfg.v_max, cfg.a_max)
+    stretch = jnp.maximum(ratio, 1.0)
+    q_new, mask, dt = retime_bspline(q, problem.mask, problem.dt, stretch, start_vel, start_acc)
+    t = jnp.arange(q.shape[0]) * dt
+    reference, _, _ = evaluate_bspline(q_new, mask, dt, t)
+    ground_z = jnp.where(ground, problem.z_ground, q_new[:, 2])
+    q_new = q_new.at[:, 2].set(ground_z)
+    refined = problem.replace(base=q_new, mask=mask, dt=dt, reference=reference, free=problem.free & mask)
+
+    def fun(x):
+        return _weighted(cost_terms(x, refined, ground, cfg, term, None, m, True), cfg, 0.0)
+
+    x, iters, _ = minimize_lbfgs(fun, q_new, lambda x, it: jnp.array(False), cfg.refine_iterations, cfg.refine_g_epsilon, cfg.lbfgs_memory, cfg.linesearch_steps)
+    return assemble(x, refined, ground), refined, iters
+
+
+def optimize(term: CollisionTerm, data, m: OccupancyMap, problem: Problem, ground, cfg: OptimizerConfig, start_vel, start_acc) -> OptResult:
+    """Run the rebound/restart loop, then time re-allocation when needed; the start state is kept.
+
+    problem.base holds the initial control points (N, 3); ground (N,) their initial frozen-z flags.
+    """
+    st = _Outer(
+        x=assemble(problem.base, problem, ground),
+        ground=ground,
+        data=data,
+        lambda_collision=jnp.asarray(cfg.lambda_collision, jnp.float32),
+        rounds=jnp.int32(0),
+        rebounds=jnp.int32(0),
+        restarts=jnp.int32(0),
+        iterations=jnp.int32(0),
+        status=jnp.int32(RUNNING),
+    )
+    st = jax.lax.while_loop(lambda s: s.status == RUNNING, lambda s: _rebound_round(cfg, term, problem, m, s), st)
+    q = st.x
+    needs_time = feasibility_ratio(q, problem.mask, problem.dt, cfg.v_max, cfg.a_max) > 1.0 + cfg.feasibility_tolerance
+
+    def retimed(_):
+        q_new, refined, iters = _refine(cfg, term, problem, m, q, st.ground, start_vel, start_acc)
+        return q_new, refined.mask, refined.dt, iters
+
+    q, mask, dt, refine_iters = jax.lax.cond(needs_time, retimed, lambda _: (q, problem.mask, problem.dt, jnp.int32(0)), None)
+    final = problem.replace(base=q, mask=mask, dt=dt)
+    hit, _ = check_trajectory(m, q, mask, dt, cfg.check_samples)
+    kappa, triple = ground_curvatures(q, mask, st.ground)
+    tol = 1.0 + cfg.feasibility_tolerance
+    feasible = feasibility_ratio(q, mask, dt, cfg.v_max, cfg.a_max) <= tol
+    feasible &= jnp.all(~triple | (kappa <= cfg.kappa_max * tol))
+    reached = jnp.sqrt(terminal_cost(q, mask, problem.goal)) <= cfg.goal_tolerance
+    terms = cost_terms(q, final, st.ground, cfg, term, st.data, m, False)
+    return OptResult(
+        control_points=q,
+        mask=mask,
+        dt=dt,
+        ground=st.ground,
+        success=(st.status == SUCCESS) & ~hit & feasible & reached,
+        collision_free=~hit,
+        feasible=feasible,
+        reached=reached,
+        terms=terms,
+        cost=_weighted(terms, cfg, cfg.lambda_collision),
+        iterations=st.iterations + refine_iters,
+        rebounds=st.rebounds,
+        restarts=st.restarts,
+    )

@@ -1,0 +1,339 @@
+"""AGR-Planner: ESDF-free, energy-aware B-spline planning for an air-ground robot (OMEGA), in JAX.
+
+Pipeline of ``plan`` (one pure, jit- and vmap-able function):
+  1. map: inflate the occupancy grid by the robot radius (out of map = occupied);
+  2. front end: a minimum-jerk initial curve from the start state (p, v, a) to the goal as a uniform
+     cubic B-spline (about ``ctrl_spacing`` between control points, fixed N rows with a mask); the
+     energy-aware kinodynamic A* (``kinodynamic_astar``) as the guide; {p, v} pairs for the control
+     points on colliding edges of the control polygon (``anchor_pairs``);
+  3. back end: topological alternatives (flip v on up to three segments, up to 8 candidates) optimised
+     in parallel by ``vmap`` (``bspline_optimizer.optimize``: L-BFGS with rebound, restarts and time
+     re-allocation); the cheapest successful candidate (cost + ``w_air_rank`` x air time) is kept;
+  4. result: the curve, a status code, per-term costs and the ground/air mode of each control point.
+
+Status codes (``PlanResult.status``): 0 OK; 1 START_IN_OBSTACLE; 2 GOAL_IN_OBSTACLE; 3 NO_PATH (the
+guide search failed); 4 NOT_CONVERGED (no candidate is collision-free, feasible and at the goal);
+5 OFF_MAP (start or goal outside the grid). On 1, 2 and 5 the returned curve stays at the start.
+
+``plan_with_collision`` is the same pipeline for any ``CollisionTerm``; ``planner_esdf`` uses it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from omega_jax.anchor_pairs import (
+    PairSet,
+    add_pairs,
+    clearances,
+    empty_pairs,
+    flip_segments,
+    known_collision,
+    polygon_collision_points,
+    segment_labels,
+)
+from omega_jax.bspline import evaluate_bspline, fit_bspline
+from omega_jax.bspline_optimizer import CostTerms, OptimizerConfig, Problem, optimize
+from omega_jax.kinodynamic_astar import REACHED, KinoAstarConfig, KinoPath, kinodynamic_astar
+from omega_jax.occupancy_map import OccupancyMap, floor_height, height_above_floor, is_occupied, make_map, voxel_index
+
+__all__ = [
+    "GOAL_IN_OBSTACLE",
+    "NOT_CONVERGED",
+    "NO_PATH",
+    "OFF_MAP",
+    "OK",
+    "START_IN_OBSTACLE",
+    "PairCollision",
+    "PairData",
+    "PlanResult",
+    "PlannerConfig",
+    "assemble_ground",
+    "evaluate_bspline",
+    "initial_from_guide",
+    "initial_min_jerk",
+    "plan",
+    "pair_term",
+    "plan_with_collision",
+]
+
+OK, START_IN_OBSTACLE, GOAL_IN_OBSTACLE, NO_PATH, NOT_CONVERGED, OFF_MAP = 0, 1, 2, 3, 4, 5
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """All planner parameters (hashable: pass it as a static argument). Robot limits live here once and
+    are copied into the search and optimiser configs (``search`` and ``optimizer`` properties)."""
+
+    v_max: float = 2.0
+    a_max: float = 3.0
+    ground_judge: float = 0.1
+    kappa_max: float = 1.0
+    robot_radius: float = 0.1
+    max_inflation_voxels: int = 2
+    num_ctrl: int = 32
+    ctrl_spacing: float = 0.4
+    pair_slots: int = 4
+    clearance: float = 0.3
+    march_steps: int = 40
+    edge_samples: int = 12
+    topo_segments: int = 3
+    w_air_rank: float = 1.0
+    air_margin: int = 2
+    init_from_guide: bool = False
+    free_end: bool = False
+    astar: KinoAstarConfig = KinoAstarConfig()
+    solver: OptimizerConfig = OptimizerConfig()
+
+    @property
+    def search(self) -> KinoAstarConfig:
+        return dataclasses.replace(self.astar, v_max=self.v_max, a_max=self.a_max, ground_judge=self.ground_judge)
+
+    @property
+    def optimizer(self) -> OptimizerConfig:
+        return dataclasses.replace(self.solver, v_max=self.v_max, a_max=self.a_max, ground_judge=self.ground_judge, kappa_max=self.kappa_max)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PlanResult:
+    """control_points (N, 3) m, mask (N,), dt s, success, status (see module doc), cost (weighted) and
+    terms (CostTerms, unweighted), air (N,) airborne control points, duration s, air_time s (curve
+    time spent airborne), collision_free / feasible / reached (the final checks), search (KinoPath of
+    the guide), iterations, rebounds, restarts."""
+
+    control_points: jax.Array
+    mask: jax.Array
+    dt: jax.Array
+    success: jax.Array
+    status: jax.Array
+    cost: jax.Array
+    terms: CostTerms
+    air: jax.Array
+    duration: jax.Array
+    air_time: jax.Array
+    collision_free: jax.Array
+    feasible: jax.Array
+    reached: jax.Array
+    search: KinoPath
+    iterations: jax.Array
+    rebounds: jax.Array
+    restarts: jax.Array
+
+
+# ----------------------------------------------------------------------------------------------
+# {p, v} collision term (ESDF-free)
+# ----------------------------------------------------------------------------------------------
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PairData:
+    """Pairs and the guide polyline (L, 3) m they are built from."""
+
+    pairs: PairSet
+    guide: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class PairCollision:
+    """EGO-Planner's collision term: j(c) on c = s_f - D_ij, C^2 piecewise cubic/quadratic."""
+
+    clearance: float
+    slots: int
+    march_steps: int
+    edge_samples: int
+    ground_judge: float
+    topo_segments: int
+    air_margin: int
+
+    def cost(self, data: PairData, m: OccupancyMap, q: jax.Array, rows: jax.Array) -> jax.Array:
+        sf = self.clearance
+        c = sf - clearances(data.pairs, q)
+        j = jnp.where(c <= 0, 0.0, jnp.where(c <= sf, c**3, 3 * sf * c**2 - 3 * sf**2 * c + sf**3))
+        return jnp.sum(jnp.where(data.pairs.valid & rows[:, None], j, 0.0))
+
+    def new_hits(self, data: PairData, m: OccupancyMap, q: jax.Array, rows: jax.Array) -> jax.Array:
+        return rows & is_occupied(m, q) & ~known_collision(data.pairs, q, m.resolution)
+
+    def _add(self, data, m, q, needs, ground):
+        pairs, ground = add_pairs(data.pairs, m, q, needs, ground, data.guide, self.ground_judge, self.march_steps, self.air_margin)
+        return PairData(pairs=pairs, guide=data.guide), ground
+
+    def on_rebound(self, data, m, q, rows, ground):
+        return self._add(data, m, q, self.new_hits(data, m, q, rows), ground)
+
+    def on_restart(self, data, m, q, rows, ground):
+        return self._add(data, m, q, polygon_collision_points(m, q, rows, self.edge_samples), ground)
+
+    def initial(self, m: OccupancyMap, q, rows, ground, guide):
+        """Pairs on the colliding segments of the initial polygon, and its 2^S flipped alternatives."""
+        data = PairData(pairs=empty_pairs(q.shape[0], self.slots), guide=guide)
+        needs = polygon_collision_points(m, q, rows, self.edge_samples)
+        data, ground = self._add(data, m, q, needs, ground)
+        flipped, valid = flip_segments(data.pairs, m, q, segment_labels(needs), self.topo_segments, self.march_steps)
+        return PairData(pairs=flipped, guide=jnp.broadcast_to(guide, (valid.shape[0],) + guide.shape)), valid, ground
+
+
+# ----------------------------------------------------------------------------------------------
+# Initial curves
+# ----------------------------------------------------------------------------------------------
+
+
+def _num_samples(length: jax.Array, cfg: PlannerConfig) -> jax.Array:
+    return jnp.clip(jnp.ceil(length / cfg.ctrl_spacing).astype(jnp.int32) + 1, 7, cfg.num_ctrl - 2)
+
+
+def _fit(samples_fn, duration, length, start_vel, start_acc, cfg: PlannerConfig):
+    n_s = _num_samples(length, cfg)
+    dt = duration / (n_s - 1)
+    times = jnp.minimum(jnp.arange(cfg.num_ctrl - 2) * dt, duration)
+    zero = jnp.zeros(3)
+    return (*fit_bspline(samples_fn(times), n_s, dt, jnp.stack([start_vel, zero, start_acc, zero])), dt)
+
+
+def initial_min_jerk(start_pos, start_vel, start_acc, goal, cfg: PlannerConfig):
+    """EGO's initial curve, ignoring obstacles: a quintic from (p, v, a) to (goal, 0, 0) whose duration
+    respects v_max and a_max for a rest-to-rest move, sampled about every ``ctrl_spacing`` and fitted.
+    Returns (control_points (N, 3), mask (N,), dt)."""
+    delta = goal - start_pos
+    dist = jnp.sqrt(jnp.sum(delta**2) + 1e-12)
+    t = jnp.maximum(jnp.maximum(1.875 * dist / cfg.v_max, jnp.sqrt(5.774 * dist / cfg.a_max)), 0.5)
+    v0, a0 = start_vel, start_acc
+    c3 = (20 * delta - 12 * v0 * t - 3 * a0 * t**2) / (2 * t**3)
+    c4 = (-30 * delta + 16 * v0 * t + 3 * a0 * t**2) / (2 * t**4)
+    c5 = (12 * delta - 6 * v0 * t - a0 * t**2) / (2 * t**5)
+
+    def samples(s):
+        s = s[:, None]
+        return start_pos + v0 * s + 0.5 * a0 * s**2 + c3 * s**3 + c4 * s**4 + c5 * s**5
+
+    return _fit(samples, t, dist, start_vel, start_acc, cfg)
+
+
+def initial_from_guide(path: KinoPath, start_vel, start_acc, cfg: PlannerConfig):
+    """TABV/AGRNav's initial curve: the guide trajectory resampled in time and fitted (N, 3), mask, dt."""
+    g = path.samples
+    length = jnp.sum(jnp.sqrt(jnp.sum((g[1:] - g[:-1]) ** 2, -1) + 1e-12))
+    duration = jnp.maximum(path.duration, 0.5)
+    grid = jnp.linspace(0.0, 1.0, g.shape[0]) * duration
+
+    def samples(s):
+        return jax.vmap(lambda col: jnp.interp(s, grid, col), in_axes=1, out_axes=1)(g)
+
+    return _fit(samples, duration, length, start_vel, start_acc, cfg)
+
+
+# ----------------------------------------------------------------------------------------------
+# Pipeline
+# ----------------------------------------------------------------------------------------------
+
+
+def _precheck(m: OccupancyMap, start_pos, goal):
+    _, start_in = voxel_index(m, start_pos)
+    _, goal_in = voxel_index(m, goal)
+    status = jnp.where(
+        ~start_in | ~goal_in,
+        OFF_MAP,
+        jnp.where(is_occupied(m, start_pos), START_IN_OBSTACLE, jnp.where(is_occupied(m, goal), GOAL_IN_OBSTACLE, OK)),
+    )
+    return status.astype(jnp.int32)
+
+
+def _air_time(m, q, mask, dt, ground_judge, samples):
+    t = jnp.linspace(0.0, 1.0, samples) * (jnp.sum(mask) - 3) * dt
+    pos, _, _ = evaluate_bspline(q, mask, dt, t)
+    return jnp.mean(height_above_floor(m, pos) > ground_judge) * t[-1]
+
+
+def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, goal, config: PlannerConfig) -> PlanResult:
+    """The planning pipeline on an inflated map with any collision term (see ``plan``)."""
+    cfg = config
+    status0 = _precheck(m, start_pos, goal)
+    ok0 = status0 == OK
+    # Failed pre-checks still run (static shapes, vmap) on a harmless stand-in problem: stay at the start.
+    dims = jnp.array(m.occupied.shape, jnp.float32)
+    start_safe = jnp.clip(start_pos, m.origin, m.origin + dims * m.resolution - 1e-3)
+    start_pos = jnp.where(ok0, start_pos, start_safe)
+    goal = jnp.where(ok0, goal, start_pos)
+    start_vel = jnp.where(ok0, start_vel, 0.0)
+    start_acc = jnp.where(ok0, start_acc, 0.0)
+
+    path = kinodynamic_astar(m, start_pos, start_vel, goal, cfg.search)
+    if cfg.init_from_guide:
+        q0, mask, dt = initial_from_guide(path, start_vel, start_acc, cfg)
+    else:
+        q0, mask, dt = initial_min_jerk(start_pos, start_vel, start_acc, goal, cfg)
+    ground0 = (height_above_floor(m, q0) <= cfg.ground_judge) & mask
+    index = jnp.arange(cfg.num_ctrl)
+    # EGO-Planner keeps the last three points (the goal at rest) fixed; EGO-Swarm frees them.
+    rows = (index >= 3) & (index <= jnp.sum(mask) - (1 if cfg.free_end else 4))
+    data, valid, ground = term.initial(m, assemble_ground(q0, ground0, m), rows, ground0, path.samples)
+    problem = Problem(base=q0, free=rows, mask=mask, dt=dt, goal=goal, z_ground=floor_height(m), reference=q0)
+
+    def run(candidate_data):
+        return optimize(term, candidate_data, m, problem, ground, cfg.optimizer, start_vel, start_acc)
+
+    results = jax.vmap(run)(data)
+    air_times = jax.vmap(lambda r: _air_time(m, r.control_points, r.mask, r.dt, cfg.ground_judge, cfg.optimizer.check_samples))(results)
+    score = jnp.where(results.success & valid, results.cost + cfg.w_air_rank * air_times, jnp.inf)
+    best = jnp.argmin(score)
+    res = jax.tree.map(lambda a: a[best], results)
+    air_time = air_times[best]
+
+    status = jnp.where(
+        ~ok0, status0, jnp.where(path.status != REACHED, NO_PATH, jnp.where(res.success & valid[best], OK, NOT_CONVERGED))
+    ).astype(jnp.int32)
+    q = jnp.where(ok0, res.control_points, start_pos)
+    air = (height_above_floor(m, q) > cfg.ground_judge) & res.mask
+    return PlanResult(
+        control_points=q,
+        mask=res.mask,
+        dt=res.dt,
+        success=status == OK,
+        status=status,
+        cost=res.cost,
+        terms=res.terms,
+        air=air,
+        duration=(jnp.sum(res.mask) - 3) * res.dt,
+        air_time=jnp.where(ok0, air_time, 0.0),
+        collision_free=res.collision_free,
+        feasible=res.feasible,
+        reached=res.reached,
+        search=path,
+        iterations=res.iterations,
+        rebounds=res.rebounds,
+        restarts=res.restarts,
+    )
+
+
+def assemble_ground(q: jax.Array, ground: jax.Array, m: OccupancyMap) -> jax.Array:
+    """Control points (N, 3) with the ground ones put on the floor."""
+    return q.at[:, 2].set(jnp.where(ground, floor_height(m), q[:, 2]))
+
+
+def pair_term(config: PlannerConfig) -> PairCollision:
+    """The {p, v} collision term configured from ``config``."""
+    return PairCollision(
+        clearance=config.clearance,
+        slots=config.pair_slots,
+        march_steps=config.march_steps,
+        edge_samples=config.edge_samples,
+        ground_judge=config.ground_judge,
+        topo_segments=config.topo_segments,
+        air_margin=config.air_margin,
+    )
+
+
+def plan(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal, config: PlannerConfig = PlannerConfig()) -> PlanResult:
+    """Plan from the start state to ``goal`` on a raw occupancy grid.
+
+    occupancy (X, Y, Z) bool/uint8 (non-zero = occupied, not yet inflated); origin (3,) m; resolution () m;
+    start_pos, start_vel, start_acc, goal (3,) in m, m/s, m/s^2. ``config`` is static under jit.
+    """
+    m = make_map(occupancy, origin, resolution, config.robot_radius, config.max_inflation_voxels)
+    start_pos, start_vel, start_acc, goal = (jnp.asarray(a, jnp.float32) for a in (start_pos, start_vel, start_acc, goal))
+    return plan_with_collision(pair_term(config), m, start_pos, start_vel, start_acc, goal, config)

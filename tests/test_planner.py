@@ -1,0 +1,153 @@
+"""AGR-Planner end to end: safety, limits, energy preference, failure codes, vmap = loop, ESDF baseline."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from omega_jax.bspline import evaluate_bspline
+from omega_jax.occupancy_map import make_map
+from omega_jax.planner import GOAL_IN_OBSTACLE, OFF_MAP, OK, START_IN_OBSTACLE, PlannerConfig, plan
+from omega_jax.planner_esdf import esdf, plan_esdf
+from omega_jax.planner_scenarios import random_problems
+
+CFG = PlannerConfig(topo_segments=1)
+ZERO = jnp.zeros(3)
+
+
+def _plan_fn(planner):
+    return lambda occ, origin, res, start, goal: planner(occ, origin, res, start, ZERO, ZERO, goal, CFG)
+
+
+@pytest.fixture(scope="module")
+def single():
+    return jax.jit(_plan_fn(plan))
+
+
+@pytest.fixture(scope="module")
+def problems():
+    return random_problems(seed=1, count=6)
+
+
+@pytest.fixture(scope="module")
+def batched(problems):
+    fn = jax.jit(jax.vmap(_plan_fn(plan)))
+    return fn(problems.occupancy, problems.origin.astype(np.float32), problems.resolution.astype(np.float32), problems.start.astype(np.float32), problems.goal.astype(np.float32))
+
+
+def _sample_every_cm(r):
+    n = int(r.mask.sum())
+    duration = (n - 3) * float(r.dt)
+    t = np.linspace(0.0, duration, 2000)
+    _, vel, _ = evaluate_bspline(r.control_points, r.mask, r.dt, jnp.asarray(t, jnp.float32))
+    speed = float(np.max(np.linalg.norm(vel, axis=-1)))
+    t = np.linspace(0.0, duration, int(np.ceil(duration * speed / 0.01)) + 2)
+    return evaluate_bspline(r.control_points, r.mask, r.dt, jnp.asarray(t, jnp.float32))
+
+
+def _inflated_occupied(occ, points):
+    m = make_map(occ, ZERO, 0.1, CFG.robot_radius, CFG.max_inflation_voxels)
+    grid = np.asarray(m.occupied)
+    idx = np.floor(np.asarray(points) / 0.1).astype(int)
+    inside = np.all((idx >= 0) & (idx < grid.shape), axis=-1)
+    idx = np.clip(idx, 0, np.array(grid.shape) - 1)
+    return ~inside | grid[idx[:, 0], idx[:, 1], idx[:, 2]]
+
+
+def test_successful_plans_are_safe_and_within_limits(problems, batched):
+    successes = 0
+    for b in range(len(problems.start)):
+        r = jax.tree.map(lambda a: a[b], batched)
+        if not bool(r.success):
+            continue
+        successes += 1
+        pos, vel, acc = _sample_every_cm(r)
+        assert not np.any(_inflated_occupied(problems.occupancy[b], pos))
+        assert np.max(np.abs(vel)) <= CFG.v_max * 1.05
+        assert np.max(np.abs(acc)) <= CFG.a_max * 1.05
+        q = np.asarray(r.control_points)[: int(r.mask.sum())]
+        ground = q[:, 2] - 0.05 <= CFG.ground_judge
+        a, c = q[1:-1, :2] - q[:-2, :2], q[2:, :2] - q[1:-1, :2]
+        la, lc = np.linalg.norm(a, axis=1), np.linalg.norm(c, axis=1)
+        cos = np.clip(np.sum(a * c, 1) / np.maximum(la * lc, 1e-12), -1.0, 1.0)
+        kappa = np.where(la * lc > 1e-6, np.arccos(cos), 0.0) / (0.5 * (la + lc) + 1e-9)
+        triples = ground[:-2] & ground[1:-1] & ground[2:]
+        assert np.all(kappa[triples] <= CFG.kappa_max * 1.05 + 1e-3)
+        np.testing.assert_allclose(pos[-1], problems.goal[b], atol=CFG.solver.goal_tolerance)
+    assert successes >= 3
+
+
+def test_vmap_equals_loop(problems, batched, single):
+    for b in range(len(problems.start)):
+        r = single(problems.occupancy[b], problems.origin[b].astype(np.float32), np.float32(problems.resolution[b]),
+                   problems.start[b].astype(np.float32), problems.goal[b].astype(np.float32))
+        assert int(r.status) == int(batched.status[b])
+        np.testing.assert_array_equal(r.mask, batched.mask[b])
+        # The search is bit-identical. Batched XLA kernels round differently in the last bit, and the
+        # solver stops at |g| < eps max(1, |x|), so optimised curves agree to the convergence tolerance.
+        np.testing.assert_array_equal(r.search.samples, batched.search.samples[b])
+        np.testing.assert_array_equal(r.search.cost, batched.search.cost[b])
+        np.testing.assert_allclose(r.control_points, batched.control_points[b], atol=0.03 if bool(r.success) else 0.1)
+        np.testing.assert_allclose(r.cost, batched.cost[b], rtol=0.05, atol=1e-3)
+
+
+def _wall_map(gap_start):
+    occ = np.zeros((64, 64, 16), bool)
+    occ[30:33, :, :5] = True  # a 0.5 m wall across the map, low enough to fly over
+    occ[30:33, gap_start : gap_start + 8, :] = False  # one 0.8 m opening
+    return occ
+
+
+def test_energy_preference_ground_detour_vs_flight(single):
+    start, goal = np.array([0.5, 1.0, 0.05], np.float32), np.array([5.9, 1.0, 0.05], np.float32)
+    near = single(_wall_map(14), ZERO, np.float32(0.1), start, goal)
+    far = single(_wall_map(52), ZERO, np.float32(0.1), start, goal)
+    assert bool(near.success) and not np.any(np.asarray(near.air)) and float(near.search.air_time) == 0.0
+    assert float(far.search.air_time) > 0.0
+    assert bool(far.success) and np.any(np.asarray(far.air))
+
+
+def test_failures_give_status_and_no_nan(single):
+    occ = _wall_map(14)
+    res = np.float32(0.1)
+    cases = [
+        (np.array([3.1, 0.5, 0.05]), np.array([5.9, 1.0, 0.05]), START_IN_OBSTACLE),
+        (np.array([0.5, 1.0, 0.05]), np.array([3.1, 0.5, 0.05]), GOAL_IN_OBSTACLE),
+        (np.array([0.5, 1.0, 0.05]), np.array([9.0, 1.0, 0.05]), OFF_MAP),
+        (np.array([-2.0, 1.0, 0.05]), np.array([5.9, 1.0, 0.05]), OFF_MAP),
+    ]
+    for start, goal, code in cases:
+        r = single(occ, ZERO, res, start.astype(np.float32), goal.astype(np.float32))
+        assert int(r.status) == code and not bool(r.success)
+        for leaf in jax.tree.leaves(r):
+            if jnp.issubdtype(leaf.dtype, jnp.floating):
+                assert not np.any(np.isnan(np.asarray(leaf)))
+
+
+def test_esdf_matches_brute_force():
+    rng = np.random.default_rng(0)
+    occ = rng.uniform(size=(10, 8, 6)) < 0.08
+    m = make_map(occ, ZERO, 0.1, 0.0, 1)
+    d = np.asarray(esdf(m))
+    cells = np.argwhere(np.ones(occ.shape, bool))
+    occupied, free = np.argwhere(occ), np.argwhere(~occ)
+    pos = np.sqrt(((cells[:, None] - occupied[None]) ** 2).sum(-1).min(1))
+    neg = np.sqrt(((cells[:, None] - free[None]) ** 2).sum(-1).min(1))
+    ref = 0.1 * np.where(neg > 0, pos - neg + 1.0, pos)
+    np.testing.assert_allclose(d.reshape(-1), ref, atol=1e-5)
+
+
+def test_esdf_planner_same_api():
+    fn = jax.jit(_plan_fn(plan_esdf))
+    start, goal = np.array([0.5, 1.0, 0.05], np.float32), np.array([5.9, 1.0, 0.05], np.float32)
+    r = fn(_wall_map(14), ZERO, np.float32(0.1), start, goal)
+    assert int(r.search.status) == 1 and r.control_points.shape == (CFG.num_ctrl, 3)
+    assert int(r.status) in (OK, 4)
+    for leaf in jax.tree.leaves(r):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert not np.any(np.isnan(np.asarray(leaf)))
+    if bool(r.success):
+        pos, _, _ = _sample_every_cm(r)
+        assert not np.any(_inflated_occupied(_wall_map(14), pos))
