@@ -102,25 +102,27 @@ def robot_pose(data: mjx.Data) -> tuple[jax.Array, jax.Array, jax.Array, jax.Arr
 
 
 def _yaw_qpos(pos, yaw):
-    return jnp.concatenate([pos, jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])])
+    zero = jnp.zeros_like(yaw)
+    return jnp.concatenate([pos, jnp.stack([jnp.cos(yaw / 2), zero, zero, jnp.sin(yaw / 2)])])
 
 
 def _with_safety(sim: Sim, state: SimState, data: mjx.Data, thrusts: jax.Array) -> SimState:
     """Advance the bookkeeping of a step that produced ``data``: NaN freeze, clearance, energy."""
     bad = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
-    data = jax.tree.map(lambda old, new: jnp.where(bad, old, new), state.data, data)
+    frozen = bad | state.nan  # once flagged, a world stays where it was last finite
+    data = jax.tree.map(lambda old, new: jnp.where(frozen, old, new), state.data, data)
     state = state.replace(data=data)
     clear, _ = geometry.clearance(scene(sim, state), data.qpos[:3], sim.cfg.robot.hull_radius)
-    p = jnp.where(bad, 0.0, energy.power(sim.cfg.energy, thrusts))
+    p = jnp.where(frozen, 0.0, energy.power(sim.cfg.energy, thrusts))
     return state.replace(
         t=state.t + sim.cfg.dt,
         energy=state.energy + p * sim.cfg.dt,
         power=p,
-        thrust=jnp.where(bad, 0.0, thrusts),
+        thrust=jnp.where(frozen, 0.0, thrusts),
         clearance=clear,
         min_clearance=jnp.minimum(state.min_clearance, clear),
         collided=state.collided | (clear < 0),
-        nan=state.nan | bad,
+        nan=frozen,
     )
 
 

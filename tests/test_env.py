@@ -72,3 +72,19 @@ def test_ppo_shim_provides_device_put_replicated():
     out = jax.device_put_replicated(x, jax.devices())
     assert out["w"].shape == (len(jax.devices()), 3)
     np.testing.assert_array_equal(np.asarray(out["w"][0]), np.arange(3.0))
+
+
+@pytest.mark.slow
+def test_brax_ppo_trains_on_agr_nav():
+    from brax.training.agents.ppo import train as ppo
+
+    agr_env.install_brax_training_shim()
+    make_policy, params, metrics = ppo.train(
+        environment=envs.get_environment("agr_nav"), num_timesteps=256, episode_length=8, num_envs=4,
+        batch_size=4, num_minibatches=1, unroll_length=4, num_updates_per_batch=1, num_evals=2, num_eval_envs=4,
+        seed=0,
+    )
+    assert np.isfinite(float(metrics["eval/episode_reward"]))
+    policy = make_policy(params, deterministic=True)
+    action, _ = policy(jnp.zeros((1, agr_env.AGRNavEnv().observation_size)), jax.random.key(0))
+    assert action.shape == (1, 4)

@@ -143,6 +143,7 @@ def test_nan_in_one_world_is_flagged_and_does_not_spread(world):
     for w in (HOVER, GROUND):
         np.testing.assert_array_equal(np.asarray(trace_p.pos[w]), trace.pos[w])
     assert np.all(np.isfinite(np.asarray(final_p.data.qpos)))  # the bad world is frozen at finite state
+    np.testing.assert_array_equal(np.asarray(final_p.data.qpos[HYBRID]), np.asarray(poisoned.data.qpos[HYBRID]))
     assert float(final_p.energy[HYBRID]) == 0.0
 
 
