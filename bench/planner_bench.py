@@ -1,0 +1,110 @@
+"""AGR-Planner benchmark: success rate, single-plan latency, batched throughput, ESDF baseline.
+
+CPU (modest):  python bench/planner_bench.py --num-problems 32 --batch-sizes 1 8
+GPU (full):    python bench/planner_bench.py --num-problems 1000 --batch-sizes 1 64 1024 4096
+Times are medians over ``repeats`` calls after compilation; the ESDF time includes its distance transform.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tyro
+
+from omega_jax.occupancy_map import make_map
+from omega_jax.planner import PlannerConfig, plan
+from omega_jax.planner_esdf import esdf, plan_esdf
+from omega_jax.planner_scenarios import random_problems
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    num_problems: int = 1000
+    """fixed, seeded problem set for the success rate"""
+    batch_sizes: tuple[int, ...] = (1, 64, 1024, 4096)
+    """batch sizes for the throughput figures"""
+    chunk: int = 64
+    """batch size used to sweep the problem set"""
+    repeats: int = 5
+    seed: int = 0
+    topo_segments: int = 3
+    esdf: bool = True
+    output: str = ""
+    """optional JSON file for the figures"""
+
+
+def _median_time(fn, *args, repeats):
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def _batch(problems, idx):
+    return (
+        jnp.asarray(problems.occupancy[idx]),
+        jnp.asarray(problems.origin[idx], jnp.float32),
+        jnp.asarray(problems.resolution[idx], jnp.float32),
+        jnp.asarray(problems.start[idx], jnp.float32),
+        jnp.asarray(problems.goal[idx], jnp.float32),
+    )
+
+
+def _planner(fn, cfg):
+    zero = jnp.zeros(3)
+    return lambda occ, origin, res, start, goal: fn(occ, origin, res, start, zero, zero, goal, cfg)
+
+
+def _sweep(batched, problems, chunk):
+    statuses = []
+    for lo in range(0, len(problems.start), chunk):
+        idx = np.arange(lo, lo + chunk) % len(problems.start)
+        statuses.append(np.asarray(batched(*_batch(problems, idx)).status)[: len(problems.start) - lo])
+    return np.concatenate(statuses)
+
+
+def main(args: Args):
+    cfg = PlannerConfig(topo_segments=args.topo_segments)
+    problems = random_problems(args.seed, max(args.num_problems, max(args.batch_sizes)))
+    sweep_set = dataclasses.replace(problems, **{f.name: getattr(problems, f.name)[: args.num_problems] for f in dataclasses.fields(problems)})
+    out = {"device": str(jax.devices()[0]), "jax": jax.__version__, "machine": platform.processor() or platform.machine(), "config": repr(cfg)}
+
+    ours = _planner(plan, cfg)
+    single = jax.jit(ours)
+    batched = jax.jit(jax.vmap(ours))
+    status = _sweep(batched, sweep_set, args.chunk)
+    out["success_rate"] = float(np.mean(status == 0))
+    out["status_counts"] = np.bincount(status, minlength=6).tolist()
+    lat = [_median_time(single, *_batch(problems, i), repeats=args.repeats) for i in range(min(8, args.num_problems))]
+    out["single_ms"] = 1e3 * float(np.median(lat))
+    out["throughput"] = {}
+    for b in args.batch_sizes:
+        t = _median_time(batched, *_batch(problems, np.arange(b)), repeats=args.repeats)
+        out["throughput"][b] = {"seconds": t, "plans_per_s": b / t}
+    if args.esdf:
+        base = _planner(plan_esdf, cfg)
+        single_esdf = jax.jit(base)
+        status_esdf = _sweep(jax.jit(jax.vmap(base)), sweep_set, args.chunk)
+        out["esdf_success_rate"] = float(np.mean(status_esdf == 0))
+        lat_esdf = [_median_time(single_esdf, *_batch(problems, i), repeats=args.repeats) for i in range(min(8, args.num_problems))]
+        out["esdf_single_ms"] = 1e3 * float(np.median(lat_esdf))
+        edt = jax.jit(lambda occ: esdf(make_map(occ, jnp.zeros(3), 0.1, cfg.robot_radius, cfg.max_inflation_voxels)))
+        out["esdf_transform_ms"] = 1e3 * _median_time(edt, jnp.asarray(problems.occupancy[0]), repeats=args.repeats)
+        out["time_reduction_vs_esdf"] = 1.0 - out["single_ms"] / out["esdf_single_ms"]
+    print(json.dumps(out, indent=2))
+    if args.output:
+        with open(args.output, "w") as f:
+            json.dump(out, f, indent=2)
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
