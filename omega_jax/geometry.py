@@ -65,19 +65,26 @@ def _local(prims: Prims, p: jax.Array) -> jax.Array:
     return jnp.einsum("nji,nj->ni", prims.rot, p - prims.pos)
 
 
+def _norm(x):
+    """Euclidean norm over the last axis whose gradient is 0, not NaN, at the origin (so SDF normals exist
+    everywhere, inside primitives included)."""
+    sq = jnp.sum(x * x, axis=-1)
+    return jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
+
+
 def _sd_box(q, size):
     d = jnp.abs(q) - size
-    return jnp.linalg.norm(jnp.maximum(d, 0.0), axis=-1) + jnp.minimum(jnp.max(d, axis=-1), 0.0)
+    return _norm(jnp.maximum(d, 0.0)) + jnp.minimum(jnp.max(d, axis=-1), 0.0)
 
 
 def _sd_capsule(q, size):
     z = jnp.clip(q[:, 2], -size[:, 1], size[:, 1])
-    return jnp.linalg.norm(q - jnp.stack([jnp.zeros_like(z), jnp.zeros_like(z), z], -1), axis=-1) - size[:, 0]
+    return _norm(q - jnp.stack([jnp.zeros_like(z), jnp.zeros_like(z), z], -1)) - size[:, 0]
 
 
 def _sd_cylinder(q, size):
-    d = jnp.stack([jnp.linalg.norm(q[:, :2], axis=-1) - size[:, 0], jnp.abs(q[:, 2]) - size[:, 1]], -1)
-    return jnp.linalg.norm(jnp.maximum(d, 0.0), axis=-1) + jnp.minimum(jnp.max(d, axis=-1), 0.0)
+    d = jnp.stack([_norm(q[:, :2]) - size[:, 0], jnp.abs(q[:, 2]) - size[:, 1]], -1)
+    return _norm(jnp.maximum(d, 0.0)) + jnp.minimum(jnp.max(d, axis=-1), 0.0)
 
 
 _SD = {"box": _sd_box, "capsule": _sd_capsule, "cylinder": _sd_cylinder}

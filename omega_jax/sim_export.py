@@ -10,9 +10,9 @@ robot at a random free ground pose at time k * frame_dt (movers move). Per frame
   (x forward, level); remission is a fixed reflectivity per class (simulated, not measured);
 * ``labels/NNNNNN.label``: raw ids of the hit objects (:data:`POINT_IDS`);
 * ``voxels/NNNNNN.label``: the complete scene on the official 256 x 256 x 32 grid of 0.2 m (origin (0, -25.6, -2) m
-  in the LiDAR frame): a voxel gets an object's id (:data:`VOXEL_IDS`) when the object comes within half a voxel
-  diagonal of its centre (every voxel the surface crosses, at most one voxel thicker), and the floor is the layer
-  holding z = 0 (the LiDAR sits 0.25 m above the floor, so z = 0 is never on a voxel boundary);
+  in the LiDAR frame): a voxel gets an object's id (:data:`VOXEL_IDS`) when the object reaches into it (signed
+  distance at the centre against the cube's extent along the surface normal: exact for flat faces), and the floor
+  is the layer holding z = 0 (the LiDAR sits 0.25 m above the floor, so z = 0 is never on a voxel boundary);
 * ``voxels/NNNNNN.bin``: voxels holding scan points; ``.invalid``: voxels outside the world (beyond its walls or
   below the floor); ``.occluded``: voxels inside the world that no ray of this scan reached or crossed;
 * ``poses.txt``: the LiDAR pose of every frame in the world frame (3 x 4 row-major, KITTI convention).
@@ -39,7 +39,6 @@ POINT_IDS = {0: 0, worlds.FLOOR: 40, worlds.WALL: 50, worlds.RING: 51, worlds.MO
 VOXEL_IDS = {**POINT_IDS, worlds.MOVER: 20}
 REMISSION = {0: 0.0, worlds.FLOOR: 0.3, worlds.WALL: 0.5, worlds.RING: 0.7, worlds.MOVER: 0.6}
 VOXEL = 0.2
-REACH = VOXEL * np.sqrt(3) / 2  # half the voxel diagonal
 FRAME_STRIDE = 5
 LIDAR_OFFSET = (0.0, 0.0, 0.15)  # on the robot's centre, 0.25 m above the floor
 
@@ -101,9 +100,14 @@ class _Exporter:
                                        cloud.dist).observed
             return cloud, seen
 
-        def solid_class(scn, points):
-            d, cls = jax.vmap(lambda p: geometry.clearance(scn, p, REACH))(points)
-            return jnp.where(d < 0, cls, 0)
+        def solid_class(scn, points, rot):
+            def one(p):
+                (d, cls), grad = jax.value_and_grad(lambda q: geometry.clearance(scn, q, 0.0), has_aux=True)(p)
+                # A voxel (cube of half size h, axes = LiDAR axes) meets a surface of normal n at distance d iff
+                # d <= h |n|_1 (exact for flat faces, close for the curved ones).
+                return jnp.where(d <= VOXEL / 2 * jnp.sum(jnp.abs(rot.T @ grad)), cls, 0)
+
+            return jax.vmap(one)(points)
 
         self.frame = jax.jit(frame)
         self.scene_at = jax.jit(scene_at)
@@ -130,7 +134,8 @@ class _Exporter:
         idx = np.flatnonzero(inside)
         # Pad to a multiple of 2^16 so frames share a few compiled shapes.
         padded = np.resize(idx, -(-max(len(idx), 1) // 65536) * 65536)
-        cls[padded] = np.asarray(self.solid_class(scn, jnp.asarray(world[padded], jnp.float32)))
+        rot = jnp.asarray([[c, -s, 0], [s, c, 0], [0, 0, 1]], jnp.float32)
+        cls[padded] = np.asarray(self.solid_class(scn, jnp.asarray(world[padded], jnp.float32), rot))
         floor = inside & (world[:, 2] >= -VOXEL / 2) & (world[:, 2] < VOXEL / 2) & (cls == 0)
         cls[floor] = worlds.FLOOR
         labels = _lut(VOXEL_IDS)[cls].astype(np.uint16).reshape(kitti.GRID_SHAPE)

@@ -80,3 +80,26 @@ def test_signed_distance_is_negative_inside_and_exact_outside():
     assert sd([2.5, 1.5, 0]) == pytest.approx(np.sqrt(2) * 1.0, abs=1e-6)  # to the edge
     invalid = box.replace(valid=jnp.array([False]))
     assert np.isinf(float(geometry.signed_distances("box", invalid, f([1.0, 0, 0]))[0]))
+
+
+@pytest.mark.parametrize("kind", geometry.SOLIDS)
+def test_signed_distance_gradients_are_unit_normals_everywhere(kind):
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    yaw = 0.6
+    rot = f([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])[None]
+    size = {"box": [[0.3, 0.2, 0.5]], "capsule": [[0.2, 0.5, 0]], "cylinder": [[0.2, 0.5, 0]]}[kind]
+    prims = geometry.Prims(f([[0.5, -0.2, 1.0]]), rot, f(size), jnp.array([2]), jnp.array([True]))
+    sd = lambda p: geometry.signed_distances(kind, prims, p)[0]  # noqa: E731
+    grad = jax.jit(jax.vmap(jax.grad(sd)))
+    # Outside, inside, on the surface and on the axis/centre: the normal exists (used for voxel labels).
+    pts = np.random.default_rng(0).normal(size=(64, 3)) * 0.4 + [0.5, -0.2, 1.0]
+    pts = np.concatenate([pts, [[0.5, -0.2, 1.0]], [[0.5, -0.2, 1.5 + (kind == "capsule") * 0.2]]])
+    g = np.asarray(grad(f(pts)))
+    assert np.all(np.isfinite(g))
+    generic = np.linalg.norm(g, axis=1) > 0.5  # away from the medial axis the gradient is a unit normal
+    np.testing.assert_allclose(np.linalg.norm(g[generic], axis=1), 1.0, atol=1e-4)
+    eps = 1e-3
+    fd = np.stack([(np.asarray(jax.vmap(sd)(f(pts + eps * e))) - np.asarray(jax.vmap(sd)(f(pts - eps * e)))) / (2 * eps)
+                   for e in np.eye(3)], 1)
+    close = np.linalg.norm(fd - g, axis=1) < 1e-2
+    assert close.mean() > 0.9  # finite differences disagree only across medial-axis creases
