@@ -17,11 +17,11 @@ for phase in $phases; do
       timeout 300 python3 -m pytest -x -q -p no:cacheprovider tests/test_ssm_pallas.py 2>&1 | tee "$out/gpu_kernel_tests.log" | tail -n 5 ;;
     tune)
       python3 bench/ssm_bench.py --cases bev65k --json "$out/ssm_tune.json" --variants \
-        full chunked4096 pallas pallas_c128 pallas_c512 pallas_s4 pallas_bd64 pallas_w1 pallas_w2 \
-        pallas_bd64_w2 pallas_bd128_w2 pallas_bd64_w1 pallas_bd64_w2_s4 \
+        full chunked4096 pallas pallas_first pallas_c128 pallas_c512 pallas_s2 pallas_s8 pallas_bd32 pallas_bd128 \
+        pallas_w1 pallas_w4 \
         2>&1 | tee "$out/ssm_tune.md" ;;
     table)
       python3 bench/ssm_bench.py --max-seconds 5 --json "$out/ssm_gpu.json" --variants \
-        sequential full chunked1024 chunked4096 pallas pallas_bd64_w2 2>&1 | tee "$out/ssm_gpu.md" ;;
+        sequential full chunked1024 chunked4096 pallas 2>&1 | tee "$out/ssm_gpu.md" ;;
   esac
 done

@@ -65,15 +65,14 @@ VARIANTS = {
     "chunked_seq1024": _portable("chunked_sequential", chunk_size=1024),
     "auto": _portable("auto"),
     "pallas": _portable("pallas"),
-    # Tilings of the fused kernel (defaults: chunk 256, sub 8, block_d 32, 4 warps).
+    # Tilings of the fused kernel (defaults: chunk 256, sub 4, block_d 64, 2 warps).
     **{
         f"pallas_{name}": functools.partial(ssm_pallas.selective_scan_pallas, **kw)
         for name, kw in {
-            "c128": dict(chunk=128), "c512": dict(chunk=512), "c1024": dict(chunk=1024),
-            "s4": dict(sub=4), "s16": dict(sub=16), "bd16": dict(block_d=16), "bd64": dict(block_d=64),
-            "w1": dict(num_warps=1), "w2": dict(num_warps=2), "w8": dict(num_warps=8),
-            "bd64_w2": dict(block_d=64, num_warps=2), "bd128_w2": dict(block_d=128, num_warps=2),
-            "bd64_w1": dict(block_d=64, num_warps=1), "bd64_w2_s4": dict(block_d=64, num_warps=2, sub=4),
+            # The first sweep (H200, BENCHMARKS.md) ran from chunk 256, sub 8, block_d 32, 4 warps.
+            "first": dict(sub=8, block_d=32, num_warps=4),
+            "c128": dict(chunk=128), "c512": dict(chunk=512), "s2": dict(sub=2), "s8": dict(sub=8),
+            "bd32": dict(block_d=32), "bd128": dict(block_d=128), "w1": dict(num_warps=1), "w4": dict(num_warps=4),
         }.items()
     },
 }

@@ -43,7 +43,7 @@ class KernelConfig:
     softplus: bool
     has_z: bool
     interpret: bool
-    num_warps: int = 4
+    num_warps: int = 2
 
 
 # ----------------------------------------------------------------------------------------------
@@ -347,14 +347,15 @@ def _next_pow2(n: int) -> int:
 
 def selective_scan_pallas(
     u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False, *,
-    initial_state=None, return_last_state=False, chunk: int = 256, sub: int = 8, block_d: int = 32,
-    num_warps: int = 4, interpret: bool | None = None,
+    initial_state=None, return_last_state=False, chunk: int = 256, sub: int = 4, block_d: int = 64,
+    num_warps: int = 2, interpret: bool | None = None,
 ):
     """The fused kernel behind ``selective_scan(..., impl="pallas")``; shapes as there.
 
     ``chunk`` tokens per program, ``sub`` tokens unrolled per step (and the spacing of the states
     saved for the backward), ``block_d`` channels per program; all powers of two, adjusted down to
-    the problem. ``interpret`` defaults to True off GPU (Pallas interpret mode, for tests on CPU).
+    the problem. The defaults are the fastest tiling of a sweep at 65,536 x 512 on an H200
+    (BENCHMARKS.md). ``interpret`` defaults to True off GPU (Pallas interpret mode, for tests on CPU).
     """
     batch, length, d_inner = u.shape
     d_state = A.shape[1]
