@@ -1,6 +1,6 @@
 """AGR-Planner benchmark: success rate, single-plan latency, batched throughput, ESDF baseline.
 
-CPU (modest):  python bench/planner_bench.py --num-problems 32 --batch-sizes 1 8
+CPU (modest):  python bench/planner_bench.py --chunk 0 --batch-sizes 1 8
 GPU (full):    python bench/planner_bench.py --num-problems 1000 --batch-sizes 1 64 1024 4096
 Times are medians over ``repeats`` calls after compilation; the ESDF time includes its distance transform.
 """
@@ -30,7 +30,7 @@ class Args:
     batch_sizes: tuple[int, ...] = (1, 64, 1024, 4096)
     """batch sizes for the throughput figures"""
     chunk: int = 64
-    """batch size used to sweep the problem set"""
+    """batch size used to sweep the problem set; 0 sweeps with the single-plan function (faster on a CPU)"""
     repeats: int = 5
     seed: int = 0
     topo_segments: int = 3
@@ -64,7 +64,9 @@ def _planner(fn, cfg):
     return lambda occ, origin, res, start, goal: fn(occ, origin, res, start, zero, zero, goal, cfg)
 
 
-def _sweep(batched, problems, chunk):
+def _sweep(single, batched, problems, chunk):
+    if chunk == 0:
+        return np.array([int(single(*_batch(problems, i)).status) for i in range(len(problems.start))])
     statuses = []
     for lo in range(0, len(problems.start), chunk):
         idx = np.arange(lo, lo + chunk) % len(problems.start)
@@ -81,7 +83,7 @@ def main(args: Args):
     ours = _planner(plan, cfg)
     single = jax.jit(ours)
     batched = jax.jit(jax.vmap(ours))
-    status = _sweep(batched, sweep_set, args.chunk)
+    status = _sweep(single, batched, sweep_set, args.chunk)
     out["success_rate"] = float(np.mean(status == 0))
     out["status_counts"] = np.bincount(status, minlength=6).tolist()
     lat = [_median_time(single, *_batch(problems, i), repeats=args.repeats) for i in range(min(8, args.num_problems))]
@@ -93,7 +95,7 @@ def main(args: Args):
     if args.esdf:
         base = _planner(plan_esdf, cfg)
         single_esdf = jax.jit(base)
-        status_esdf = _sweep(jax.jit(jax.vmap(base)), sweep_set, args.chunk)
+        status_esdf = _sweep(single_esdf, jax.jit(jax.vmap(base)), sweep_set, args.chunk)
         out["esdf_success_rate"] = float(np.mean(status_esdf == 0))
         lat_esdf = [_median_time(single_esdf, *_batch(problems, i), repeats=args.repeats) for i in range(min(8, args.num_problems))]
         out["esdf_single_ms"] = 1e3 * float(np.median(lat_esdf))
