@@ -1,0 +1,129 @@
+"""omega_jax.sparse against direct numpy / dense-convolution references on small random voxel sets."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from omega_jax import sparse
+
+GRID = (6, 5, 4)
+
+
+@pytest.fixture(scope="module")
+def cloud():
+    """Two samples of 40 'points' on GRID with repeated voxels and a masked tail; features (2, 40, 3)."""
+    rng = np.random.default_rng(0)
+    coords = rng.integers(0, GRID, size=(2, 40, 3)).astype(np.int32)
+    coords[:, 20:30] = coords[:, :10]  # guaranteed repeats
+    mask = np.ones((2, 40), bool)
+    mask[1, 33:] = False
+    values = rng.normal(size=(2, 40, 3)).astype(np.float32)
+    return coords, mask, values, sparse.voxelize(jnp.asarray(coords), jnp.asarray(mask), GRID)
+
+
+def _keys(coords):
+    return (coords[..., 0] * GRID[1] + coords[..., 1]) * GRID[2] + coords[..., 2]
+
+
+def test_voxelize_lists_each_occupied_voxel_once(cloud):
+    coords, mask, _, voxels = cloud
+    assert voxels.capacity == 40
+    for b in range(2):
+        expected = np.unique(_keys(coords[b])[mask[b]])
+        rows = np.asarray(voxels.mask[b])
+        np.testing.assert_array_equal(np.asarray(voxels.keys[b])[rows], expected)
+        assert rows.sum() == len(expected) and rows[: len(expected)].all()
+        np.testing.assert_array_equal(_keys(np.asarray(voxels.coords[b])[rows]), expected)
+        point_row = np.asarray(voxels.point_row[b])
+        np.testing.assert_array_equal(np.asarray(voxels.keys[b])[point_row[mask[b]]], _keys(coords[b])[mask[b]])
+        assert (point_row[~mask[b]] == voxels.capacity).all()
+
+
+def test_scatter_max_and_mean_match_numpy(cloud):
+    coords, mask, values, voxels = cloud
+    vmax = np.asarray(sparse.scatter_max(jnp.asarray(values), voxels.point_row, voxels.capacity))
+    vmean = np.asarray(sparse.scatter_mean(jnp.asarray(values), voxels.point_row, voxels.capacity))
+    for b in range(2):
+        rows = np.asarray(voxels.point_row[b])
+        for r in range(voxels.capacity):
+            members = values[b][(rows == r) & mask[b]]
+            if len(members):
+                np.testing.assert_allclose(vmax[b, r], members.max(0), rtol=1e-6)
+                np.testing.assert_allclose(vmean[b, r], members.mean(0), rtol=1e-5)
+            else:
+                np.testing.assert_array_equal(vmax[b, r], 0.0)
+                np.testing.assert_array_equal(vmean[b, r], 0.0)
+
+
+def test_gather_rows_fills_out_of_range_with_zeros():
+    values = jnp.arange(12.0).reshape(1, 4, 3)
+    out = sparse.gather_rows(values, jnp.array([[2, 4, 0]]))
+    np.testing.assert_array_equal(out[0], [[6, 7, 8], [0, 0, 0], [0, 1, 2]])
+
+
+def _voxel_features(cloud):
+    """Random features on the active voxel rows (zeros on unused rows) and their dense (2, *GRID, 3) grid."""
+    _, _, _, voxels = cloud
+    rng = np.random.default_rng(1)
+    features = rng.normal(size=(2, voxels.capacity, 3)).astype(np.float32) * np.asarray(voxels.mask)[..., None]
+    dense = np.zeros((2, *GRID, 3), np.float32)
+    for b in range(2):
+        c = np.asarray(voxels.coords[b])[np.asarray(voxels.mask[b])]
+        dense[b][tuple(c.T)] = features[b][np.asarray(voxels.mask[b])]
+    return features, dense
+
+
+def test_submanifold_conv_equals_dense_conv_at_active_sites(cloud):
+    _, _, _, voxels = cloud
+    features, dense = _voxel_features(cloud)
+    conv = sparse.SubMConv3d(3, 5, rngs=nnx.Rngs(0))
+    out = np.asarray(conv(jnp.asarray(features), sparse.neighbour_rows(voxels)))
+    reference = jax.lax.conv_general_dilated(
+        jnp.asarray(dense), conv.kernel[...], window_strides=(1, 1, 1), padding=((1, 1),) * 3,
+        dimension_numbers=("NXYZC", "XYZIO", "NXYZC"), precision="highest",
+    )
+    for b in range(2):
+        rows = np.asarray(voxels.mask[b])
+        c = np.asarray(voxels.coords[b])[rows]
+        np.testing.assert_allclose(out[b][rows], np.asarray(reference[b])[tuple(c.T)], rtol=1e-5, atol=1e-5)
+
+
+def test_group_mean_and_bev_max_match_numpy(cloud):
+    _, _, _, voxels = cloud
+    features, dense = _voxel_features(cloud)
+    means = np.asarray(sparse.group_mean(jnp.asarray(features), voxels, 2))
+    bev = np.asarray(sparse.bev_max(jnp.asarray(features), voxels))
+    for b in range(2):
+        rows = np.asarray(voxels.mask[b])
+        c = np.asarray(voxels.coords[b])
+        for r in np.flatnonzero(rows):
+            same_block = rows & np.all(c // 2 == c[r] // 2, axis=1)
+            np.testing.assert_allclose(means[b, r], features[b][same_block].mean(0), rtol=1e-5, atol=1e-6)
+        occupied = np.zeros(GRID, bool)
+        occupied[tuple(c[rows].T)] = True
+        column_max = np.where(occupied[..., None], dense[b], -np.inf).max(axis=2)
+        np.testing.assert_allclose(bev[b], np.where(np.isinf(column_max), 0.0, column_max), rtol=1e-6)
+
+
+def test_masked_batch_norm_matches_numpy_and_pytorch_running_stats():
+    rng = np.random.default_rng(2)
+    x = rng.normal(2.0, 3.0, size=(2, 7, 4)).astype(np.float32)
+    mask = rng.random((2, 7)) < 0.6
+    bn = sparse.BatchNorm(4)
+    bn.scale[...] = jnp.asarray(rng.normal(size=4), jnp.float32)
+    bn.bias[...] = jnp.asarray(rng.normal(size=4), jnp.float32)
+    y = np.asarray(bn(jnp.asarray(x), jnp.asarray(mask)))
+    active = x[mask]
+    mean, var = active.mean(0), active.var(0)
+    expected = (x - mean) / np.sqrt(var + 1e-5) * np.asarray(bn.scale[...]) + np.asarray(bn.bias[...])
+    np.testing.assert_allclose(y[mask], expected[mask], rtol=1e-4, atol=1e-5)
+    assert (y[~mask] == 0).all()
+    # PyTorch: running = 0.9 running + 0.1 batch, with the unbiased variance.
+    np.testing.assert_allclose(bn.mean[...], 0.1 * mean, rtol=1e-5)
+    np.testing.assert_allclose(bn.var[...], 0.9 + 0.1 * active.var(0, ddof=1), rtol=1e-5)
+    bn.eval()
+    y_eval = np.asarray(bn(jnp.asarray(x)))
+    running = (x - np.asarray(bn.mean[...])) / np.sqrt(np.asarray(bn.var[...]) + 1e-5)
+    np.testing.assert_allclose(y_eval, running * np.asarray(bn.scale[...]) + np.asarray(bn.bias[...]), rtol=1e-4, atol=1e-5)
