@@ -47,8 +47,8 @@ from omega_jax.sparse import (
 )
 from omega_jax.ssm import MambaLayer
 # PyTorch's default initialisers live in ssm.py, next to the Mamba layers that use them first.
-from omega_jax.ssm import _torch_default_bias_init as torch_bias_init
-from omega_jax.ssm import _torch_default_init as torch_kernel_init
+from omega_jax.ssm import torch_bias_init
+from omega_jax.ssm import torch_kernel_init
 
 __all__ = [
     "OccMambaConfig",

@@ -17,7 +17,7 @@ import numpy as np
 from flax import nnx
 
 # PyTorch's default initialisers, shared with the Mamba layers (one definition in the package).
-from omega_jax.ssm import _torch_default_init as torch_kernel_init
+from omega_jax.ssm import torch_kernel_init
 
 __all__ = [
     "VoxelList",

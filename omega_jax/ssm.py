@@ -44,6 +44,8 @@ __all__ = [
     "raster_order",
     "selective_scan",
     "selective_scan_ref",
+    "torch_bias_init",
+    "torch_kernel_init",
 ]
 
 ScanImpl = Literal["auto", "pallas", "full", "chunked", "chunked_sequential", "ref"]
@@ -289,12 +291,13 @@ def selective_scan_ref(
 # ----------------------------------------------------------------------------------------------
 
 
-def _torch_default_init():
+def torch_kernel_init():
     """PyTorch's default Linear/Conv weight init: U(+-1/sqrt(fan_in))."""
     return nnx.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
 
 
-def _torch_default_bias_init(fan_in: int):
+def torch_bias_init(fan_in: int):
+    """PyTorch's default Linear/Conv bias init: U(+-1/sqrt(fan_in))."""
     bound = 1.0 / math.sqrt(fan_in)
 
     def init(key, shape, dtype=jnp.float32):
@@ -338,13 +341,13 @@ class Mamba(nnx.Module):
         self.chunk_size = chunk_size
         self.scan_impl = scan_impl
         d_inner, rank = self.d_inner, self.dt_rank
-        linear = dict(use_bias=False, kernel_init=_torch_default_init(), dtype=dtype, param_dtype=jnp.float32)
+        linear = dict(use_bias=False, kernel_init=torch_kernel_init(), dtype=dtype, param_dtype=jnp.float32)
 
         self.in_proj = nnx.Linear(d_model, 2 * d_inner, rngs=rngs, **linear)
         self.conv1d = nnx.Conv(
             d_inner, d_inner, kernel_size=(d_conv,), feature_group_count=d_inner,
-            padding=((d_conv - 1, 0),), use_bias=True, kernel_init=_torch_default_init(),
-            bias_init=_torch_default_bias_init(d_conv), dtype=dtype, param_dtype=jnp.float32, rngs=rngs,
+            padding=((d_conv - 1, 0),), use_bias=True, kernel_init=torch_kernel_init(),
+            bias_init=torch_bias_init(d_conv), dtype=dtype, param_dtype=jnp.float32, rngs=rngs,
         )
         self.x_proj = nnx.Linear(d_inner, rank + 2 * d_state, rngs=rngs, **linear)
         dt_std = rank**-0.5 * dt_scale
@@ -439,8 +442,8 @@ class MambaLayer(nnx.Module):
         self.mamba = Mamba(channels, **mamba)
         self.mamba_reverse = Mamba(channels, **mamba) if scan_order == "bidirectional" else None
         self.proj = nnx.Linear(
-            channels, channels, use_bias=True, kernel_init=_torch_default_init(),
-            bias_init=_torch_default_bias_init(channels), dtype=dtype, param_dtype=jnp.float32, rngs=rngs,
+            channels, channels, use_bias=True, kernel_init=torch_kernel_init(),
+            bias_init=torch_bias_init(channels), dtype=dtype, param_dtype=jnp.float32, rngs=rngs,
         )
 
     def __call__(self, x):
