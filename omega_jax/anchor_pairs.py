@@ -13,8 +13,8 @@ onto the xy-plane; when its guide crossing I is airborne the point switches to a
 
 from __future__ import annotations
 
-import dataclasses
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 
@@ -34,8 +34,7 @@ __all__ = [
 _EPS = 1e-9
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@flax.struct.dataclass
 class PairSet:
     """Anchor pairs: p (N, K, 3) m, v (N, K, 3) unit, valid (N, K) bool, count (N,) pairs written."""
 
@@ -43,9 +42,6 @@ class PairSet:
     v: jax.Array
     valid: jax.Array
     count: jax.Array
-
-    def replace(self, **changes) -> PairSet:
-        return dataclasses.replace(self, **changes)
 
 
 def empty_pairs(num_points: int, slots: int) -> PairSet:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Protocol
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 import optax
@@ -83,8 +84,7 @@ class OptimizerConfig:
     check_samples: int = 1024
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@flax.struct.dataclass
 class Problem:
     """What the cost needs besides the variables: fixed rows ``base`` (N, 3), ``free`` (N,) and ``mask``
     (N,) rows, ``dt`` s, ``goal`` (3,) m, ``z_ground`` () m, and refine ``reference`` (N, 3) knots."""
@@ -97,12 +97,8 @@ class Problem:
     z_ground: jax.Array
     reference: jax.Array
 
-    def replace(self, **changes) -> Problem:
-        return dataclasses.replace(self, **changes)
 
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@flax.struct.dataclass
 class CostTerms:
     """Unweighted cost terms, each ()."""
 
@@ -294,8 +290,7 @@ def feasibility_ratio(q: jax.Array, mask: jax.Array, dt: jax.Array, v_max: float
 # ----------------------------------------------------------------------------------------------
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@flax.struct.dataclass
 class _Outer:
     x: jax.Array
     ground: jax.Array
@@ -307,12 +302,8 @@ class _Outer:
     iterations: jax.Array
     status: jax.Array
 
-    def replace(self, **changes) -> _Outer:
-        return dataclasses.replace(self, **changes)
 
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@flax.struct.dataclass
 class OptResult:
     """Optimised curve: control_points (N, 3) m, mask (N,), dt s, ground (N,) frozen-z points, success,
     collision_free, feasible, reached (end within goal_tolerance), terms (CostTerms), cost (weighted), iterations, rebounds, restarts."""

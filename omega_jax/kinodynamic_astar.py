@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -72,8 +73,7 @@ class KinoAstarConfig:
     newton_steps: int = 3
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@flax.struct.dataclass
 class KinoPath:
     """Search result. ``samples`` (G, 3) m: the path at G uniform times over ``duration`` s (padded with
     the goal when the search fails); ``cost``: edge costs + the shot's cost; ``status``: REACHED or NO_PATH;
@@ -139,8 +139,7 @@ def _shot(p0, v0, p1, v1, t, s):
     return a * s**3 + b * s**2 + v0 * s + p0
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@flax.struct.dataclass
 class _Search:
     pos: jax.Array  # (M, 3)
     vel: jax.Array  # (M, 3)
@@ -157,9 +156,6 @@ class _Search:
     shot_cost: jax.Array
     shot_air: jax.Array
     expansions: jax.Array
-
-    def replace(self, **changes) -> _Search:
-        return dataclasses.replace(self, **changes)
 
 
 def _hash_geometry(m: OccupancyMap, cfg: KinoAstarConfig):

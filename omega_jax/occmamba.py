@@ -27,6 +27,7 @@ import functools
 import math
 from typing import Callable, NamedTuple
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -223,8 +224,7 @@ def class_major_logits(head: jax.Array, num_classes: int) -> jax.Array:
 # ----------------------------------------------------------------------------------------------
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@flax.struct.dataclass
 class PointVoxels:
     """Per quantisation scale: each point's voxel index int32 (B, P, 3) and the voxel list of the occupied voxels."""
 

@@ -8,8 +8,8 @@ must therefore be free wherever it can drive. All functions are pure and shape-s
 
 from __future__ import annotations
 
-import dataclasses
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 
@@ -25,17 +25,13 @@ __all__ = [
 ]
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@flax.struct.dataclass
 class OccupancyMap:
     """An (inflated) occupancy grid. ``occupied``: (X, Y, Z) bool; ``origin``: (3,) m; ``resolution``: () m."""
 
     occupied: jax.Array
     origin: jax.Array
     resolution: jax.Array
-
-    def replace(self, **changes) -> OccupancyMap:
-        return dataclasses.replace(self, **changes)
 
 
 def inflate(occupied: jax.Array, resolution: jax.Array, radius: float, max_voxels: int) -> jax.Array:

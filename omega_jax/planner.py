@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 
@@ -97,8 +98,7 @@ class PlannerConfig:
         return dataclasses.replace(self.solver, v_max=self.v_max, a_max=self.a_max, ground_judge=self.ground_judge, kappa_max=self.kappa_max)
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@flax.struct.dataclass
 class PlanResult:
     """control_points (N, 3) m, mask (N,), dt s, success, status (see module doc), cost (weighted) and
     terms (CostTerms, unweighted), air (N,) airborne control points, duration s, air_time s (curve
@@ -129,8 +129,7 @@ class PlanResult:
 # ----------------------------------------------------------------------------------------------
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@flax.struct.dataclass
 class PairData:
     """Pairs and the guide polyline (L, 3) m they are built from."""
 

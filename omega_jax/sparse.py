@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -34,8 +35,7 @@ __all__ = [
 ]
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@flax.struct.dataclass
 class VoxelList:
     """Active voxels of a (X, Y, Z) grid, per sample, in fixed-capacity rows.
 
