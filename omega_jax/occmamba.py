@@ -16,8 +16,8 @@ auxiliary losses point_labels uint8 (B, P) in 0..19 (255 padding).
 Modes: ``model.train()`` (batch statistics, dropout; pass ``dropout_key``) and ``model.eval()`` (running
 statistics, no dropout), or ``nnx.view``. A pure step works on split state: ``graphdef, state = nnx.split(model)``,
 ``nnx.merge(graphdef, state)`` inside ``jax.jit``, ``nnx.state(model)`` back out (batch statistics change in train
-mode; under ``jax.grad`` merge with ``copy=True`` so that they can be written). ``init_model`` builds a model with
-one compiled initialisation, ``make_predict`` the jitted inference function.
+mode; under ``jax.grad`` merge with ``copy=True`` so that they can be written). ``models.init_model`` builds a model
+with one compiled initialisation, ``make_predict`` the jitted inference function.
 """
 
 from __future__ import annotations
@@ -67,7 +67,6 @@ __all__ = [
     "param_count",
     "param_counts",
     "make_predict",
-    "init_model",
 ]
 
 # Point-quantisation scales of the reference (scale 6 is computed there but never used, so it is left out).
@@ -676,24 +675,6 @@ class OccMamba(nnx.Module):
 # ----------------------------------------------------------------------------------------------
 # Parameter counts and inference
 # ----------------------------------------------------------------------------------------------
-
-
-def init_model(config: OccMambaConfig, seed: int | jax.Array = 0) -> OccMamba:
-    """``OccMamba(config, rngs=nnx.Rngs(seed))`` with the initialisers run as one jitted program.
-
-    Eager construction compiles every parameter shape's initialiser separately (about a minute for the tiny
-    preset on a CPU); one program compiles once and lands in the persistent compilation cache. seed: an int or a
-    PRNG key.
-    """
-    graphdef = nnx.graphdef(nnx.eval_shape(lambda: OccMamba(config, rngs=nnx.Rngs(0))))
-    key = jax.random.key(seed) if isinstance(seed, int) else seed
-    state = _init_state(config, key)
-    return nnx.merge(graphdef, state)
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def _init_state(config: OccMambaConfig, key: jax.Array) -> nnx.State:
-    return nnx.state(OccMamba(config, rngs=nnx.Rngs(key)))
 
 
 def param_count(module: nnx.Module) -> int:

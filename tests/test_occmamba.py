@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from omega_jax import data, kitti, losses, occmamba
+from omega_jax import data, kitti, models, occmamba
 
 GRID = (32, 32, 8)
 ORIGIN = (0.0, -3.2, -0.8)
@@ -215,15 +215,10 @@ def test_voxel_majority_label_matches_counter(voxelized):
 # ----------------------------------------------------------------------------------------------
 
 
-def _loss_inputs(out, batch):
-    completion = [(lg, losses.completion_target(batch[f"label_1_{f}"])) for lg, f in zip(out.completion, (2, 4, 8))]
-    return out.logits, batch["label"], out.semantic, completion
-
-
 @pytest.fixture(scope="module")
 def tiny():
     config = _tiny_config()
-    model = occmamba.init_model(config, seed=0)
+    model = models.init_model(models.MODELS['occmamba'], config, seed=0)
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
 
     @jax.jit
@@ -232,7 +227,7 @@ def tiny():
             model = nnx.merge(graphdef, params, rest, copy=True)
             out = model(batch["points"], batch["point_mask"], batch["occupancy"], batch["point_labels"], aux=True,
                         dropout_key=key)
-            total, _ = losses.occmamba_loss(*_loss_inputs(out, batch))
+            total, _ = models.occmamba_batch_loss(config, out, batch)
             return total, (out, nnx.state(model, nnx.BatchStat))
 
         return jax.value_and_grad(loss, has_aux=True)(params)
@@ -263,8 +258,8 @@ def test_tiny_train_step(tiny):
 
 
 def test_tiny_determinism(tiny):
-    again = nnx.state(occmamba.init_model(tiny["config"], seed=0), nnx.Param)
-    other = nnx.state(occmamba.init_model(tiny["config"], seed=1), nnx.Param)
+    again = nnx.state(models.init_model(models.MODELS['occmamba'], tiny["config"], seed=0), nnx.Param)
+    other = nnx.state(models.init_model(models.MODELS['occmamba'], tiny["config"], seed=1), nnx.Param)
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(tiny["params"]), jax.tree.leaves(again)))
     assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(tiny["params"]), jax.tree.leaves(other)))
     (loss, _), grads = tiny["step"](tiny["params"], tiny["rest"], tiny["batch"], jax.random.key(1))
