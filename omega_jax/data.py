@@ -42,22 +42,45 @@ VOXEL_SIZE = 0.2
 class DataConfig:
     """Grid, point cap, crop and label pyramid of the pipeline.
 
-    origin: metres, the grid's lower corner in the LiDAR frame (v1.0 data such as the mini sample needs
-    z = -2.2, see its README). max_points: the point cap after cropping (real scans keep 52k-59k points).
-    crop_margin: metres kept clear of every face of the box, as SSC-RS does. scales: label pyramid factors.
+    origin: metres, the lower corner of the files' grid in the LiDAR frame (v1.0 data such as the mini sample
+    needs z = -2.2, see its README); grid_shape: the files' grid. crop_offset / crop_shape: voxels, a sub-box of
+    that grid that samples are cut to (None: the whole grid); the offset must be a multiple of the largest
+    pyramid scale so that the coarse labels stay aligned. max_points: the point cap after cropping (real scans
+    keep 52k-59k points). crop_margin: metres kept clear of every face of the box, as SSC-RS does. scales:
+    label pyramid factors.
     """
 
     origin: tuple[float, float, float] = KITTI_ORIGIN
     voxel_size: float = VOXEL_SIZE
     grid_shape: tuple[int, int, int] = kitti.GRID_SHAPE
+    crop_offset: tuple[int, int, int] = (0, 0, 0)
+    crop_shape: tuple[int, int, int] | None = None
     max_points: int = 100_000
     crop_margin: float = 1e-4
     scales: tuple[int, ...] = (2, 4, 8)
 
+    def __post_init__(self):
+        lo, shape = np.asarray(self.crop_offset), np.asarray(self.box_shape)
+        if (lo < 0).any() or (lo + shape > np.asarray(self.grid_shape)).any():
+            raise ValueError(f"DataConfig: crop_offset {self.crop_offset} + crop_shape {self.box_shape} leaves the "
+                             f"grid {self.grid_shape}")
+        if self.scales and (lo % max(self.scales)).any():
+            raise ValueError(f"DataConfig: crop_offset {self.crop_offset} must be a multiple of {max(self.scales)}")
+
+    @property
+    def box_shape(self) -> tuple[int, int, int]:
+        """voxels: the samples' grid (the crop, else the files' grid)."""
+        return tuple(self.crop_shape) if self.crop_shape is not None else tuple(self.grid_shape)
+
+    @property
+    def box_origin(self) -> tuple[float, float, float]:
+        """metres: the samples' lower corner."""
+        return tuple(float(o + self.voxel_size * k) for o, k in zip(self.origin, self.crop_offset))
+
     @property
     def upper(self) -> np.ndarray:
-        """float64 (3,): metres, the grid's upper corner."""
-        return np.asarray(self.origin) + self.voxel_size * np.asarray(self.grid_shape)
+        """float64 (3,): metres, the samples' upper corner."""
+        return np.asarray(self.box_origin) + self.voxel_size * np.asarray(self.box_shape)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,7 +136,7 @@ def index_split(
 def crop_mask(points: np.ndarray, config: DataConfig = DataConfig()) -> np.ndarray:
     """bool (N,): points strictly inside the grid box shrunk by ``crop_margin`` on every face (SSC-RS)."""
     xyz = np.asarray(points)[:, :3]
-    lo = np.asarray(config.origin) + config.crop_margin
+    lo = np.asarray(config.box_origin) + config.crop_margin
     hi = config.upper - config.crop_margin
     return ((xyz > lo) & (xyz < hi)).all(axis=1)
 
@@ -124,8 +147,8 @@ def voxel_indices(points: np.ndarray, scale: float = 1.0, config: DataConfig = D
     Meant for cropped points; indices of points outside the box fall outside the grid.
     """
     xyz = np.asarray(points, np.float64)[:, :3]
-    lo, hi = np.asarray(config.origin), config.upper
-    cells = np.floor(np.asarray(config.grid_shape) / scale)
+    lo, hi = np.asarray(config.box_origin), config.upper
+    cells = np.floor(np.asarray(config.box_shape) / scale)
     return np.floor((xyz - lo) / (hi - lo) * cells).astype(np.int32)
 
 
@@ -146,11 +169,16 @@ def voxelize_points(
     return grid
 
 
+def _cut(config: DataConfig, grid: np.ndarray) -> np.ndarray:
+    """The crop box of a files'-grid array (a view)."""
+    return grid[tuple(slice(o, o + n) for o, n in zip(config.crop_offset, config.box_shape))]
+
+
 def load_sample(frame: Frame, label_config: kitti.LabelConfig, config: DataConfig = DataConfig()) -> dict[str, np.ndarray]:
     """Reads one frame into fixed-shape arrays.
 
-    points float32 (P, 4) cropped and zero-padded to P = max_points, point_mask bool (P,); occupancy uint8
-    (X, Y, Z) from ``voxels/*.bin``; sequence, frame int32 scalars. Off the test split also point_labels uint8
+    points float32 (P, 4) cropped to the box and zero-padded to P = max_points, point_mask bool (P,); occupancy
+    uint8 (X, Y, Z) from ``voxels/*.bin``, cut to ``config.box_shape``; sequence, frame int32 scalars. Off the test split also point_labels uint8
     (P,) in 0..19 (padding 255), label uint8 (X, Y, Z) in 0..19 with ignored and invalid voxels 255, and
     label_1_{f} uint8 (X/f, Y/f, Z/f) for each pyramid factor f.
     """
@@ -165,7 +193,7 @@ def load_sample(frame: Frame, label_config: kitti.LabelConfig, config: DataConfi
     sample = {
         "points": np.zeros((cap, 4), np.float32),
         "point_mask": np.arange(cap) < count,
-        "occupancy": kitti.read_voxel_mask(frame.occupancy).astype(np.uint8),
+        "occupancy": _cut(config, kitti.read_voxel_mask(frame.occupancy)).astype(np.uint8),
         "sequence": np.int32(frame.sequence),
         "frame": np.int32(frame.frame),
     }
@@ -177,7 +205,7 @@ def load_sample(frame: Frame, label_config: kitti.LabelConfig, config: DataConfi
     sample["point_labels"][:count] = label_config.to_learning(semantic[keep], source=str(frame.point_labels))
     label = label_config.to_completion(kitti.read_voxel_labels(frame.voxel_labels), source=str(frame.voxel_labels))
     label[kitti.read_voxel_mask(frame.invalid)] = kitti.IGNORE
-    sample["label"] = label
+    sample["label"] = label = np.ascontiguousarray(_cut(config, label))
     for factor, level in kitti.label_pyramid(label, config.scales).items():
         sample[f"label_1_{factor}"] = level
     return sample
@@ -190,7 +218,7 @@ def flip_sample(sample: dict[str, np.ndarray], flip_x: bool, flip_y: bool, confi
         return dict(sample)
     out = {k: np.flip(v, axes).copy() if v.ndim == 3 else v for k, v in sample.items()}
     points = sample["points"].copy()
-    mirror = np.asarray(config.origin) + config.upper
+    mirror = np.asarray(config.box_origin) + config.upper
     for axis in axes:
         points[:, axis] = np.where(sample["point_mask"], mirror[axis] - points[:, axis], 0.0)
     out["points"] = points

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from omega_jax import losses, occmamba
+from omega_jax import lmscnet, losses, occmamba, sconet
 
 __all__ = ["ModelSpec", "MODELS", "get_spec", "make_config", "init_model", "param_count", "logits_to_ids", "occmamba_batch_loss"]
 
@@ -57,6 +57,8 @@ def _ssc_rs_tiny(**overrides) -> occmamba.OccMambaConfig:
 MODELS: dict[str, ModelSpec] = {
     "occmamba": ModelSpec("occmamba", occmamba.OccMamba, occmamba.PRESETS, occmamba_batch_loss),
     "ssc_rs": ModelSpec("ssc_rs", occmamba.OccMamba, {"paper": _ssc_rs, "tiny": _ssc_rs_tiny}, occmamba_batch_loss),
+    "lmscnet": ModelSpec("lmscnet", lmscnet.LMSCNet, lmscnet.PRESETS, lmscnet.loss),
+    "sconet": ModelSpec("sconet", sconet.SCONet, sconet.PRESETS, sconet.loss),
 }
 
 

@@ -146,6 +146,29 @@ def test_sample_contents(root, config):
         data.load_sample(frame, config, data.DataConfig(max_points=1000))
 
 
+def test_crop_is_the_sub_box_of_the_full_sample(root, config):
+    frame = data.index_split(root, "valid", config)[0]
+    full = data.load_sample(frame, config)
+    crop = data.DataConfig(crop_offset=(16, 64, 8), crop_shape=(64, 128, 16))
+    sample = data.load_sample(frame, config, crop)
+    box = (slice(16, 80), slice(64, 192), slice(8, 24))
+    for key in ("occupancy", "label"):
+        np.testing.assert_array_equal(sample[key], full[key][box])
+    for f in (2, 4, 8):  # the coarse labels of the crop are the crop of the coarse labels (aligned offsets)
+        np.testing.assert_array_equal(sample[f"label_1_{f}"], full[f"label_1_{f}"][tuple(slice(b.start // f, b.stop // f) for b in box)])
+    np.testing.assert_allclose(crop.box_origin, (3.2, -12.8, -0.4))
+    pts, n = full["points"][full["point_mask"]], int(sample["point_mask"].sum())
+    inside = ((pts[:, :3] > np.asarray(crop.box_origin) + 1e-4) & (pts[:, :3] < crop.upper - 1e-4)).all(1)
+    assert 0 < n == inside.sum() < len(pts)
+    np.testing.assert_array_equal(sample["points"][:n], pts[inside])
+    flipped = data.flip_sample(sample, True, False, crop)  # the mirror is the crop box's
+    assert (flipped["points"][:n, 0] > crop.box_origin[0]).all() and (flipped["points"][:n, 0] < crop.upper[0]).all()
+    with pytest.raises(ValueError, match="must be a multiple of 8"):
+        data.DataConfig(crop_offset=(4, 0, 0), crop_shape=(64, 64, 16))
+    with pytest.raises(ValueError, match="leaves the grid"):
+        data.DataConfig(crop_offset=(224, 0, 0), crop_shape=(64, 64, 16))
+
+
 def test_bad_inputs_name_the_file(root, config, tmp_path):
     frame = data.index_split(root, "valid", config)[0]
     labels = tmp_path / "bad.label"
