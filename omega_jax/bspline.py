@@ -14,6 +14,7 @@ import numpy as np
 
 __all__ = [
     "BASIS",
+    "boundary_control_points",
     "derivative_control_points",
     "duration",
     "evaluate_bspline",
@@ -66,42 +67,45 @@ def derivative_control_points(control_points: jax.Array, dt: jax.Array):
     return vel, acc, jerk
 
 
+def boundary_control_points(p: jax.Array, v: jax.Array, a: jax.Array, dt: jax.Array) -> jax.Array:
+    """The three control points (3, 3) whose curve has position p, velocity v and acceleration a at their
+    middle knot: Q_mid = p - a dt^2 / 6, Q_mid -+ v dt + a dt^2 / 2 (inverting p = (Q0 + 4Q1 + Q2) / 6,
+    v = (Q2 - Q0) / 2dt, a = (Q0 - 2Q1 + Q2) / dt^2). At rest all three equal p bit for bit."""
+    mid = p - a * dt**2 / 6.0
+    return jnp.stack([mid - v * dt + 0.5 * a * dt**2, mid, mid + v * dt + 0.5 * a * dt**2])
+
+
 def fit_bspline(samples: jax.Array, num_samples: jax.Array, dt: jax.Array, boundary: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Least-squares uniform B-spline through samples, EGO's ``parameterizeToBspline``.
+    """Uniform B-spline through samples with an exact start and end state (EGO's ``parameterizeToBspline``
+    with its boundary rows made hard constraints).
 
     samples (N-2, 3) m at times 0, dt, 2 dt, ... (the first ``num_samples`` rows are used, 4 <= it <= N-2);
     boundary (4, 3): start velocity, end velocity (m/s), start acceleration, end acceleration (m/s^2).
-    Returns control points (N, 3) (padding rows repeat the last valid one) and mask (N,).
-    The derivative rows are scaled by dt and dt^2 so every row is O(metres): the float32 normal
-    equations stay well conditioned, and the fit is exact whenever the data are consistent.
+    The first and last three control points follow in closed form from the first/last sample and the
+    boundary derivatives (``boundary_control_points``); the others are the least-squares fit of the
+    interior samples. Exact boundary rows matter: EGO's soft rows leave float32 noise of ~1e-4 m
+    between the coincident points of a start at rest, and the ground curvature cost reads that noise
+    as a sharp turn. Returns control points (N, 3) (padding rows repeat the last valid one), mask (N,).
     """
     m_max = samples.shape[0]
     size = m_max + 2
     n = num_samples + 2
+    idx = jnp.arange(size)
+    head = boundary_control_points(samples[0], boundary[0], boundary[2], dt)
+    tail = boundary_control_points(samples[num_samples - 1], boundary[1], boundary[3], dt)
+    from_end = idx - (n - 3)
+    known = (idx < 3) | (from_end >= 0)
+    q_known = jnp.where((idx < 3)[:, None], head[jnp.clip(idx, 0, 2)], tail[jnp.clip(from_end, 0, 2)]).astype(samples.dtype)
     rows = jnp.arange(m_max)
-    pos_rows = jnp.zeros((m_max, size)).at[rows[:, None], rows[:, None] + jnp.arange(3)].set(jnp.array([1.0, 4.0, 1.0]) / 6.0)
-    # Padding rows pin the unused control points to the last sample.
-    pad_rows = jax.nn.one_hot(rows + 2, size)
-    used = rows < num_samples
-    a_pos = jnp.where(used[:, None], pos_rows, pad_rows)
-    last = samples[num_samples - 1]
-    b_pos = jnp.where(used[:, None], samples, last)
-    start = jnp.arange(size)
-    end = start - (n - 3)
-    vel_row = jnp.array([-0.5, 0.0, 0.5])
-    acc_row = jnp.array([1.0, -2.0, 1.0])
-
-    def stencil(offsets, weights):
-        return jnp.sum(jnp.where(offsets[None, :] == jnp.arange(3)[:, None], weights[:, None], 0.0), axis=0)
-
-    a_der = jnp.stack([stencil(start, vel_row), stencil(end, vel_row), stencil(start, acc_row), stencil(end, acc_row)])
-    b_der = boundary * jnp.array([dt, dt, dt**2, dt**2])[:, None]
-    a = jnp.concatenate([a_pos, a_der]).astype(samples.dtype)
-    b = jnp.concatenate([b_pos, b_der]).astype(samples.dtype)
-    q = jnp.linalg.solve(a.T @ a, a.T @ b)
-    mask = jnp.arange(size) < n
-    q = jnp.where(mask[:, None], q, q[n - 1])
-    return q, mask
+    a = jnp.zeros((m_max, size), samples.dtype).at[rows[:, None], rows[:, None] + jnp.arange(3)].set(jnp.array([1.0, 4.0, 1.0]) / 6.0)
+    a = jnp.where((rows < num_samples)[:, None], a, 0.0)
+    # Normal equations of the free rows, known rows moved to the right-hand side; the identity on the
+    # known rows only keeps the matrix invertible (it is block diagonal), their values are set after.
+    a_free = jnp.where(known[None, :], 0.0, a)
+    rhs = samples - jnp.where(known[None, :], a, 0.0) @ q_known
+    lhs = a_free.T @ a_free + jnp.diag(known.astype(samples.dtype))
+    q = jnp.where(known[:, None], q_known, jnp.linalg.solve(lhs, a_free.T @ rhs))
+    return q, idx < n
 
 
 def retime_bspline(control_points: jax.Array, mask: jax.Array, dt: jax.Array, ratio: jax.Array, start_vel: jax.Array, start_acc: jax.Array):

@@ -1,4 +1,4 @@
-"""Uniform cubic B-spline: evaluation against scipy's BSpline, least-squares fit, re-timing."""
+"""Uniform cubic B-spline: evaluation against scipy's BSpline, least-squares fit with exact boundary states, re-timing."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -41,6 +41,31 @@ def test_fit_reproduces_samples_and_boundary_derivatives():
     np.testing.assert_allclose(pos, traj, atol=2e-3)
     np.testing.assert_allclose(np.stack([vel[0], vel[-1], acc[0], acc[-1]]), boundary, atol=2e-2)
     np.testing.assert_allclose(q[13:], np.broadcast_to(q[12], (3, 3)))
+
+
+def test_fit_boundary_states_are_exact_and_interior_is_least_squares():
+    rng = np.random.default_rng(1)
+    n_s, dt = 9, 0.3
+    samples = np.zeros((N - 2, 3), np.float32)
+    samples[:n_s] = np.cumsum(rng.normal(size=(n_s, 3)), 0)  # noisy: no spline passes through them
+    boundary = rng.normal(size=(4, 3)).astype(np.float32)
+    q, mask = fit_bspline(jnp.asarray(samples), n_s, dt, jnp.asarray(boundary))
+    end = (n_s - 1) * dt
+    pos, vel, acc = evaluate_bspline(q, mask, dt, jnp.asarray([0.0, end], jnp.float32))
+    np.testing.assert_allclose(pos, samples[[0, n_s - 1]], atol=1e-5)
+    np.testing.assert_allclose(vel, boundary[:2], atol=1e-4)
+    np.testing.assert_allclose(acc, boundary[2:], atol=1e-3)
+    # Interior rows minimise the squared sample error: its gradient in each of them vanishes.
+    q64 = np.asarray(q, np.float64)[: n_s + 2]
+    knots = (q64[:-2] + 4 * q64[1:-1] + q64[2:]) / 6.0
+    err = knots - samples[:n_s]
+    grad = np.zeros_like(q64)
+    for w, shift in ((1 / 6, 0), (4 / 6, 1), (1 / 6, 2)):
+        grad[shift : shift + n_s] += w * err
+    np.testing.assert_allclose(grad[3:-3], 0.0, atol=1e-5)
+    # At rest the three boundary points coincide bit for bit (no spurious turn for the curvature cost).
+    q_rest, _ = fit_bspline(jnp.asarray(samples), n_s, dt, jnp.zeros((4, 3)))
+    assert np.all(q_rest[:3] == q_rest[0]) and np.all(q_rest[n_s - 1 : n_s + 2] == samples[n_s - 1])
 
 
 def test_retime_scales_derivatives_and_keeps_start_state():
