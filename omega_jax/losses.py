@@ -72,16 +72,62 @@ def weighted_cross_entropy(
     return jnp.where(total > 0, (wi * nll).sum() / jnp.where(total > 0, total, 1.0), 0.0)
 
 
-def _lovasz_class(errors: jax.Array, fg: jax.Array) -> jax.Array:
-    """Lovasz extension of the Jaccard loss for one class: errors, fg float (N,)."""
-    neg_sorted, fg_sorted = jax.lax.sort((-errors, fg), num_keys=1)
-    fg_sorted = jax.lax.stop_gradient(fg_sorted)
-    gts = fg_sorted.sum()
-    intersection = gts - jnp.cumsum(fg_sorted)
-    union = gts + jnp.cumsum(1.0 - fg_sorted)
-    jaccard = 1.0 - intersection / union
-    grad = jnp.concatenate([jaccard[:1], jaccard[1:] - jaccard[:-1]])
-    return jnp.dot(-neg_sorted, grad)
+def _packed_keys(errors: jax.Array, fg: jax.Array) -> jax.Array:
+    """Integer sort keys of non-negative errors, descending, with the foreground bit in the lowest bit.
+
+    Non-negative floats order like their bit patterns, so one single-operand integer sort (several times faster
+    than a key-value sort, on CPU and GPU) gives both the order and, from the low bit, the sorted foreground. The
+    error loses its last mantissa bit (a relative 1e-7 in float32).
+    """
+    itype = jnp.int64 if errors.dtype == jnp.float64 else jnp.int32
+    bits = jax.lax.bitcast_convert_type(errors, itype)
+    return -((bits & ~itype(1)) | fg.astype(itype))
+
+
+def _unpack(keys: jax.Array, dtype) -> tuple[jax.Array, jax.Array]:
+    bits = -keys
+    fg = (bits & 1).astype(dtype)
+    return jax.lax.bitcast_convert_type(bits & ~bits.dtype.type(1), dtype), fg
+
+
+def _jaccard_curve(fg_sorted: jax.Array) -> jax.Array:
+    """Jaccard loss of the top-k prefixes, k = 1..N, of foreground flags sorted by descending error (rows)."""
+    gts = fg_sorted.sum(axis=-1, keepdims=True)
+    intersection = gts - jnp.cumsum(fg_sorted, axis=-1)
+    union = gts + jnp.cumsum(1.0 - fg_sorted, axis=-1)
+    return 1.0 - intersection / union
+
+
+@jax.custom_vjp
+def _lovasz_rows(errors: jax.Array, fg: jax.Array) -> jax.Array:
+    """Lovasz extension of the Jaccard loss per row: errors >= 0, fg in {0, 1}, float (C, N) -> (C,)."""
+    sorted_errors, fg_sorted = _unpack(jnp.sort(_packed_keys(errors, fg), axis=-1), errors.dtype)
+    jaccard = _jaccard_curve(fg_sorted)
+    return (sorted_errors * jnp.diff(jaccard, axis=-1, prepend=0.0)).sum(axis=-1)
+
+
+def _lovasz_rows_fwd(errors, fg):
+    keys = _packed_keys(errors, fg)
+    sorted_keys = jnp.sort(keys, axis=-1)
+    sorted_errors, fg_sorted = _unpack(sorted_keys, errors.dtype)
+    jaccard = _jaccard_curve(fg_sorted)
+    loss = (sorted_errors * jnp.diff(jaccard, axis=-1, prepend=0.0)).sum(axis=-1)
+    return loss, (keys, sorted_keys, jaccard)
+
+
+def _lovasz_rows_bwd(residuals, g):
+    # d loss / d error of the element at sorted position k is jaccard[k] - jaccard[k-1]. Elements with equal
+    # keys share their block's mean, a convex combination of the per-order gradients and so a valid subgradient
+    # (the reference breaks ties in an arbitrary order); the ranks come from binary search, not a second sort.
+    keys, sorted_keys, jaccard = residuals
+    padded = jnp.concatenate([jnp.zeros_like(jaccard[:, :1]), jaccard], axis=-1)
+    search = jax.vmap(lambda a, v, side: jnp.searchsorted(a, v, side=side), in_axes=(0, 0, None))
+    lo, hi = search(sorted_keys, keys, "left"), search(sorted_keys, keys, "right")
+    block = jnp.take_along_axis(padded, hi, axis=-1) - jnp.take_along_axis(padded, lo, axis=-1)
+    return g[:, None] * block / (hi - lo).astype(jaccard.dtype), None
+
+
+_lovasz_rows.defvjp(_lovasz_rows_fwd, _lovasz_rows_bwd)
 
 
 @functools.partial(jax.jit, static_argnames="ignore_index")
@@ -98,7 +144,7 @@ def lovasz_softmax(probs: jax.Array, target: jax.Array, ignore_index: int = IGNO
     fg = (target[None, :] == jnp.arange(num_classes)[:, None]) & valid[None, :]
     fg = fg.astype(probs.dtype)
     errors = jnp.where(valid[None, :], jnp.abs(fg - probs.T), 0.0)
-    losses = jax.lax.map(lambda ef: _lovasz_class(*ef), (errors, fg))
+    losses = _lovasz_rows(errors, jax.lax.stop_gradient(fg))
     present = fg.sum(axis=1) > 0
     count = present.sum()
     return jnp.where(count > 0, jnp.where(present, losses, 0.0).sum() / jnp.maximum(count, 1), 0.0)
