@@ -1,0 +1,467 @@
+"""Closed-loop OMEGA: LiDAR -> local map (+ predicted occupancy) -> replanning -> control + MJX physics, scored.
+
+One jitted ``lax.scan`` over sensor ticks advances a batch of worlds (one :class:`WorldState` per world, leading
+axis W). Each tick (``sensor_steps`` physics steps, 0.1 s by default, the LiDAR's 10 Hz):
+
+1. sense: LiDAR scan; returns below ``ground_cut`` are the floor (height-based ground removal) and only clear
+   free space; the robot-centred local map is re-centred and integrated;
+2. perceive, every ``perception_every`` ticks when enabled: the whole cloud in the network's grid
+   (:mod:`omega_jax.perception`), predicted obstacles fused by ``local_map.mark_predicted``;
+3. replan, every ``replan_every`` ticks and whenever the next ``safety_time`` seconds of the current trajectory
+   cross the inflated map: AGR-Planner or the ESDF baseline from the robot's state to a local target
+   ``horizon`` metres toward the goal (moved to a free spot when that is occupied); a failed plan keeps the old
+   trajectory, or stops the robot where it is if the old one is unsafe;
+4. ``sensor_steps`` steps of control and physics (:func:`omega_jax.sim.step`) tracking the trajectory;
+5. scoring: success (within ``goal_radius`` of the goal), collision, numerical failure (non-finite physics) or
+   timeout; a world with an outcome is frozen, so its energy, path length and air time stop there.
+
+Batching: the per-world phases are vmapped, except the planner, which runs through ``lax.map`` with
+``plan_batch`` worlds at a time (1 = one world after another: under vmap every ``while_loop`` of the planner runs
+until its slowest lane and both sides of every ``cond`` execute, which makes batches slower than single plans on a
+CPU; on a GPU pass the batch size). Inside ``lax.map`` a world that needs no replan skips the planner entirely.
+Schedules (perception, periodic replanning) depend only on the tick counter, so they are real branches.
+
+The planner sees the local map with its z origin set so that the centre of its layer 0 is the wheels' driving
+height (``occupancy_map`` convention): with the map floor at z = 0 and 0.1 m voxels that shifts the voxel contents
+up by 0.05 m, well inside the robot-radius inflation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from omega_jax import control, local_map, occupancy_map, perception, planner, planner_esdf, raycast, sim, sim_export
+from omega_jax import worlds
+
+OUTCOMES = ("running", "success", "collision", "timeout", "numerical")
+RUNNING, SUCCESS, COLLISION, TIMEOUT, NUMERICAL = range(len(OUTCOMES))
+PLANNERS = {"agr": planner.plan, "esdf": planner_esdf.plan_esdf}
+
+# 360-degree LiDAR of the loop, mounted where the export's sensor sits (perception's training data).
+LIDAR = raycast.Lidar(n_azimuth=180, n_elevation=16, elevation_deg=(-15.0, 15.0), max_range=10.0,
+                      offset=sim_export.LIDAR_OFFSET)
+# 6.4 x 6.4 x 3.2 m around the robot at 0.1 m, floor at z = 0: high enough to fly over the 2 m walls.
+MAP = local_map.MapConfig(shape=(64, 64, 32), resolution=0.1, z_min=0.0, max_range=5.0)
+# The hull sphere (0.25 m) as the inflation radius: 3 voxels of 0.1 m.
+PLANNER = planner.PlannerConfig(robot_radius=0.25, max_inflation_voxels=3)
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """Everything static about a closed-loop run (hashable). Times in s, lengths in m.
+
+    sensor_steps: physics steps per tick (the LiDAR period); perception_every / replan_every: ticks between
+    network runs / periodic replans; chunk_ticks: ticks per jitted call (the progress granularity).
+    plan_batch: worlds per planner call inside the loop (1: one at a time; 0: all worlds in one vmap).
+    """
+
+    sim: sim.SimConfig = sim.SimConfig(world=worlds.world_config("toy"))
+    lidar: raycast.Lidar = LIDAR
+    map: local_map.MapConfig = MAP
+    planner: planner.PlannerConfig = PLANNER
+    planner_kind: str = "agr"
+    sensor_steps: int = 20
+    perception_every: int = 5
+    replan_every: int = 10
+    horizon: float = 2.5
+    goal_radius: float = 0.5
+    time_limit: float = 40.0
+    safety_time: float = 1.0
+    safety_samples: int = 12
+    ground_cut: float = 0.05
+    plan_batch: int = 1
+    chunk_ticks: int = 20
+
+    def __post_init__(self):
+        if self.planner_kind not in PLANNERS:
+            raise ValueError(f"planner_kind {self.planner_kind!r} not in {sorted(PLANNERS)}")
+        for name in ("sensor_steps", "perception_every", "replan_every", "safety_samples", "chunk_ticks"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.plan_batch < 0:
+            raise ValueError(f"plan_batch must be >= 0 (0 = all worlds at once), got {self.plan_batch}")
+        for name in ("horizon", "goal_radius", "time_limit", "safety_time"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        reach = self.horizon + self.planner.robot_radius
+        if reach >= min(self.map.extent[:2]) / 2:
+            raise ValueError(f"horizon {self.horizon} m (+ robot radius) must stay inside the local map's half extent "
+                             f"{min(self.map.extent[:2]) / 2} m")
+
+    @property
+    def tick_dt(self) -> float:
+        return self.sensor_steps * self.sim.dt
+
+    @property
+    def num_ticks(self) -> int:
+        """Ticks until the time limit."""
+        return math.ceil(self.time_limit / self.tick_dt - 1e-9)
+
+
+@flax.struct.dataclass
+class PlanProblem:
+    """A planner call's inputs: occupancy (X, Y, Z) bool (raw, not inflated), origin (3,) m, start_pos, start_vel,
+    start_acc, goal (3,) m, m/s, m/s^2."""
+
+    occupancy: jax.Array
+    origin: jax.Array
+    start_pos: jax.Array
+    start_vel: jax.Array
+    start_acc: jax.Array
+    goal: jax.Array
+
+
+@flax.struct.dataclass
+class WorldState:
+    """One world of the loop. sim: physics; map: local map; spline: the trajectory tracked, started at plan_t0 (s);
+    outcome: an :data:`OUTCOMES` code and t_end (s) when it was decided (the moving time of a success);
+    path_length (m), air_time (s); counters: replans (planner calls), plan_failures, nan_plans (non-finite
+    planner output), failure_streak (failed plans since the last success), unsafe (ticks whose trajectory crossed the map), stops (emergency stops), perceptions
+    (network runs), nan_perceptions (non-finite logits); problem: the last planner call's inputs."""
+
+    sim: sim.SimState
+    map: local_map.LocalMap
+    spline: control.Spline
+    plan_t0: jax.Array
+    outcome: jax.Array
+    t_end: jax.Array
+    path_length: jax.Array
+    air_time: jax.Array
+    replans: jax.Array
+    plan_failures: jax.Array
+    failure_streak: jax.Array
+    nan_plans: jax.Array
+    unsafe: jax.Array
+    stops: jax.Array
+    perceptions: jax.Array
+    nan_perceptions: jax.Array
+    problem: PlanProblem
+
+
+@flax.struct.dataclass
+class Trace:
+    """Per tick of a run (leading axes ticks, W): robot pos (3,) m, airborne () bool, outcome () code."""
+
+    pos: jax.Array
+    airborne: jax.Array
+    outcome: jax.Array
+
+
+def _zeros_i() -> jax.Array:
+    return jnp.asarray(0, jnp.int32)
+
+
+def hold_spline(cfg: LoopConfig, pos: jax.Array, ground: jax.Array) -> control.Spline:
+    """A trajectory that stays at ``pos`` (3,), on the ground or hovering."""
+    n = cfg.planner.num_ctrl
+    return control.Spline(jnp.broadcast_to(pos, (n, 3)).astype(jnp.float32), jnp.asarray(0.5, jnp.float32),
+                          jnp.full(n - 3, ground))
+
+
+def spline_from_plan(res: planner.PlanResult) -> control.Spline:
+    """The controller's spline of a plan: padding rows repeat the last valid control point (the end at rest); a
+    segment is driven on the ground when none of its four control points is airborne."""
+    n = res.control_points.shape[0]
+    last = jnp.sum(res.mask.astype(jnp.int32)) - 1
+    rows = jnp.minimum(jnp.arange(n), last)
+    air = res.air[rows]
+    ground = ~jnp.any(jnp.stack([air[i : i + n - 3] for i in range(4)]), axis=0)
+    return control.Spline(res.control_points[rows], res.dt, ground)
+
+
+def init_world(cfg: LoopConfig, s: sim.Sim, layout: worlds.Layout) -> WorldState:
+    """A world at rest at its start with an empty map and a hold trajectory (the first tick plans)."""
+    state = sim.reset(s, layout)
+    start = layout.start
+    zero = jnp.asarray(0.0, jnp.float32)
+    m = local_map.empty_map(cfg.map, start.at[2].set(0.0))
+    problem = PlanProblem(jnp.zeros(cfg.map.shape, bool), m.origin, start, jnp.zeros(3), jnp.zeros(3), start)
+    i = _zeros_i()
+    return WorldState(state, m, hold_spline(cfg, start, jnp.asarray(True)), zero, i, zero, zero, zero,
+                      i, i, i, i, i, i, i, i, problem)
+
+
+def planner_grid(cfg: LoopConfig, m: local_map.LocalMap) -> tuple[jax.Array, jax.Array]:
+    """The planner's raw occupancy (X, Y, Z) bool and origin (3,) m of a local map (see the module doc)."""
+    z0 = cfg.sim.robot.wheel_radius - cfg.map.resolution / 2
+    return local_map.occupied(m), m.origin.at[2].set(z0)
+
+
+def _inflated(cfg: LoopConfig, occupancy: jax.Array, origin: jax.Array) -> occupancy_map.OccupancyMap:
+    p = cfg.planner
+    return occupancy_map.make_map(occupancy, origin, cfg.map.resolution, p.robot_radius, p.max_inflation_voxels)
+
+
+def local_target(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array, goal: jax.Array,
+                 skip: jax.Array) -> jax.Array:
+    """(3,) the planner's goal: the goal when within ``horizon``, else the point ``horizon`` toward it on the
+    ground; if that is occupied, a free candidate nearer, beside it or above it (ground first). ``skip`` (int)
+    passes over that many free candidates (modulo their number): after failed plans the next attempt aims
+    elsewhere, as EGO-Planner's random waypoint after failures does."""
+    d = (goal - pos)[:2]
+    dist = jnp.linalg.norm(d)
+    ahead = d / jnp.maximum(dist, 1e-6)
+    side = jnp.array([-ahead[1], ahead[0]])
+    reach = jnp.minimum(dist, cfg.horizon)
+    floor = occupancy_map.floor_height(om)
+    top = om.origin[2] + (cfg.map.shape[2] - cfg.planner.max_inflation_voxels - 1) * cfg.map.resolution
+    along = jnp.array([1.0, 0.75, 0.5])
+    lateral = jnp.array([0.0, 0.6, -0.6, 1.2, -1.2])
+    heights = jnp.array([0.0, 1.2, 2.4])
+    a, l, h = (x.ravel() for x in jnp.meshgrid(along, lateral, heights, indexing="ij"))
+    order = jnp.argsort(h * 100 + jnp.arange(h.shape[0]), stable=True)  # every ground candidate before any aerial
+    a, l, h = a[order], l[order], h[order]
+    xy = pos[:2] + (a * reach)[:, None] * ahead + l[:, None] * side
+    cand = jnp.concatenate([xy, jnp.minimum(floor + h, top)[:, None]], -1)
+    cand = jnp.concatenate([jnp.concatenate([goal[:2], floor[None]])[None], cand])
+    ok = ~occupancy_map.is_occupied(om, cand)
+    ok = ok.at[0].set(ok[0] & (dist <= cfg.horizon))
+    rank = jnp.cumsum(ok) - 1  # index of each free candidate among the free ones
+    pick = ok & (rank == skip % jnp.maximum(jnp.sum(ok), 1))
+    return jnp.where(jnp.any(ok), cand[jnp.argmax(pick)], cand[1])
+
+
+def trajectory_unsafe(cfg: LoopConfig, om: occupancy_map.OccupancyMap, spline: control.Spline, t: jax.Array) -> jax.Array:
+    """Whether the next ``safety_time`` seconds of ``spline`` (at spline time t) cross the inflated map."""
+    ts = t + jnp.linspace(0.0, cfg.safety_time, cfg.safety_samples)
+    pos = jax.vmap(lambda u: control.reference_at(spline, u).pos)(ts)
+    pos = pos.at[:, 2].set(jnp.maximum(pos[:, 2], occupancy_map.floor_height(om)))
+    return jnp.any(occupancy_map.is_occupied(om, pos))
+
+
+def _plan(cfg: LoopConfig, problem: PlanProblem) -> planner.PlanResult:
+    p = problem
+    return PLANNERS[cfg.planner_kind](p.occupancy, p.origin, cfg.map.resolution, p.start_pos, p.start_vel,
+                                      p.start_acc, p.goal, cfg.planner)
+
+
+@flax.struct.dataclass
+class _Motion:
+    """The part of a world's physics the planner step reads: qpos, qvel, t () s, goal (3,) m."""
+
+    qpos: jax.Array
+    qvel: jax.Array
+    t: jax.Array
+    goal: jax.Array
+
+
+def _start_state(cfg: LoopConfig, ws: WorldState, motion: _Motion):
+    """Planner start (pos, vel, acc) from the measured state and the reference acceleration; on the ground z is
+    the driving height and vertical velocity zero. Also whether the robot is on the ground."""
+    pos, vel = motion.qpos[:3], motion.qvel[:3]
+    ref = control.reference_at(ws.spline, motion.t - ws.plan_t0)
+    wheel = cfg.sim.robot.wheel_radius
+    ground = pos[2] < wheel + cfg.planner.ground_judge
+    pos = jnp.where(ground, pos.at[2].set(wheel), pos)
+    vel = jnp.where(ground, vel.at[2].set(0.0), vel)
+    acc = jnp.where(ground, ref.acc.at[2].set(0.0), ref.acc)
+    return pos, vel, acc, ground
+
+
+def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: jax.Array) -> WorldState:
+    """Safety check and, when due, a planner call for one world whose physics is ``motion`` (``ws.sim`` is not
+    read: mapped loops slice every leaf, and MJX data has empty ones). Returns the world with its spline,
+    plan_t0, counters and problem updated."""
+    occ, origin = planner_grid(cfg, ws.map)
+    om = _inflated(cfg, occ, origin)
+    t = motion.t
+    unsafe = trajectory_unsafe(cfg, om, ws.spline, t - ws.plan_t0)
+    need = (periodic | unsafe) & (ws.outcome == RUNNING)
+    pos, vel, acc, ground = _start_state(cfg, ws, motion)
+    problem = PlanProblem(occ, origin, pos, vel, acc, local_target(cfg, om, pos, motion.goal, ws.failure_streak))
+    plan = functools.partial(_plan, cfg)
+    blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(plan, problem))
+    res = jax.lax.cond(need, plan, lambda _: blank, problem)
+    finite = jnp.all(jnp.isfinite(res.control_points)) & jnp.isfinite(res.dt)
+    ok = need & res.success & finite
+    stop = need & ~ok & unsafe
+    spline = jax.tree.map(lambda a, b, c: jnp.where(ok, a, jnp.where(stop, b, c)),
+                          spline_from_plan(res), hold_spline(cfg, pos, ground), ws.spline)
+    i32 = lambda x: x.astype(jnp.int32)  # noqa: E731
+    return ws.replace(
+        spline=spline,
+        plan_t0=jnp.where(ok | stop, t, ws.plan_t0),
+        replans=ws.replans + i32(need),
+        plan_failures=ws.plan_failures + i32(need & ~ok),
+        failure_streak=jnp.where(ok, 0, ws.failure_streak + i32(need)),
+        nan_plans=ws.nan_plans + i32(need & ~finite),
+        unsafe=ws.unsafe + i32(unsafe & (ws.outcome == RUNNING)),
+        stops=ws.stops + i32(stop),
+        problem=jax.tree.map(lambda a, b: jnp.where(need, a, b), problem, ws.problem),
+    )
+
+
+def _sense(cfg: LoopConfig, s: sim.Sim, ws: WorldState):
+    """LiDAR scan and map update of one world; returns the world and the cloud (world points (R, 3), hit (R,),
+    classes (R,)) for perception."""
+    pos, rot, _, _ = sim.robot_pose(ws.sim.data)
+    cloud = raycast.scan(cfg.lidar, sim.scene(s, ws.sim), pos, rot)
+    world_pts = pos + cloud.points @ rot.T
+    obstacle = cloud.hit & (world_pts[:, 2] >= cfg.ground_cut)
+    dist = jnp.where(obstacle, cloud.dist, jnp.inf)
+    m = local_map.recenter(cfg.map, ws.map, pos.at[2].set(0.0))
+    dirs = jnp.asarray(cfg.lidar.directions(), jnp.float32)
+    m = local_map.integrate_cloud(cfg.map, m, pos, rot, cfg.lidar.offset, dirs, dist)
+    return ws.replace(map=m), (world_pts, cloud.hit, cloud.cls)
+
+
+def _yaw(data) -> jax.Array:
+    _, rot, _, _ = sim.robot_pose(data)
+    return jnp.arctan2(rot[1, 0], rot[0, 0])
+
+
+def _perceive(cfg: LoopConfig, net: perception.Perception, net_state, ws: WorldState, cloud) -> WorldState:
+    """The network on every world's cloud (one batch), its obstacles fused into the maps."""
+    wheel = cfg.sim.robot.wheel_radius
+    pos = ws.sim.data.qpos[:, :3]
+    yaw = jax.vmap(_yaw)(ws.sim.data)
+    inputs = jax.vmap(lambda p, h, c, x, y: perception.network_inputs(net.config, p, h, c, x, y, wheel))(*cloud, pos, yaw)
+    obstacle, finite = perception.predict_obstacles(net, net_state, *inputs)
+    pred = jax.vmap(lambda m, o, x, y: perception.to_local_map(net.config, cfg.map, m, o, x, y, wheel))(
+        ws.map, obstacle, pos, yaw)
+    maps = jax.vmap(functools.partial(local_map.mark_predicted, cfg.map))(ws.map, pred)
+    return ws.replace(map=maps, perceptions=ws.perceptions + 1,
+                      nan_perceptions=ws.nan_perceptions + (~finite).astype(jnp.int32))
+
+
+def _physics(cfg: LoopConfig, s: sim.Sim, ws: WorldState) -> WorldState:
+    """``sensor_steps`` steps of control and physics of one world; accumulates its time in the air."""
+    airborne_z = cfg.sim.robot.wheel_radius + cfg.planner.ground_judge
+
+    def body(carry, _):
+        state, air = carry
+        state = sim.step(s, state, control.reference_at(ws.spline, state.t - ws.plan_t0))
+        return (state, air + jnp.where(state.data.qpos[2] > airborne_z, cfg.sim.dt, 0.0)), None
+
+    (state, air), _ = jax.lax.scan(body, (ws.sim, ws.air_time), None, length=cfg.sensor_steps)
+    return ws.replace(sim=state, air_time=air)
+
+
+def _score(cfg: LoopConfig, before: WorldState, ws: WorldState) -> WorldState:
+    """Path length and the outcome of one world after a tick; a world decided before the tick stays as it was."""
+    pos, prev = ws.sim.data.qpos[:3], before.sim.data.qpos[:3]
+    st = ws.sim
+    reached = jnp.linalg.norm(pos - st.layout.goal) < cfg.goal_radius
+    outcome = jnp.where(st.nan, NUMERICAL, jnp.where(st.collided, COLLISION, jnp.where(
+        reached, SUCCESS, jnp.where(st.t >= cfg.time_limit - 1e-6, TIMEOUT, RUNNING))))
+    ws = ws.replace(path_length=ws.path_length + jnp.linalg.norm(pos - prev), outcome=outcome.astype(jnp.int32),
+                    t_end=jnp.where(outcome != RUNNING, st.t, ws.t_end))
+    decided = before.outcome != RUNNING
+    return jax.tree.map(lambda old, new: jnp.where(decided, old, new), before, ws)
+
+
+def _tick(cfg: LoopConfig, s: sim.Sim, net, net_state, use_net, ws: WorldState, k: jax.Array):
+    """One sensor tick of all worlds (leading axis W) at tick index k."""
+    before = ws
+    ws, cloud = jax.vmap(lambda w: _sense(cfg, s, w))(ws)
+    if net is not None:
+        run = use_net & (k % cfg.perception_every == 0)
+        ws = jax.lax.cond(run, lambda w: _perceive(cfg, net, net_state, w, cloud), lambda w: w, ws)
+    periodic = k % cfg.replan_every == 0
+    motion = _Motion(ws.sim.data.qpos, ws.sim.data.qvel, ws.sim.t, ws.sim.layout.goal)
+
+    def replan(args):
+        light, mo = args
+        return _replan_world(cfg, light, mo, periodic)
+
+    light = ws.replace(sim=None)
+    if cfg.plan_batch == 0:
+        light = jax.vmap(replan)((light, motion))
+    else:
+        light = jax.lax.map(replan, (light, motion), batch_size=None if cfg.plan_batch == 1 else cfg.plan_batch)
+    ws = light.replace(sim=ws.sim)
+    ws = jax.vmap(lambda w: _physics(cfg, s, w))(ws)
+    ws = jax.vmap(lambda b, w: _score(cfg, b, w))(before, ws)
+    airborne = ws.sim.data.qpos[:, 2] > cfg.sim.robot.wheel_radius + cfg.planner.ground_judge
+    return ws, Trace(ws.sim.data.qpos[:, :3], airborne, ws.outcome)
+
+
+class ClosedLoop:
+    """The compiled loop of a :class:`LoopConfig` and an optional network (``perception.Perception``; ``None``
+    builds a loop without perception, which compiles faster)."""
+
+    def __init__(self, config: LoopConfig, net: perception.Perception | None = None):
+        self.config = config
+        self.net = net
+        self.sim = sim.make_sim(config.sim)
+        self._init = jax.jit(jax.vmap(lambda layout: init_world(config, self.sim, layout)))
+        self._chunk = jax.jit(self._run_chunk)
+
+    def _run_chunk(self, ws: WorldState, k0: jax.Array, net_state, use_net: jax.Array):
+        cfg = self.config
+        body = functools.partial(_tick, cfg, self.sim, self.net, net_state, use_net)
+        return jax.lax.scan(body, ws, k0 + jnp.arange(cfg.chunk_ticks, dtype=jnp.int32))
+
+    def init(self, layouts: worlds.Layout) -> WorldState:
+        """Initial states (leading axis W) of the worlds of ``layouts``."""
+        return self._init(layouts)
+
+    def chunk(self, ws: WorldState, k0: int, use_perception: bool = False) -> tuple[WorldState, Trace]:
+        """``chunk_ticks`` ticks from tick ``k0`` (jitted; the same program with and without perception)."""
+        if use_perception and self.net is None:
+            raise ValueError("use_perception=True needs a ClosedLoop built with a network")
+        net_state = None if self.net is None else self.net.state
+        return self._chunk(ws, jnp.asarray(k0, jnp.int32), net_state, jnp.asarray(use_perception))
+
+    def run(self, layouts: worlds.Layout, use_perception: bool = False, progress=None) -> tuple[WorldState, Trace]:
+        """All worlds until every one has an outcome (at most the time limit), chunk by chunk.
+
+        progress: optional callable(sim_seconds, wall_seconds) called after each chunk with the simulated time
+        it advanced every world by and the wall time it took (the first chunk includes compilation). Returns
+        the final states and the trace of every tick (numpy, leading axes ticks, W).
+        """
+        cfg = self.config
+        ws = self.init(layouts)
+        traces = []
+        for k0 in range(0, cfg.num_ticks, cfg.chunk_ticks):
+            start = time.perf_counter()
+            ws, trace = self.chunk(ws, k0, use_perception)
+            traces.append(jax.tree.map(np.asarray, trace))
+            if progress is not None:
+                progress(cfg.chunk_ticks * cfg.tick_dt, time.perf_counter() - start)
+            if not np.any(np.asarray(ws.outcome) == RUNNING):
+                break
+        return ws, jax.tree.map(lambda *xs: np.concatenate(xs), *traces)
+
+
+def trial_metrics(ws: WorldState) -> dict[str, np.ndarray]:
+    """Per-world results (W,) of final states: outcome (code), success, moving_time (s, NaN unless success),
+    path_length (m), energy (J), air_time (s), replans, plan_failures, nan_plans, unsafe, stops, perceptions,
+    nan_perceptions, min_clearance (m)."""
+    outcome = np.asarray(ws.outcome)
+    success = outcome == SUCCESS
+    out = {
+        "outcome": outcome,
+        "success": success,
+        "moving_time": np.where(success, np.asarray(ws.t_end), np.nan),
+        "path_length": np.asarray(ws.path_length),
+        "energy": np.asarray(ws.sim.energy),
+        "air_time": np.asarray(ws.air_time),
+        "min_clearance": np.asarray(ws.sim.min_clearance),
+    }
+    for name in ("replans", "plan_failures", "nan_plans", "unsafe", "stops", "perceptions", "nan_perceptions"):
+        out[name] = np.asarray(getattr(ws, name))
+    return out
+
+
+def planning_latency(cfg: LoopConfig, problems: PlanProblem, repeats: int = 3) -> float:
+    """Median wall time (ms) per plan of the loop's planner on ``problems`` (leading axis W), called exactly as in
+    the loop (``lax.map`` with ``plan_batch`` worlds at a time, or one vmap), after compilation, each call ended
+    by ``block_until_ready``."""
+    plan = functools.partial(_plan, cfg)
+    run = jax.jit(jax.vmap(plan) if cfg.plan_batch == 0 else lambda p: jax.lax.map(plan, p, batch_size=cfg.plan_batch))
+    jax.block_until_ready(run(problems))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(run(problems))
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times)) / problems.start_pos.shape[0]

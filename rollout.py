@@ -1,0 +1,232 @@
+"""Closed-loop evaluation of OMEGA and its baselines in the simulated worlds: ``python rollout.py [--protocol paper]``.
+
+The default run is small (a few worlds of the ``static`` and ``dynamic`` kinds, OMEGA and AGR-Planner without
+perception) and prints the results table; ``--protocol paper`` is the paper's 200 trials (100 static + 100
+dynamic, fixed seeds) with the four methods of its ablation: OMEGA (OccMamba + AGR-Planner), AGR-Planner without
+perception, the ESDF planner with OccMamba and without. Outputs (``--out``): results.md / .csv / .json, trials.json,
+trajectories.npz and the PNG figures. Planning time is the planner's own latency, measured after the rollouts by
+separate timed calls on the recorded planning problems, batched as in the loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Literal
+
+import jax
+import numpy as np
+import tyro
+
+from omega_jax import closed_loop, models, perception, rollout_report, sim, worlds
+
+METHODS = {  # name -> (planner, uses perception)
+    "omega": ("agr", True),
+    "agr": ("agr", False),
+    "esdf_occmamba": ("esdf", True),
+    "esdf": ("esdf", False),
+}
+PROTOCOLS = {  # name -> (worlds per kind, methods, time limit s)
+    "default": (2, ("omega", "agr"), 30.0),
+    "paper": (100, tuple(METHODS), 40.0),
+}
+KIND_SEED = {"static": 0, "dynamic": 100_000, "toy": 200_000}
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Closed-loop rollouts of OMEGA and baselines."""
+
+    protocol: Literal["default", "paper"] = "default"
+    methods: tuple[str, ...] | None = None  # default: the protocol's (omega agr esdf_occmamba esdf)
+    perception: str = "occmamba"  # occmamba, none or any models.MODELS name
+    checkpoint: Path | None = None  # a train.py checkpoint (default: the shipped tiny OccMamba, if present)
+    worlds: tuple[str, ...] = ("static", "dynamic")
+    trials: int | None = None  # per world kind (default: the protocol's)
+    seed: int = 0
+    time_limit: float | None = None  # s (default: the protocol's)
+    mode: Literal["dynamic", "kinematic"] = "dynamic"
+    topo_segments: int | None = None  # AGR-Planner topological segments (default: PlannerConfig's)
+    plan_batch: int = 1  # worlds per planner call in the loop (1 on CPU; 0 = all at once, for GPUs)
+    latency_problems: int = 8  # recorded planning problems timed per method (0: skip the timing)
+    out: Path = Path("runs/rollout")
+    plots: bool = True
+    progress: bool = True
+
+
+def check_args(args: Args) -> tuple[tuple[str, ...], str | None]:
+    """The methods to run and the network name (None: no perception); a clear SystemExit for bad options."""
+    names = args.methods or PROTOCOLS[args.protocol][1]
+    unknown = [m for m in names if m not in METHODS]
+    if unknown:
+        raise SystemExit(f"--methods: unknown {unknown}; choose from {sorted(METHODS)}")
+    bad_worlds = [w for w in args.worlds if w not in KIND_SEED]
+    if bad_worlds:
+        raise SystemExit(f"--worlds: unknown {bad_worlds}; choose from {sorted(KIND_SEED)}")
+    if args.perception != "none" and args.perception not in models.MODELS:
+        raise SystemExit(f"--perception {args.perception!r}: choose none or one of {sorted(models.MODELS)}")
+    if args.checkpoint is not None and not args.checkpoint.exists():
+        raise SystemExit(f"--checkpoint {args.checkpoint}: no such file or folder")
+    if args.perception == "none":
+        needing = [m for m in names if METHODS[m][1]]
+        if args.methods and needing:
+            raise SystemExit(f"--perception none: methods {needing} need a network")
+        names = tuple(m for m in names if not METHODS[m][1])
+    if args.latency_problems < 0:
+        raise SystemExit(f"--latency-problems must be >= 0, got {args.latency_problems}")
+    if args.trials is not None and args.trials < 1:
+        raise SystemExit(f"--trials must be >= 1, got {args.trials}")
+    uses_net = any(METHODS[m][1] for m in names)
+    return tuple(names), (args.perception if uses_net else None)
+
+
+def method_label(method: str, net: str | None) -> str:
+    planner_name = {"agr": "AGR-Planner", "esdf": "ESDF"}[METHODS[method][0]]
+    if method == "omega":
+        return "OMEGA" if net == "occmamba" else f"OMEGA ({net})"
+    return f"{planner_name} + {net}" if METHODS[method][1] else f"{planner_name} (no perception)"
+
+
+def loop_config(args: Args, kind: str, planner_kind: str) -> closed_loop.LoopConfig:
+    limit = args.time_limit or PROTOCOLS[args.protocol][2]
+    plan_cfg = closed_loop.PLANNER
+    if args.topo_segments is not None:
+        plan_cfg = dataclasses.replace(plan_cfg, topo_segments=args.topo_segments)
+    return closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config(kind), mode=args.mode),
+                                  planner=plan_cfg, planner_kind=planner_kind, time_limit=limit,
+                                  plan_batch=args.plan_batch)
+
+
+def _layouts(s: sim.Sim, seeds: list[int]) -> worlds.Layout:
+    keys = jax.numpy.stack([jax.random.key(seed) for seed in seeds])
+    return jax.vmap(lambda k: worlds.sample_layout(k, s.cfg.world, s.cfg.robot))(keys)
+
+
+def _progress(args: Args, total: float, label: str):
+    """A tqdm bar over simulated seconds (or nothing) and the list collecting (sim s, wall s) per chunk."""
+    chunks = []
+    bar = None
+    if args.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc=label, unit="sim s", leave=False)
+
+    def update(sim_s, wall_s):
+        chunks.append((sim_s, wall_s))
+        if bar is not None:
+            bar.update(sim_s)
+
+    return update, chunks, bar
+
+
+def run_kind(args: Args, kind: str, methods: tuple[str, ...], net) -> tuple[list[dict], dict, dict]:
+    """Every method on the same layouts of one world kind: trial records, traces and timing."""
+    trials = args.trials or PROTOCOLS[args.protocol][0]
+    seeds = [args.seed * 1_000_000 + KIND_SEED[kind] + i for i in range(trials)]
+    records, traces, timing = [], {}, {"wall_s": 0.0, "world_sim_s": 0.0, "steady_wall_s": 0.0, "steady_world_sim_s": 0.0}
+    for planner_kind in dict.fromkeys(METHODS[m][0] for m in methods):
+        mine = [m for m in methods if METHODS[m][0] == planner_kind]
+        cfg = loop_config(args, kind, planner_kind)
+        loop = closed_loop.ClosedLoop(cfg, net if any(METHODS[m][1] for m in mine) else None)
+        layouts = _layouts(loop.sim, seeds)
+        for method in mine:
+            label = method_label(method, net.name if net else None)
+            update, chunks, bar = _progress(args, cfg.num_ticks * cfg.tick_dt, f"{label} / {kind}")
+            ws, trace = loop.run(layouts, use_perception=METHODS[method][1], progress=update)
+            if bar is not None:
+                bar.close()
+            latency = float("nan")
+            if args.latency_problems:
+                n = min(args.latency_problems, trials) if cfg.plan_batch else trials
+                latency = closed_loop.planning_latency(cfg, jax.tree.map(lambda a: a[:n], ws.problem))
+            records += rollout_report.trial_records(label, kind, seeds, closed_loop.trial_metrics(ws), latency)
+            traces[(label, kind)] = (trace, ws, layouts)
+            timing["wall_s"] += sum(w for _, w in chunks)
+            timing["world_sim_s"] += trials * sum(s for s, _ in chunks)
+            timing["steady_wall_s"] += sum(w for _, w in chunks[1:])
+            timing["steady_world_sim_s"] += trials * sum(s for s, _ in chunks[1:])
+    return records, traces, timing
+
+
+def write_figures(out: Path, rows, records, traces) -> list[Path]:
+    """The PNG figures: summary, moving time, trajectories (first two trials per method and kind), local maps."""
+    paths = [rollout_report.plot_summary(rows, out / "success_energy.png"),
+             rollout_report.plot_moving_time(records, out / "moving_time.png")]
+    panels = []
+    for (label, kind), (trace, ws, layouts) in traces.items():
+        world = worlds.world_config(kind)
+        for w in range(min(2, trace.pos.shape[1])):
+            layout = {k: np.asarray(v[w]) for k, v in vars(layouts).items()}
+            ticks = trace.outcome[:, w] == closed_loop.RUNNING
+            last = int(np.argmin(ticks)) + 1 if not ticks.all() else len(ticks)
+            outcome = closed_loop.OUTCOMES[int(np.asarray(ws.outcome)[w])]
+            panels.append({"title": f"{label} / {kind} #{w}: {outcome}", "world": world, "layout": layout,
+                           "pos": np.concatenate([layout["start"][None], trace.pos[:last, w]]),
+                           "airborne": np.concatenate([[False], trace.airborne[:last, w]]),
+                           "start": layout["start"], "goal": layout["goal"]})
+    paths.append(rollout_report.plot_trajectories(panels, out / "trajectories.png"))
+    for (label, kind), (trace, ws, _) in traces.items():
+        m = jax.tree.map(lambda a: np.asarray(a[0]), ws.map)
+        name = "".join(c if c.isalnum() else "_" for c in f"{label}_{kind}").strip("_")
+        paths.append(rollout_report.plot_local_map(m.logodds, m.observed, m.origin, closed_loop.MAP.resolution,
+                                                   out / f"local_map_{name}.png", np.asarray(ws.sim.data.qpos[0, :3]),
+                                                   f"{label} / {kind} #0 at the end"))
+    return paths
+
+
+def save_traces(path: Path, traces) -> Path:
+    arrays = {}
+    for (label, kind), (trace, _, _) in traces.items():
+        arrays[f"{label}|{kind}|pos"] = trace.pos
+        arrays[f"{label}|{kind}|airborne"] = trace.airborne
+    np.savez_compressed(path, **arrays)
+    return path
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = tyro.cli(Args, args=argv)
+    methods, net_name = check_args(args)
+    jax.config.update("jax_compilation_cache_dir", os.environ.get("OMEGA_JAX_CACHE", os.path.expanduser("~/.cache/omega_jax/jax")))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    net = None
+    if net_name is not None:
+        try:
+            net = perception.load_perception(net_name, args.checkpoint, seed=args.seed)
+        except (FileNotFoundError, RuntimeError, ValueError) as err:
+            raise SystemExit(f"perception: {err}") from err
+        print(f"perception: {net.name} on a {net.config.grid_shape} grid of {net.config.voxel_size} m from "
+              f"{net.config.origin} (LiDAR frame), weights: {net.source}")
+    start = time.perf_counter()
+    records, traces = [], {}
+    timing = {"wall_s": 0.0, "world_sim_s": 0.0, "steady_wall_s": 0.0, "steady_world_sim_s": 0.0}
+    for kind in args.worlds:
+        recs, trs, tim = run_kind(args, kind, methods, net)
+        records += recs
+        traces.update(trs)
+        timing = {k: timing[k] + tim[k] for k in timing}
+    total = time.perf_counter() - start
+    rows = rollout_report.summarize(records)
+    meta = {"command": " ".join(sys.argv), "args": {k: str(v) for k, v in vars(args).items()},
+            "device": str(jax.devices()[0]), "backend": jax.default_backend(), "machine": platform.processor() or
+            platform.machine(), "jax": jax.__version__, "perception_weights": net.source if net else None,
+            "total_wall_s": total, **timing,
+            "world_sim_s_per_wall_s": timing["world_sim_s"] / max(timing["wall_s"], 1e-9),
+            "steady_world_sim_s_per_wall_s": timing["steady_world_sim_s"] / max(timing["steady_wall_s"], 1e-9)}
+    paths = rollout_report.write_results(rows, records, args.out, meta)
+    paths["trajectories.npz"] = save_traces(args.out / "trajectories.npz", traces)
+    if args.plots:
+        paths.update({p.name: p for p in write_figures(args.out, rows, records, traces)})
+    print(rollout_report.markdown_table(rows))
+    print(f"\n{len(records)} trials in {total:.0f} s wall ({timing['wall_s']:.0f} s in rollouts, compilation included); "
+          f"{meta['world_sim_s_per_wall_s']:.2f} simulated world-seconds per wall second "
+          f"({meta['steady_world_sim_s_per_wall_s']:.2f} after compilation) on {meta['device']}; "
+          f"results in {args.out}")
+    return {"rows": rows, "trials": records, "meta": meta, "paths": paths}
+
+
+if __name__ == "__main__":
+    main()

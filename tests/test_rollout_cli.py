@@ -1,0 +1,49 @@
+"""rollout.py end to end on a tiny run (the toy world, two trials, one method; the loop program is the one
+test_closed_loop compiles, so the persistent cache serves it), and its option errors."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import rollout  # noqa: E402
+
+TINY = ["--worlds", "toy", "--trials", "2", "--methods", "agr", "--perception", "none", "--time-limit", "8",
+        "--latency-problems", "0", "--no-progress"]
+
+
+def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
+    result = rollout.main(TINY + ["--out", str(tmp_path)])
+    printed = capsys.readouterr().out
+    assert "| AGR-Planner (no perception) | toy | 2 |" in printed
+    for name in ("results.md", "results.csv", "results.json", "trials.json", "trajectories.npz", "success_energy.png",
+                 "moving_time.png", "trajectories.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    assert list(tmp_path.glob("local_map_*.png"))
+    trials = json.loads((tmp_path / "trials.json").read_text())
+    assert len(trials) == 2 and {t["outcome"] for t in trials} <= {"success", "collision", "timeout", "numerical"}
+    rows = json.loads((tmp_path / "results.json").read_text())["rows"]
+    assert rows[0]["trials"] == 2 and 0 <= rows[0]["ci_low"] <= rows[0]["success_rate"] <= rows[0]["ci_high"] <= 1
+    assert result["meta"]["world_sim_s_per_wall_s"] > 0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--methods", "rrt"], "--methods"),
+    (["--worlds", "mars"], "--worlds"),
+    (["--perception", "resnet"], "--perception"),
+    (["--checkpoint", "/nonexistent/ckpt"], "--checkpoint"),
+    (["--perception", "none", "--methods", "omega"], "need a network"),
+])
+def test_cli_rejects_bad_options(argv, message):
+    with pytest.raises(SystemExit, match=message):
+        rollout.main(argv + ["--no-progress"])
+
+
+def test_wilson_interval():
+    from omega_jax.rollout_report import wilson_interval
+
+    lo, hi = wilson_interval(98, 100)
+    assert 0.92 < lo < 0.94 and 0.99 < hi <= 1.0
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
