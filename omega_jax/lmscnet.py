@@ -108,8 +108,8 @@ PRESETS: dict[str, Callable[..., LMSCNetConfig]] = {"paper": paper, "tiny": tiny
 
 def _conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None, dimension_numbers=None,
                           feature_group_count=1, **kwargs):
-    """``lax.conv_general_dilated`` as nnx.Conv calls it; on CPU a plain 3D convolution (stride 1, one group,
-    channels last) runs as a sum over the kernel's X taps of 2D (Y, Z) convolutions with X folded into the batch:
+    """``lax.conv_general_dilated`` as nnx.Conv calls it (channels-last dimension numbers, explicit padding pairs);
+    on CPU a plain 3D convolution (stride 1, one group) runs as a sum over the kernel's X taps of 2D (Y, Z) convolutions with X folded into the batch:
     XLA's CPU 3D convolution is about 10x slower on these narrow heads. Same result, same kernel layout."""
     plain = lhs.ndim == 5 and set(window_strides) == {1} and set(lhs_dilation or (1,)) == {1} and feature_group_count == 1
     if not plain or jax.default_backend() != "cpu":

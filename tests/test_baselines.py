@@ -8,7 +8,6 @@ import numpy as np
 import optax
 import pytest
 from flax import nnx
-from jax import lax
 
 from omega_jax import kitti, lmscnet, losses, models, occmamba, sconet
 
@@ -186,18 +185,16 @@ def _conv3d_reference(x, kernel, dilation):
 
 
 @pytest.mark.parametrize("dilation", [1, 2, 3])
-def test_3d_conv_matches_reference(dilation):
-    """The 3D convs run on CPU as sums of 2D convolutions; both paths against a tap-by-tap reference."""
+def test_3d_conv_matches_reference(dilation, monkeypatch):
+    """Both paths of the 3D convs, the sum of 2D convolutions (CPU) and XLA's 3D convolution (other backends),
+    against a tap-by-tap reference."""
     x = np.random.default_rng(dilation).normal(size=(2, 7, 6, 5, 3)).astype(np.float32)
     layer = lmscnet.conv(3, 4, (3, 3, 3), init="torch", dilation=dilation, rngs=nnx.Rngs(0))
     kernel, bias = (np.asarray(v[...], np.float64) for v in (layer.kernel, layer.bias))
     expected = _conv3d_reference(x.astype(np.float64), kernel, dilation) + bias
-    native = lax.conv_general_dilated(
-        jnp.asarray(x), layer.kernel[...], (1, 1, 1), ((dilation, dilation),) * 3, rhs_dilation=(dilation,) * 3,
-        dimension_numbers=("NDHWC", "DHWIO", "NDHWC"),
-    ) + layer.bias[...]
-    np.testing.assert_allclose(layer(jnp.asarray(x)), expected, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(native, expected, rtol=1e-5, atol=1e-5)
+    for backend in ("cpu", "gpu"):
+        monkeypatch.setattr(jax, "default_backend", lambda: backend)
+        np.testing.assert_allclose(layer(jnp.asarray(x)), expected, rtol=1e-5, atol=1e-5)
 
 
 def test_segmentation_head_matches_numpy():
