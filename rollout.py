@@ -52,6 +52,7 @@ class Args:
     mode: Literal["dynamic", "kinematic"] = "dynamic"
     topo_segments: int | None = None  # AGR-Planner topological segments (default: PlannerConfig's)
     plan_batch: int = 1  # worlds per planner call in the loop (1 on CPU; 0 = all at once, for GPUs)
+    guide_fallback: bool = False  # track the kinodynamic search's path when the planner's back end fails
     latency_problems: int = 8  # recorded planning problems timed per method (0: skip the timing)
     out: Path = Path("runs/rollout")
     plots: bool = True
@@ -98,7 +99,7 @@ def loop_config(args: Args, kind: str, planner_kind: str) -> closed_loop.LoopCon
         plan_cfg = dataclasses.replace(plan_cfg, topo_segments=args.topo_segments)
     return closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config(kind), mode=args.mode),
                                   planner=plan_cfg, planner_kind=planner_kind, time_limit=limit,
-                                  plan_batch=args.plan_batch)
+                                  plan_batch=args.plan_batch, guide_fallback=args.guide_fallback)
 
 
 def _layouts(s: sim.Sim, seeds: list[int]) -> worlds.Layout:

@@ -38,8 +38,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from omega_jax import control, local_map, occupancy_map, perception, planner, planner_esdf, raycast, sim, sim_export
-from omega_jax import worlds
+from omega_jax import control, kinodynamic_astar, local_map, occupancy_map, perception, planner, planner_esdf, raycast
+from omega_jax import sim, sim_export, worlds
 
 OUTCOMES = ("running", "success", "collision", "timeout", "numerical")
 RUNNING, SUCCESS, COLLISION, TIMEOUT, NUMERICAL = range(len(OUTCOMES))
@@ -50,8 +50,9 @@ LIDAR = raycast.Lidar(n_azimuth=180, n_elevation=16, elevation_deg=(-15.0, 15.0)
                       offset=sim_export.LIDAR_OFFSET)
 # 6.4 x 6.4 x 3.2 m around the robot at 0.1 m, floor at z = 0: high enough to fly over the 2 m walls.
 MAP = local_map.MapConfig(shape=(64, 64, 32), resolution=0.1, z_min=0.0, max_range=5.0)
-# The hull sphere (0.25 m) as the inflation radius: 3 voxels of 0.1 m.
-PLANNER = planner.PlannerConfig(robot_radius=0.25, max_inflation_voxels=3)
+# Inflation: the hull sphere (0.25 m) plus 0.1 m for tracking error (about 0.1 m on the ground, design/sim.md 2.2):
+# with the hull alone, tracked paths grazed obstacles (clearance -0.01 m). 4 voxels of 0.1 m.
+PLANNER = planner.PlannerConfig(robot_radius=0.35, max_inflation_voxels=4)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +62,10 @@ class LoopConfig:
     sensor_steps: physics steps per tick (the LiDAR period); perception_every / replan_every: ticks between
     network runs / periodic replans; chunk_ticks: ticks per jitted call (the progress granularity).
     plan_batch: worlds per planner call inside the loop (1: one at a time; 0: all worlds in one vmap).
+    ground_cut: returns below this height are the floor; self_clear: predicted voxels closer than this to the
+    robot are dropped (the robot stands there, and a prediction on it would block every plan's start).
+    guide_fallback: when the back end fails but the kinodynamic search reached the target, track the search's
+    path instead (if it is clear of the inflated map); counted in ``guide_plans``. Off: the planner as published.
     """
 
     sim: sim.SimConfig = sim.SimConfig(world=worlds.world_config("toy"))
@@ -77,6 +82,8 @@ class LoopConfig:
     safety_time: float = 1.0
     safety_samples: int = 12
     ground_cut: float = 0.05
+    self_clear: float = 0.6
+    guide_fallback: bool = False
     plan_batch: int = 1
     chunk_ticks: int = 20
 
@@ -123,9 +130,11 @@ class PlanProblem:
 class WorldState:
     """One world of the loop. sim: physics; map: local map; spline: the trajectory tracked, started at plan_t0 (s);
     outcome: an :data:`OUTCOMES` code and t_end (s) when it was decided (the moving time of a success);
-    path_length (m), air_time (s); counters: replans (planner calls), plan_failures, nan_plans (non-finite
-    planner output), failure_streak (failed plans since the last success), unsafe (ticks whose trajectory crossed the map), stops (emergency stops), perceptions
-    (network runs), nan_perceptions (non-finite logits); problem: the last planner call's inputs."""
+    path_length (m), air_time (s). Counters: replans (planner calls), plan_failures, failure_streak (failed
+    plans since the last success), guide_plans (search paths tracked, ``guide_fallback``), statuses (6,)
+    planner calls per ``planner`` status code, nan_plans (non-finite planner output), unsafe (ticks whose
+    trajectory crossed the map), stops (emergency stops), perceptions (network runs), nan_perceptions
+    (non-finite logits). problem: the last planner call's inputs."""
 
     sim: sim.SimState
     map: local_map.LocalMap
@@ -138,6 +147,8 @@ class WorldState:
     replans: jax.Array
     plan_failures: jax.Array
     failure_streak: jax.Array
+    guide_plans: jax.Array
+    statuses: jax.Array
     nan_plans: jax.Array
     unsafe: jax.Array
     stops: jax.Array
@@ -177,6 +188,25 @@ def spline_from_plan(res: planner.PlanResult) -> control.Spline:
     return control.Spline(res.control_points[rows], res.dt, ground)
 
 
+def spline_from_guide(cfg: LoopConfig, path, floor: jax.Array) -> control.Spline:
+    """The search's path (``KinoPath``: G samples at uniform times) as the controller's spline: num_ctrl samples
+    as control points over its duration; segments above ``ground_judge`` fly."""
+    n = cfg.planner.num_ctrl
+    idx = jnp.round(jnp.linspace(0, path.samples.shape[0] - 1, n)).astype(jnp.int32)
+    ctrl = path.samples[idx]
+    air = ctrl[:, 2] > floor + cfg.planner.ground_judge
+    ground = ~jnp.any(jnp.stack([air[i : i + n - 3] for i in range(4)]), axis=0)
+    return control.Spline(ctrl, jnp.maximum(path.duration, 0.5) / (n - 3), ground)
+
+
+def spline_clear(cfg: LoopConfig, om: occupancy_map.OccupancyMap, spline: control.Spline, samples: int = 48) -> jax.Array:
+    """Whether the whole of ``spline`` stays out of the inflated map."""
+    ts = jnp.linspace(0.0, spline.duration, samples)
+    pos = jax.vmap(lambda u: control.reference_at(spline, u).pos)(ts)
+    pos = pos.at[:, 2].set(jnp.maximum(pos[:, 2], occupancy_map.floor_height(om)))
+    return ~jnp.any(occupancy_map.is_occupied(om, pos))
+
+
 def init_world(cfg: LoopConfig, s: sim.Sim, layout: worlds.Layout) -> WorldState:
     """A world at rest at its start with an empty map and a hold trajectory (the first tick plans)."""
     state = sim.reset(s, layout)
@@ -185,8 +215,11 @@ def init_world(cfg: LoopConfig, s: sim.Sim, layout: worlds.Layout) -> WorldState
     m = local_map.empty_map(cfg.map, start.at[2].set(0.0))
     problem = PlanProblem(jnp.zeros(cfg.map.shape, bool), m.origin, start, jnp.zeros(3), jnp.zeros(3), start)
     i = _zeros_i()
-    return WorldState(state, m, hold_spline(cfg, start, jnp.asarray(True)), zero, i, zero, zero, zero,
-                      i, i, i, i, i, i, i, i, problem)
+    return WorldState(
+        sim=state, map=m, spline=hold_spline(cfg, start, jnp.asarray(True)), plan_t0=zero, outcome=i, t_end=zero,
+        path_length=zero, air_time=zero, replans=i, plan_failures=i, failure_streak=i, guide_plans=i,
+        statuses=jnp.zeros(6, jnp.int32), nan_plans=i, unsafe=i, stops=i, perceptions=i, nan_perceptions=i,
+        problem=problem)
 
 
 def planner_grid(cfg: LoopConfig, m: local_map.LocalMap) -> tuple[jax.Array, jax.Array]:
@@ -281,10 +314,17 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
     blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(plan, problem))
     res = jax.lax.cond(need, plan, lambda _: blank, problem)
     finite = jnp.all(jnp.isfinite(res.control_points)) & jnp.isfinite(res.dt)
-    ok = need & res.success & finite
+    planned = spline_from_plan(res)
+    use_guide = jnp.asarray(False)
+    if cfg.guide_fallback:
+        guide = spline_from_guide(cfg, res.search, occupancy_map.floor_height(om))
+        use_guide = (need & ~(res.success & finite) & (res.search.status == kinodynamic_astar.REACHED)
+                     & jnp.all(jnp.isfinite(res.search.samples)) & spline_clear(cfg, om, guide))
+        planned = jax.tree.map(lambda a, b: jnp.where(use_guide, a, b), guide, planned)
+    ok = need & ((res.success & finite) | use_guide)
     stop = need & ~ok & unsafe
     spline = jax.tree.map(lambda a, b, c: jnp.where(ok, a, jnp.where(stop, b, c)),
-                          spline_from_plan(res), hold_spline(cfg, pos, ground), ws.spline)
+                          planned, hold_spline(cfg, pos, ground), ws.spline)
     i32 = lambda x: x.astype(jnp.int32)  # noqa: E731
     return ws.replace(
         spline=spline,
@@ -292,6 +332,8 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
         replans=ws.replans + i32(need),
         plan_failures=ws.plan_failures + i32(need & ~ok),
         failure_streak=jnp.where(ok, 0, ws.failure_streak + i32(need)),
+        statuses=ws.statuses.at[res.status].add(i32(need)),
+        guide_plans=ws.guide_plans + i32(use_guide),
         nan_plans=ws.nan_plans + i32(need & ~finite),
         unsafe=ws.unsafe + i32(unsafe & (ws.outcome == RUNNING)),
         stops=ws.stops + i32(stop),
@@ -327,6 +369,8 @@ def _perceive(cfg: LoopConfig, net: perception.Perception, net_state, ws: WorldS
     obstacle, finite = perception.predict_obstacles(net, net_state, *inputs)
     pred = jax.vmap(lambda m, o, x, y: perception.to_local_map(net.config, cfg.map, m, o, x, y, wheel))(
         ws.map, obstacle, pos, yaw)
+    centres = jax.vmap(functools.partial(local_map.voxel_centres, cfg.map))(ws.map)
+    pred = pred & (jnp.linalg.norm(centres - pos[:, None, None, None], axis=-1) > cfg.self_clear)
     maps = jax.vmap(functools.partial(local_map.mark_predicted, cfg.map))(ws.map, pred)
     return ws.replace(map=maps, perceptions=ws.perceptions + 1,
                       nan_perceptions=ws.nan_perceptions + (~finite).astype(jnp.int32))
@@ -345,13 +389,14 @@ def _physics(cfg: LoopConfig, s: sim.Sim, ws: WorldState) -> WorldState:
     return ws.replace(sim=state, air_time=air)
 
 
-def _score(cfg: LoopConfig, before: WorldState, ws: WorldState) -> WorldState:
-    """Path length and the outcome of one world after a tick; a world decided before the tick stays as it was."""
+def _score(cfg: LoopConfig, before: WorldState, ws: WorldState, last: jax.Array) -> WorldState:
+    """Path length and the outcome of one world after a tick (``last``: the time limit's tick); a world decided
+    before the tick stays as it was."""
     pos, prev = ws.sim.data.qpos[:3], before.sim.data.qpos[:3]
     st = ws.sim
     reached = jnp.linalg.norm(pos - st.layout.goal) < cfg.goal_radius
     outcome = jnp.where(st.nan, NUMERICAL, jnp.where(st.collided, COLLISION, jnp.where(
-        reached, SUCCESS, jnp.where(st.t >= cfg.time_limit - 1e-6, TIMEOUT, RUNNING))))
+        reached, SUCCESS, jnp.where(last, TIMEOUT, RUNNING))))
     ws = ws.replace(path_length=ws.path_length + jnp.linalg.norm(pos - prev), outcome=outcome.astype(jnp.int32),
                     t_end=jnp.where(outcome != RUNNING, st.t, ws.t_end))
     decided = before.outcome != RUNNING
@@ -379,7 +424,8 @@ def _tick(cfg: LoopConfig, s: sim.Sim, net, net_state, use_net, ws: WorldState, 
         light = jax.lax.map(replan, (light, motion), batch_size=None if cfg.plan_batch == 1 else cfg.plan_batch)
     ws = light.replace(sim=ws.sim)
     ws = jax.vmap(lambda w: _physics(cfg, s, w))(ws)
-    ws = jax.vmap(lambda b, w: _score(cfg, b, w))(before, ws)
+    last = k + 1 >= cfg.num_ticks  # by the tick counter: the float32 clock drifts over thousands of steps
+    ws = jax.vmap(lambda b, w: _score(cfg, b, w, last))(before, ws)
     airborne = ws.sim.data.qpos[:, 2] > cfg.sim.robot.wheel_radius + cfg.planner.ground_judge
     return ws, Trace(ws.sim.data.qpos[:, :3], airborne, ws.outcome)
 
@@ -434,8 +480,8 @@ class ClosedLoop:
 
 def trial_metrics(ws: WorldState) -> dict[str, np.ndarray]:
     """Per-world results (W,) of final states: outcome (code), success, moving_time (s, NaN unless success),
-    path_length (m), energy (J), air_time (s), replans, plan_failures, nan_plans, unsafe, stops, perceptions,
-    nan_perceptions, min_clearance (m)."""
+    path_length (m), energy (J), air_time (s), replans, plan_failures, guide_plans, nan_plans, unsafe, stops, perceptions,
+    nan_perceptions, min_clearance (m), statuses (W, 6) planner calls per status code."""
     outcome = np.asarray(ws.outcome)
     success = outcome == SUCCESS
     out = {
@@ -447,17 +493,25 @@ def trial_metrics(ws: WorldState) -> dict[str, np.ndarray]:
         "air_time": np.asarray(ws.air_time),
         "min_clearance": np.asarray(ws.sim.min_clearance),
     }
-    for name in ("replans", "plan_failures", "nan_plans", "unsafe", "stops", "perceptions", "nan_perceptions"):
+    for name in ("replans", "plan_failures", "guide_plans", "nan_plans", "unsafe", "stops", "perceptions", "nan_perceptions",
+                 "statuses"):
         out[name] = np.asarray(getattr(ws, name))
     return out
+
+
+@functools.lru_cache(maxsize=None)
+def _planner_runner(cfg: LoopConfig):
+    plan = functools.partial(_plan, cfg)
+    return jax.jit(jax.vmap(plan) if cfg.plan_batch == 0 else lambda p: jax.lax.map(plan, p, batch_size=cfg.plan_batch))
 
 
 def planning_latency(cfg: LoopConfig, problems: PlanProblem, repeats: int = 3) -> float:
     """Median wall time (ms) per plan of the loop's planner on ``problems`` (leading axis W), called exactly as in
     the loop (``lax.map`` with ``plan_batch`` worlds at a time, or one vmap), after compilation, each call ended
-    by ``block_until_ready``."""
-    plan = functools.partial(_plan, cfg)
-    run = jax.jit(jax.vmap(plan) if cfg.plan_batch == 0 else lambda p: jax.lax.map(plan, p, batch_size=cfg.plan_batch))
+    by ``block_until_ready``. The compiled planner is shared by every loop config with the same planner."""
+    # The planner reads only these fields: one compilation serves every world kind.
+    run = _planner_runner(LoopConfig(planner=cfg.planner, planner_kind=cfg.planner_kind, map=cfg.map,
+                                     plan_batch=cfg.plan_batch, horizon=cfg.horizon))
     jax.block_until_ready(run(problems))
     times = []
     for _ in range(repeats):

@@ -21,7 +21,8 @@ from omega_jax import closed_loop, worlds
 COLUMNS = ("method", "world", "trials", "successes", "success_rate", "ci_low", "ci_high", "collisions", "timeouts",
            "numerical", "moving_time_s", "moving_time_std_s", "path_length_m", "energy_J", "air_time_s", "replans",
            "planning_ms")
-_INT_METRICS = ("replans", "plan_failures", "nan_plans", "unsafe", "stops", "perceptions", "nan_perceptions")
+PLAN_STATUSES = ("ok", "start_in_obstacle", "goal_in_obstacle", "no_path", "not_converged", "off_map")  # planner codes
+_INT_METRICS = ("replans", "plan_failures", "guide_plans", "nan_plans", "unsafe", "stops", "perceptions", "nan_perceptions")
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
@@ -46,6 +47,7 @@ def trial_records(method: str, world: str, seeds: Sequence[int], metrics: dict[s
             value = float(metrics[key][i])
             rec[key] = value if math.isfinite(value) else None
         rec.update({key: int(metrics[key][i]) for key in _INT_METRICS})
+        rec["plan_statuses"] = dict(zip(PLAN_STATUSES, map(int, metrics["statuses"][i])))
         rec["planning_ms"] = planning_ms
         records.append(rec)
     return records

@@ -6,7 +6,8 @@ Sequence XX is world XX (its own layout from ``seed + XX``); frame k (file name 
 robot at a random free ground pose at time k * frame_dt (movers move). Per frame, in the official layout
 (design/occmamba.md 3.1) and with the writers of :mod:`omega_jax.kitti`:
 
-* ``velodyne/NNNNNN.bin``: a 64-beam spinning LiDAR (+2 to -24.8 deg like the HDL-64E) on the robot, LiDAR frame
+* ``velodyne/NNNNNN.bin``: a 64-beam spinning LiDAR (+2 to -24.8 deg like the HDL-64E; ``--elevations`` /
+  ``--elevation-deg`` / ``--azimuths`` give other sensors, e.g. the closed loop's) on the robot, LiDAR frame
   (x forward, level); remission is a fixed reflectivity per class (simulated, not measured);
 * ``labels/NNNNNN.label``: raw ids of the hit objects (:data:`POINT_IDS`);
 * ``voxels/NNNNNN.label``: the complete scene on the official 256 x 256 x 32 grid of 0.2 m (origin (0, -25.6, -2) m
@@ -51,12 +52,15 @@ class ExportArgs:
     frames: int = 5
     seed: int = 0
     azimuths: int = 1024
+    elevations: int = 64
+    elevation_deg: tuple[float, float] = (-24.8, 2.0)  # the HDL-64E's; the closed loop's LiDAR: 16 beams, -15..15
     frame_dt: float = 0.5  # s between frames (the movers move)
     max_range: float = 40.0
 
 
 def _lidar(args: ExportArgs) -> raycast.Lidar:
-    return raycast.Lidar(n_azimuth=args.azimuths, n_elevation=64, elevation_deg=(-24.8, 2.0), max_range=args.max_range,
+    return raycast.Lidar(n_azimuth=args.azimuths, n_elevation=args.elevations, elevation_deg=args.elevation_deg,
+                         max_range=args.max_range,
                          offset=LIDAR_OFFSET, cull_k=None)
 
 

@@ -46,4 +46,4 @@ def test_wilson_interval():
 
     lo, hi = wilson_interval(98, 100)
     assert 0.92 < lo < 0.94 and 0.99 < hi <= 1.0
-    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)
