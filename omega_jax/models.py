@@ -83,10 +83,14 @@ def _init_state(module: type[nnx.Module], config, key: jax.Array) -> nnx.State:
 
 
 def init_model(spec: ModelSpec, config, seed: int | jax.Array = 0) -> nnx.Module:
-    """``spec.module(config, rngs=nnx.Rngs(seed))`` with every initialiser in one jitted program (one compile,
-    cached, instead of one per parameter shape). seed: an int or a PRNG key."""
+    """``spec.module(config, rngs=nnx.Rngs(key))`` with every initialiser in one jitted program (one compile,
+    cached, instead of one per parameter shape). seed: an int (drawn with the ``rbg`` generator) or a PRNG key.
+
+    rbg rather than the default threefry: a network's hundreds of initialisers compile about 8x faster with it
+    (minutes to seconds for the tiny presets on a small CPU), and initial weights need no cross-backend stream.
+    """
     graphdef = nnx.graphdef(nnx.eval_shape(lambda: spec.module(config, rngs=nnx.Rngs(0))))
-    key = jax.random.key(seed) if isinstance(seed, int) else seed
+    key = jax.random.key(seed, impl="rbg") if isinstance(seed, int) else seed
     return nnx.merge(graphdef, _init_state(spec.module, config, key))
 
 

@@ -1,0 +1,255 @@
+"""Training, validation and prediction of the completion networks: pure jitted steps over an explicit state.
+
+``make_train_step`` and ``make_eval_step`` return jitted functions of (state, batch); ``fit`` is the loop around
+them (data, logging, validation, checkpoints), ``evaluate`` scores a split and ``predict_split`` writes the
+submission files. Everything the loop needs is in a frozen :class:`TrainConfig`; train.py is the command line.
+
+The state is a :class:`TrainState` of plain pytrees (parameters, the rest of the model state such as batch
+statistics, the optax state, the step and the RNG key), donated to the step. A step whose loss or gradients are
+not finite leaves the state unchanged and records itself in ``state.bad_step``, so the loop can stop with the
+last good state intact without a host round trip per step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from pathlib import Path
+from typing import Any, Callable
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+
+from omega_jax import data, kitti, metrics, models
+
+__all__ = [
+    "OptimConfig",
+    "TrainConfig",
+    "TrainState",
+    "Model",
+    "build_model",
+    "make_optimizer",
+    "init_state",
+    "make_train_step",
+    "make_eval_step",
+    "model_batch",
+    "DEVICE_KEYS",
+]
+
+# The keys of a pipeline batch that go to the device (sequence and frame numbers stay on the host).
+DEVICE_KEYS = ("points", "point_mask", "occupancy", "point_labels", "label", "label_1_2", "label_1_4", "label_1_8")
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    """AdamW with a per-epoch exponential learning-rate decay (the SSC-RS / OccMamba recipe)."""
+
+    lr: float = 1e-3
+    weight_decay: float = 0.05
+    lr_decay: float = 0.98
+    """factor per epoch (staircase)"""
+    b1: float = 0.9
+    b2: float = 0.999
+    eps: float = 1e-8
+    clip_norm: float | None = None
+    """global gradient-norm clip (the reference uses none)"""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """One training run. ``dataset=None`` trains on a synthetic dataset written to ``run_dir/synthetic``."""
+
+    model: str = "occmamba"
+    """network: occmamba, ssc_rs, or another name in omega_jax.models.MODELS"""
+    preset: str = "tiny"
+    """the network's width preset (paper, tiny)"""
+    dataset: Path | None = None
+    """SemanticKITTI root (sequences/XX); None: generate the synthetic set"""
+    data: data.DataConfig = data.DataConfig()
+    frame_stride: int = 5
+    """use every N-th voxel frame (the official data has one every 5 scans)"""
+    synthetic_sequences: int = 2
+    """synthetic: labelled sequences (00 train, 08 valid, then more train); one unlabelled test sequence is added"""
+    synthetic_frames: int = 20
+    """synthetic: scans per sequence (a voxel frame every frame_stride scans)"""
+    optim: OptimConfig = OptimConfig()
+    batch_size: int = 6
+    epochs: int = 80
+    max_steps: int | None = None
+    """stop after this many steps in all (None: epochs x steps per epoch)"""
+    seed: int = 0
+    run_dir: Path = Path("runs/occmamba")
+    log_every: int = 10
+    """steps between metric fetches (tqdm, TensorBoard, JSONL); also the NaN check"""
+    checkpoint_every: int = 200
+    """steps between checkpoints for --resume (one is also written after every epoch)"""
+    eval_batch_size: int = 1
+    mixed_precision: bool = False
+    """bfloat16 convolutions and linears (scans, statistics and losses stay float32)"""
+
+    def __post_init__(self):
+        models.get_spec(self.model)
+        for name in ("batch_size", "epochs", "log_every", "checkpoint_every", "eval_batch_size", "frame_stride"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+
+def tiny_synthetic() -> TrainConfig:
+    """The default: the tiny network on a 64 x 64 x 32 crop of synthetic scans (minutes on a laptop CPU)."""
+    crop = data.DataConfig(crop_offset=(0, 96, 0), crop_shape=(64, 64, 32), max_points=20_000)
+    return TrainConfig(preset="tiny", data=crop, frame_stride=1, batch_size=2, epochs=20,
+                       run_dir=Path("runs/tiny_synthetic"), log_every=5, checkpoint_every=50)  # fmt: skip
+
+
+def paper() -> TrainConfig:
+    """The paper's recipe: OccMamba at the reference widths, batch 6, 80 epochs, AdamW 1e-3 / 0.05, x0.98 per epoch."""
+    return TrainConfig(preset="paper", batch_size=6, epochs=80, run_dir=Path("runs/occmamba_paper"))
+
+
+PRESETS: dict[str, Callable[[], TrainConfig]] = {"tiny-synthetic": tiny_synthetic, "paper": paper}
+
+
+@flax.struct.dataclass
+class TrainState:
+    """params / rest: ``nnx.State`` of the model split into ``nnx.Param`` and everything else (batch statistics);
+    opt_state: optax state; step: int32 (); key: uint32 PRNG key data; bad_step: int32 (), -1 until a step's loss
+    or gradients are not finite, then that step (and the state stays as it was before it)."""
+
+    params: Any
+    rest: Any
+    opt_state: Any
+    step: jax.Array
+    key: jax.Array
+    bad_step: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """A network ready for pure steps: its spec, config and the graph definitions of its two modes."""
+
+    spec: models.ModelSpec
+    config: Any
+    train_graph: nnx.GraphDef
+    eval_graph: nnx.GraphDef
+
+
+def model_config(config: TrainConfig):
+    """The network config of a run: the preset on the data's (possibly cropped) grid."""
+    dc = config.data
+    overrides = dict(grid_shape=dc.box_shape, origin=dc.box_origin, voxel_size=dc.voxel_size)
+    if config.mixed_precision:
+        overrides["compute_dtype"] = "bfloat16"
+    return models.make_config(config.model, config.preset, **overrides)
+
+
+def build_model(spec: models.ModelSpec, net_config, seed: int) -> tuple[Model, Any, Any]:
+    """(Model, params, rest) of a freshly initialised network."""
+    module = models.init_model(spec, net_config, seed)
+    module.train()
+    train_graph, params, rest = nnx.split(module, nnx.Param, ...)
+    module.eval()
+    eval_graph = nnx.split(module, nnx.Param, ...)[0]
+    return Model(spec, net_config, train_graph, eval_graph), params, rest
+
+
+def make_optimizer(optim: OptimConfig, steps_per_epoch: int) -> optax.GradientTransformation:
+    """AdamW (decay on every parameter, as torch.optim.AdamW over model.parameters()) with lr x decay per epoch."""
+    schedule = optax.exponential_decay(optim.lr, steps_per_epoch, optim.lr_decay, staircase=True)
+    adamw = optax.adamw(schedule, b1=optim.b1, b2=optim.b2, eps=optim.eps, weight_decay=optim.weight_decay)
+    return optax.chain(optax.clip_by_global_norm(optim.clip_norm), adamw) if optim.clip_norm else adamw
+
+
+def init_state(params, rest, tx: optax.GradientTransformation, seed: int) -> TrainState:
+    """The state before step 0."""
+    return TrainState(
+        params=params, rest=rest, opt_state=tx.init(params), step=jnp.int32(0),
+        key=jax.random.key_data(jax.random.key(seed + 1)), bad_step=jnp.int32(-1),
+    )  # fmt: skip
+
+
+def model_batch(batch: dict) -> dict:
+    """The device part of a pipeline batch (see DEVICE_KEYS); keys absent from the batch are skipped."""
+    return {k: batch[k] for k in DEVICE_KEYS if k in batch}
+
+
+def _all_finite(tree) -> jax.Array:
+    return jnp.all(jnp.asarray([jnp.isfinite(x).all() for x in jax.tree.leaves(tree)]))
+
+
+def make_train_step(model: Model, tx: optax.GradientTransformation) -> Callable[[TrainState, dict], tuple]:
+    """A jitted ``step(state, batch) -> (state, metrics)`` (the state is donated).
+
+    metrics: float32 scalars loss (the total objective), each loss term, grad_norm and lr-free update_norm.
+    """
+    spec, net_config, graph = model.spec, model.config, model.train_graph
+
+    def loss_fn(params, rest, batch, dropout_key):
+        module = nnx.merge(graph, params, rest, copy=True)
+        out = module(batch["points"], batch["point_mask"], batch["occupancy"], batch["point_labels"], aux=True,
+                     dropout_key=dropout_key)  # fmt: skip
+        total, terms = spec.loss(net_config, out, batch)
+        return total, (terms, nnx.split(module, nnx.Param, ...)[2])
+
+    @functools.partial(jax.jit, donate_argnums=0)
+    def step(state: TrainState, batch: dict):
+        key, dropout_key = jax.random.split(jax.random.wrap_key_data(state.key))
+        (loss, (terms, rest)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params, state.rest, batch, dropout_key
+        )
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        ok = jnp.isfinite(loss) & _all_finite(grads) & (state.bad_step < 0)
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)  # noqa: E731
+        new = TrainState(
+            params=keep(params, state.params), rest=keep(rest, state.rest), opt_state=keep(opt_state, state.opt_state),
+            step=state.step + ok.astype(jnp.int32), key=jnp.where(ok, jax.random.key_data(key), state.key),
+            bad_step=jnp.where(ok | (state.bad_step >= 0), state.bad_step, state.step),
+        )  # fmt: skip
+        out = {"loss": loss, "grad_norm": optax.global_norm(grads), **terms}
+        return new, jax.tree.map(lambda x: x.astype(jnp.float32), out)
+
+    return step
+
+
+def make_eval_step(model: Model) -> Callable[[Any, Any, dict], tuple[jax.Array, jax.Array]]:
+    """A jitted ``eval_step(params, rest, batch) -> (class ids uint8 (B, X, Y, Z), confusion int32 (C, C))``.
+
+    Eval mode (running statistics, no dropout). The confusion is against ``batch['label']`` (255 ignored) and is
+    zeros when the batch has no labels (the test split).
+    """
+    num_classes = model.config.num_classes
+
+    @jax.jit
+    def eval_step(params, rest, batch):
+        module = nnx.merge(model.eval_graph, params, rest)
+        ids = models.logits_to_ids(module(batch["points"], batch["point_mask"], batch["occupancy"]).logits)
+        if "label" not in batch:
+            return ids, jnp.zeros((num_classes, num_classes), jnp.int32)
+        return ids, metrics.ssc_confusion(ids, batch["label"], num_classes=num_classes)
+
+    return eval_step
+
+
+def scores_row(confusion: np.ndarray, label_config: kitti.LabelConfig) -> dict[str, float]:
+    """Flat scores for logs: iou, precision, recall, miou and iou_<class> per class."""
+    s = metrics.ssc_scores(confusion)
+    row = {k: float(s[k]) for k in ("iou", "precision", "recall", "miou")}
+    row |= {f"iou_{name}": float(v) for name, v in zip(label_config.class_names, s["class_iou"])}
+    return row
+
+
+def steps_per_epoch(num_frames: int, batch_size: int) -> int:
+    """Batches per epoch (the remainder is dropped); an error when the split is smaller than one batch."""
+    n = num_frames // batch_size
+    if n == 0:
+        raise ValueError(f"the training split has {num_frames} frames, fewer than batch_size={batch_size}")
+    return n
+
+
+def total_steps(config: TrainConfig, per_epoch: int) -> int:
+    return min(config.max_steps or math.inf, config.epochs * per_epoch)

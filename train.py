@@ -1,0 +1,85 @@
+"""Train, score, predict with and export the completion networks (OccMamba, SSC-RS, the baselines).
+
+    python train.py                                   # tiny OccMamba on a freshly written synthetic set
+    python train.py --preset paper --dataset ROOT     # the paper's recipe on SemanticKITTI
+    python train.py --run-dir runs/x --resume         # continue a stopped run exactly
+    python train.py --run-dir runs/x --eval-only      # score the best checkpoint on the valid split
+    python train.py --run-dir runs/x --predict        # write and validate test-split submission files
+    python train.py --run-dir runs/x --export m.jax   # serialized inference function (jax.export)
+
+``--preset`` picks the defaults (tiny-synthetic, paper); every other option overrides them. The package does the
+work (omega_jax.trainer); this file only reads the command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from omega_jax import checkpoint, trainer, training
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Train a completion network, or score / predict with / export a checkpoint of one.
+
+    Pick the defaults with --preset tiny-synthetic (default) or --preset paper, then override any option."""
+
+    config: Annotated[training.TrainConfig, tyro.conf.arg(name="")]
+    resume: bool = False
+    """continue the run in --run-dir from its last checkpoint"""
+    eval_only: bool = False
+    """score a checkpoint on --split (default valid) and print the official table"""
+    predict: bool = False
+    """write --split (default test) predictions in the submission format and validate them"""
+    export: Path | None = None
+    """serialize the inference function of a checkpoint to this file"""
+    checkpoint: Path | None = None
+    """checkpoint for --eval-only / --predict / --export (default: the best of --run-dir)"""
+    split: str | None = None
+    predictions: Path | None = None
+    """folder for --predict (default RUN_DIR/predictions)"""
+
+
+def _preset(argv: list[str]) -> tuple[str, list[str]]:
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument("--preset", default="tiny-synthetic", choices=sorted(training.PRESETS))
+    known, rest = parser.parse_known_args(argv)
+    return known.preset, rest
+
+
+def main(argv: list[str] | None = None) -> dict:
+    preset, rest = _preset(sys.argv[1:] if argv is None else argv)
+    args = tyro.cli(Args, args=rest, default=Args(config=training.PRESETS[preset]()),
+                    description=f"{Args.__doc__}\n\nPreset: {preset}.")  # fmt: skip
+    config = args.config
+    modes = [m for m in ("resume", "eval_only", "predict") if getattr(args, m)] + (["export"] if args.export else [])
+    if len(modes) > 1:
+        raise SystemExit(f"train.py: choose one of --resume, --eval-only, --predict, --export (got {', '.join(modes)})")
+    if not modes or modes == ["resume"]:
+        summary = trainer.fit(config, resume=args.resume)
+        print(json.dumps({k: summary[k] for k in ("step", "epoch", "best_iou")}))
+        return summary
+    path = checkpoint.latest_step_dir(args.checkpoint or config.run_dir)
+    # The network and data crop are the checkpoint's; the dataset may be another (e.g. the real one).
+    session = trainer.open_session(trainer.checkpoint_config(path, config.dataset, config.eval_batch_size), path)
+    if args.eval_only:
+        return trainer.report(session, args.split or "valid")
+    if args.predict:
+        out = args.predictions or config.run_dir / "predictions"
+        count = trainer.predict_split(session, session.params, session.rest, args.split or "test", out)
+        print(f"wrote and validated {count} prediction files in {out}")
+        return {"predictions": count}
+    trainer.export_predict(session, session.params, session.rest, args.export)
+    print(f"exported the inference function of {path} to {args.export}")
+    return {"export": str(args.export)}
+
+
+if __name__ == "__main__":
+    main()
