@@ -1,0 +1,258 @@
+"""Perception benchmark: the completion networks' inference FPS, train step, peak memory and compile times.
+
+    python bench/perception_bench.py --preset paper                  # GPU: full 256 x 256 x 32 grid, batch 6
+    python bench/perception_bench.py --preset tiny --grid 64 64 32 --points 20000 --batch 2 --repeats 2   # CPU
+    python bench/perception_bench.py --models occmamba sconet --phases infer --json out.json
+
+For each network of ``omega_jax.models.MODELS`` on synthetic random inputs of the data pipeline's shapes
+(points float32 (B, P, 4) inside the grid with an all-true mask, the points' own occupancy uint8, random labels):
+
+- infer: ``training.make_eval_step`` (eval mode, class ids) at batch 1, in float32 and, where the network's
+  config has ``compute_dtype``, bfloat16; FPS = 1 / median step time.
+- train: ``training.make_train_step`` (AdamW, the network's loss, state donated) at ``--batch``; step time and
+  samples/s.
+
+Each (network, phase, dtype) runs in a fresh spawned process, so ``peak_bytes_in_use`` of
+``jax.devices()[0].memory_stats()`` is that measurement's own peak (None on CPU, which keeps no statistics) and
+no buffer or allocator pool of one measurement is left for the next; the parent never starts a JAX backend
+(on a GPU it would hold the memory the children need). Also reported: lower + compile time of each function
+and XLA's temporary buffer size (``memory_analysis``, known on CPU as well). Times are medians over up to
+``--repeats`` calls after one warm-up call, with block_until_ready.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import json
+import multiprocessing
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Literal
+
+import jax
+import numpy as np
+import tyro
+
+from omega_jax import data, models, training
+
+Phase = Literal["infer", "train"]
+DType = Literal["float32", "bfloat16"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    models: tuple[str, ...] = tuple(models.MODELS)
+    """networks of omega_jax.models.MODELS"""
+    preset: Literal["paper", "tiny"] = "paper"
+    grid: tuple[int, int, int] = (256, 256, 32)
+    """voxels (X, Y, Z); the networks' grid_shape (origin and voxel size stay the preset's)"""
+    points: int = data.DataConfig().max_points
+    """points per sample (the pipeline's max_points)"""
+    batch: int = 6
+    """train-step batch (inference always runs at batch 1)"""
+    repeats: int = 20
+    max_seconds: float = 60.0
+    """per measurement: skip the remaining repeats once its calls (warm-up included) took this long"""
+    phases: tuple[Phase, ...] = ("infer", "train")
+    infer_dtypes: tuple[DType, ...] = ("float32", "bfloat16")
+    train_dtypes: tuple[DType, ...] = ("float32",)
+    """compute dtypes of the train step (bfloat16 = TrainConfig.mixed_precision)"""
+    seed: int = 0
+    json: Path | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """One measurement, run in its own process."""
+
+    model: str
+    phase: Phase
+    dtype: DType
+
+
+def net_config(args: Args, name: str, dtype: DType):
+    """The network config on the benchmark grid, or None when the network has no ``compute_dtype`` for ``dtype``."""
+    config = models.make_config(name, args.preset, grid_shape=args.grid)
+    if dtype == "float32":
+        return config
+    if "compute_dtype" not in {f.name for f in dataclasses.fields(config)}:
+        return None
+    return dataclasses.replace(config, compute_dtype=dtype)
+
+
+def synthetic_batch(config, points: int, batch: int, rng: np.random.Generator, labels: bool) -> dict[str, jax.Array]:
+    """A device batch of the pipeline's keys, dtypes and shapes: uniform points (x, y, z, remission) inside the
+    config's grid, their occupancy, and with ``labels`` random point labels, label and label_1_{f}."""
+    grid, classes = np.asarray(config.grid_shape), config.num_classes
+    xyz = np.asarray(config.origin) + rng.random((batch, points, 3)) * grid * config.voxel_size
+    cells = np.minimum(((xyz - np.asarray(config.origin)) / config.voxel_size).astype(np.int64), grid - 1)
+    occupancy = np.zeros((batch, *grid), np.uint8)
+    occupancy[np.arange(batch)[:, None], cells[..., 0], cells[..., 1], cells[..., 2]] = 1
+    out = {
+        "points": np.concatenate([xyz, rng.random((batch, points, 1))], axis=-1).astype(np.float32),
+        "point_mask": np.ones((batch, points), bool),
+        "occupancy": occupancy,
+    }
+    if labels:
+        out["point_labels"] = rng.integers(0, classes, (batch, points), dtype=np.uint8)
+        out["label"] = rng.integers(0, classes, (batch, *grid), dtype=np.uint8)
+        for f in data.DataConfig().scales:
+            out[f"label_1_{f}"] = rng.integers(0, classes, (batch, *(grid // f)), dtype=np.uint8)
+    return jax.device_put(out)
+
+
+def median_seconds(call, repeats: int, max_seconds: float) -> tuple[float, int]:
+    """(median wall time, calls timed) of ``call()`` (which blocks until its results are ready) over up to
+    ``repeats`` calls after one untimed warm-up call; at least one call is timed, none after max_seconds."""
+    start = time.perf_counter()
+    call()
+    times = []
+    while len(times) < repeats and (not times or time.perf_counter() - start < max_seconds):
+        t = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times), len(times)
+
+
+def compiled_with_stats(fn, *example) -> tuple[object, dict]:
+    """``fn.lower(*example).compile()`` and its compile time (lower included) and XLA temporaries in GiB."""
+    t = time.perf_counter()
+    compiled = fn.lower(*example).compile()
+    stats = {"compile_s": time.perf_counter() - t}
+    memory = compiled.memory_analysis()
+    stats["xla_temp_gib"] = memory.temp_size_in_bytes / 2**30 if memory is not None else None
+    return compiled, stats
+
+
+def measure_infer(args: Args, model: training.Model, params, rest, rng) -> dict:
+    """Eval-step time at batch 1 (a batch without labels: no confusion matrix is computed)."""
+    batch = synthetic_batch(model.config, args.points, 1, rng, labels=False)
+    compiled, row = compiled_with_stats(training.make_eval_step(model), params, rest, batch)
+    call = lambda: jax.block_until_ready(compiled(params, rest, batch))  # noqa: E731
+    seconds, n = median_seconds(call, args.repeats, args.max_seconds)
+    return row | {"step_ms": seconds * 1e3, "fps": 1 / seconds, "repeats": n}
+
+
+def measure_train(args: Args, model: training.Model, params, rest, rng) -> dict:
+    """Train-step time at ``args.batch``; the state is donated, so each call takes the previous call's state."""
+    tx = training.make_optimizer(training.OptimConfig(), steps_per_epoch=1)
+    state = training.init_state(params, rest, tx, args.seed)
+    batch = synthetic_batch(model.config, args.points, args.batch, rng, labels=True)
+    compiled, row = compiled_with_stats(training.make_train_step(model, tx), state, batch)
+
+    def call():
+        nonlocal state
+        state, metrics = compiled(state, batch)
+        jax.block_until_ready((state, metrics))
+
+    seconds, n = median_seconds(call, args.repeats, args.max_seconds)
+    return row | {"step_ms": seconds * 1e3, "samples_per_s": args.batch / seconds, "repeats": n}
+
+
+def device_name() -> str:
+    """The CPU model (and core count) or the accelerator's kind."""
+    device = jax.devices()[0]
+    if device.platform != "cpu":
+        return f"{device.platform.upper()}: {device.device_kind}"
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            return f"CPU: {line.split(':', 1)[1].strip()} ({multiprocessing.cpu_count()} cores)"
+    return f"CPU: {platform.processor()}"
+
+
+def measure(args: Args, job: Job) -> dict:
+    """One measurement in this (fresh) process: the row of ``job`` with the process's peak device memory."""
+    spec, config = models.get_spec(job.model), net_config(args, job.model, job.dtype)
+    model, params, rest = training.build_model(spec, config, args.seed)
+    phase = measure_infer if job.phase == "infer" else measure_train
+    row = phase(args, model, params, rest, np.random.default_rng(args.seed))
+    stats = jax.devices()[0].memory_stats()
+    peak = stats.get("peak_bytes_in_use") if stats else None
+    return row | {
+        "peak_gib": peak / 2**30 if peak is not None else None, "params": models.param_count(spec, config),
+        "device": device_name(), "jax": jax.__version__,
+    }  # fmt: skip
+
+
+def run_isolated(args: Args, job: Job) -> dict:
+    """``measure`` in a spawned process (a fresh JAX runtime); a failure (e.g. out of memory) becomes an error."""
+    row = dataclasses.asdict(job)
+    if net_config(args, job.model, job.dtype) is None:
+        return row | {"note": f"skipped: {job.model} has no compute_dtype"}
+    context = multiprocessing.get_context("spawn")  # fork would copy this process's state, spawn starts clean
+    try:
+        with concurrent.futures.ProcessPoolExecutor(1, mp_context=context) as pool:
+            return row | pool.submit(measure, args, job).result()
+    except Exception as e:  # noqa: BLE001 - report the failure and go on with the next measurement
+        return row | {"error": f"{type(e).__name__}: {(str(e).splitlines() or [''])[0][:160]}"}
+
+
+def jobs(args: Args) -> list[Job]:
+    dtypes = {"infer": args.infer_dtypes, "train": args.train_dtypes}
+    return [Job(m, p, d) for m in args.models for p in args.phases for d in dtypes[p]]
+
+
+def cell(row: dict | None, key: str, spec: str) -> str:
+    """A table cell: the formatted value; n/a for a value the machine does not report (peak memory on CPU);
+    skip or error for a measurement not made; '-' for one not asked for."""
+    if row is None:
+        return "-"
+    if row.get(key) is not None:
+        return format(row[key], spec)
+    return "skip" if "note" in row else "error" if "error" in row else "n/a"
+
+
+def column_name(phase: Phase, dtype: DType) -> str:
+    return f"{phase} {'fp32' if dtype == 'float32' else 'bf16'}"
+
+
+def table(args: Args, rows: list[dict]) -> list[str]:
+    """Markdown lines: one row per network, the phases and dtypes side by side; notes and errors below."""
+    found = {(r["model"], r["phase"], r["dtype"]): r for r in rows}
+    cols = [("infer", d) for d in args.infer_dtypes if "infer" in args.phases]
+    cols += [("train", d) for d in args.train_dtypes if "train" in args.phases]
+    head = ["model", "params"]
+    head += [column_name(*c) + (" FPS" if c[0] == "infer" else " ms / samples/s") for c in cols]
+    head += [f"peak GiB ({', '.join(column_name(*c) for c in cols)})", "XLA temp GiB (same order)",
+             "compile s (same order)"]  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m in args.models:
+        cells = [found.get((m, *c)) for c in cols]
+        params = next((f"{r['params']:,}" for r in cells if r and "params" in r), "-")
+        speed = [
+            cell(r, "fps", ".2f") if phase == "infer"
+            else f"{cell(r, 'step_ms', '.1f')} / {cell(r, 'samples_per_s', '.2f')}"
+            for r, (phase, _) in zip(cells, cols)
+        ]  # fmt: skip
+        per_phase = [" / ".join(cell(r, key, spec) for r in cells)
+                     for key, spec in (("peak_gib", ".2f"), ("xla_temp_gib", ".3f"), ("compile_s", ".1f"))]  # fmt: skip
+        lines.append("| " + " | ".join([m, params, *speed, *per_phase]) + " |")
+    notes = [r for r in rows if "note" in r or "error" in r]
+    lines += [f"- {r['model']} {r['phase']} {r['dtype']}: {r.get('note') or r['error']}" for r in notes]
+    return lines
+
+
+def main(args: Args) -> dict:
+    rows = []
+    for job in jobs(args):
+        rows.append(run_isolated(args, job))
+        print(f"# {job.model} {job.phase} {job.dtype}: {json.dumps(rows[-1])}", file=sys.stderr, flush=True)
+    measured = next((r for r in rows if "device" in r), {})
+    header = (
+        f"# perception_bench: {measured.get('device', '?')}, jax {measured.get('jax', '?')}, "
+        f"{time.strftime('%Y-%m-%d')}, preset {args.preset}, grid {args.grid}, {args.points} points, "
+        f"train batch {args.batch}, inference batch 1"
+    )
+    print("\n".join([header, *table(args, rows)]))
+    result = {"header": header, "args": json.loads(json.dumps(dataclasses.asdict(args), default=str)), "rows": rows}
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=1))
+    return result
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
