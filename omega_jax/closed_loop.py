@@ -63,7 +63,8 @@ class LoopConfig:
     network runs / periodic replans; chunk_ticks: ticks per jitted call (the progress granularity).
     plan_batch: worlds per planner call inside the loop (1: one at a time; 0: all worlds in one vmap).
     ground_cut: returns below this height are the floor; self_clear: predicted voxels closer than this to the
-    robot are dropped (the robot stands there, and a prediction on it would block every plan's start).
+    robot are dropped (the robot stands there, and a prediction on it would block every plan's start; 0.9 m
+    covers the 4-voxel inflation cube's diagonal).
     guide_fallback: when the back end fails but the kinodynamic search reached the target, track the search's
     path instead (if it is clear of the inflated map); counted in ``guide_plans``. Off: the planner as published.
     """
@@ -82,7 +83,7 @@ class LoopConfig:
     safety_time: float = 1.0
     safety_samples: int = 12
     ground_cut: float = 0.05
-    self_clear: float = 0.6
+    self_clear: float = 0.9
     guide_fallback: bool = False
     plan_batch: int = 1
     chunk_ticks: int = 20
