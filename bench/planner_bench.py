@@ -33,7 +33,8 @@ class Args:
     """batch size used to sweep the problem set; 0 sweeps with the single-plan function (faster on a CPU)"""
     repeats: int = 5
     seed: int = 0
-    topo_segments: int = 3
+    topo_segments: int = 0
+    """flipped segments for the topological alternatives (2^S candidates; the planner default is 0)"""
     esdf: bool = True
     output: str = ""
     """optional JSON file for the figures"""

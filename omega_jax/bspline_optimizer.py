@@ -59,7 +59,8 @@ _EPS = 1e-9
 class OptimizerConfig:
     """Back-end parameters (m, s, m/s, m/s^2, 1/m); EGO-Planner defaults where it has one, except
     g_epsilon: EGO's 0.01 (relative to |x|, the whole curve) stops early enough that ulp-level
-    differences (batched vs single kernels) move the result by decimetres; 0.001 makes it reproducible."""
+    differences (batched vs single kernels) move the result by decimetres; 0.001 makes it reproducible
+    (0.003 needs 28 % fewer iterations at the same success rate, but moves a batched curve by 8 cm)."""
 
     v_max: float = 2.0
     a_max: float = 3.0
@@ -344,13 +345,16 @@ def _rebound_round(cfg, term, problem, m, st: _Outer) -> _Outer:
         data, ground = term.on_rebound(s.data, m, q, rows, s.ground)
         return s.replace(data=data, ground=ground, rebounds=s.rebounds + 1)
 
+    def restarted(s):
+        data, ground = term.on_restart(s.data, m, q, rows, s.ground)
+        return s.replace(data=data, ground=ground, restarts=s.restarts + 1, lambda_collision=2.0 * s.lambda_collision)
+
     def after_convergence(s):
         hit, hit_early = check_trajectory(m, q, problem.mask, problem.dt, cfg.check_samples)
-        data, ground = term.on_restart(s.data, m, q, rows, s.ground)
         restart = hit & ~hit_early & (s.restarts < cfg.max_restarts)
         status = jnp.where(hit, jnp.where(restart, RUNNING, FAILED), SUCCESS)
-        restarted = s.replace(data=data, ground=ground, restarts=s.restarts + 1, lambda_collision=2.0 * s.lambda_collision)
-        out = jax.tree.map(lambda a, b: jnp.where(restart, a, b), restarted, s)
+        # New pairs only when restarting (a single plan then skips building them on success).
+        out = jax.lax.cond(restart, restarted, lambda s: s, s)
         return out.replace(status=status.astype(jnp.int32))
 
     st = jax.lax.cond(rebound, after_rebound, after_convergence, st)

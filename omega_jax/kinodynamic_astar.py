@@ -255,9 +255,11 @@ def _search_step(m, cfg, goal, st: _Search) -> _Search:
     cur = jnp.argmin(open_f).astype(jnp.int32)
     has_open = open_f[cur] < jnp.inf
     p = st.pos[cur]
-    near = jnp.all(jnp.abs(p - goal) <= cfg.near_end, axis=-1)
-    free, shot_cost, shot_t, shot_air = _try_shot(m, cfg, p, st.vel[cur], goal, floor_height(m))
-    reached = has_open & near & free
+    near = has_open & jnp.all(jnp.abs(p - goal) <= cfg.near_end, axis=-1)
+    # The shot is only tried near the goal; a single (unbatched) search then skips its cost elsewhere.
+    no_shot = (jnp.array(False), jnp.float32(0.0), jnp.float32(0.0), jnp.array(False))
+    free, shot_cost, shot_t, shot_air = jax.lax.cond(near, lambda: _try_shot(m, cfg, p, st.vel[cur], goal, floor_height(m)), lambda: no_shot)
+    reached = near & free
     closed = st.replace(state=st.state.at[cur].set(_CLOSED), expansions=st.expansions + 1)
     expanded = _insert_children(m, cfg, closed, cur, _expand(m, cfg, goal, closed, cur))
     done = st.replace(

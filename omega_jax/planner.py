@@ -6,9 +6,10 @@ Pipeline of ``plan`` (one pure, jit- and vmap-able function):
      cubic B-spline (about ``ctrl_spacing`` between control points, fixed N rows with a mask); the
      energy-aware kinodynamic A* (``kinodynamic_astar``) as the guide; {p, v} pairs for the control
      points on colliding edges of the control polygon (``anchor_pairs``);
-  3. back end: topological alternatives (flip v on up to three segments, up to 8 candidates) optimised
-     in parallel by ``vmap`` (``bspline_optimizer.optimize``: L-BFGS with rebound, restarts and time
-     re-allocation); the cheapest successful candidate (cost + ``w_air_rank`` x air time) is kept;
+  3. back end: topological alternatives (flip v on up to ``topo_segments`` segments, 2^S candidates;
+     off by default, see ``PlannerConfig``) optimised in parallel by ``vmap``
+     (``bspline_optimizer.optimize``: L-BFGS with rebound, restarts and time re-allocation); the
+     cheapest successful candidate (cost + ``w_air_rank`` x air time) is kept;
   4. result: the curve, a status code, per-term costs and the ground/air mode of each control point.
 
 Status codes (``PlanResult.status``): 0 OK; 1 START_IN_OBSTACLE; 2 GOAL_IN_OBSTACLE; 3 NO_PATH (the
@@ -67,7 +68,13 @@ OK, START_IN_OBSTACLE, GOAL_IN_OBSTACLE, NO_PATH, NOT_CONVERGED, OFF_MAP = 0, 1,
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig:
     """All planner parameters (hashable: pass it as a static argument). Robot limits live here once and
-    are copied into the search and optimiser configs (``search`` and ``optimizer`` properties)."""
+    are copied into the search and optimiser configs (``search`` and ``optimizer`` properties).
+
+    Defaults chosen on the benchmark problems (bench/planner_bench.py, CPU): ``topo_segments`` 0 (one
+    candidate): EGO-Swarm's 2^S flipped alternatives raised success by 1 point (91 -> 92 % on 100
+    problems) for 12x (S = 1) to 40x (S = 3) the time, since every candidate runs to the slowest one's
+    iteration count under vmap. ``air_margin`` 3: two released neighbours left a 0.5 m wall's take-off
+    too late to clear it in the flight test."""
 
     v_max: float = 2.0
     a_max: float = 3.0
@@ -81,9 +88,9 @@ class PlannerConfig:
     clearance: float = 0.3
     march_steps: int = 40
     edge_samples: int = 12
-    topo_segments: int = 3
+    topo_segments: int = 0
     w_air_rank: float = 1.0
-    air_margin: int = 2
+    air_margin: int = 3
     init_from_guide: bool = False
     free_end: bool = False
     astar: KinoAstarConfig = KinoAstarConfig()
