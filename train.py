@@ -1,13 +1,14 @@
 """Train, score, predict with and export the completion networks (OccMamba, SSC-RS, the baselines).
 
     python train.py                                   # tiny OccMamba on a freshly written synthetic set
-    python train.py --preset paper --dataset ROOT     # the paper's recipe on SemanticKITTI
+    python train.py --recipe paper --dataset ROOT     # the paper's recipe on SemanticKITTI
     python train.py --run-dir runs/x --resume         # continue a stopped run exactly
     python train.py --run-dir runs/x --eval-only      # score the best checkpoint on the valid split
     python train.py --run-dir runs/x --predict        # write and validate test-split submission files
     python train.py --run-dir runs/x --export m.jax   # serialized inference function (jax.export)
 
-``--preset`` picks the defaults (tiny-synthetic, paper); every other option overrides them. The package does the
+``--recipe`` picks the defaults (tiny-synthetic, paper; ``--preset`` is the network's width preset); every other
+option overrides them. The package does the
 work (omega_jax.trainer); this file only reads the command line.
 """
 
@@ -29,7 +30,7 @@ from omega_jax import checkpoint, trainer, training
 class Args:
     """Train a completion network, or score / predict with / export a checkpoint of one.
 
-    Pick the defaults with --preset tiny-synthetic (default) or --preset paper, then override any option."""
+    Pick the defaults with --recipe tiny-synthetic (default) or --recipe paper, then override any option."""
 
     config: Annotated[training.TrainConfig, tyro.conf.arg(name="")]
     resume: bool = False
@@ -47,17 +48,17 @@ class Args:
     """folder for --predict (default RUN_DIR/predictions)"""
 
 
-def _preset(argv: list[str]) -> tuple[str, list[str]]:
+def _recipe(argv: list[str]) -> tuple[str, list[str]]:
     parser = argparse.ArgumentParser(add_help=False)
-    parser.add_argument("--preset", default="tiny-synthetic", choices=sorted(training.PRESETS))
+    parser.add_argument("--recipe", default="tiny-synthetic", choices=sorted(training.RECIPES))
     known, rest = parser.parse_known_args(argv)
-    return known.preset, rest
+    return known.recipe, rest
 
 
 def main(argv: list[str] | None = None) -> dict:
-    preset, rest = _preset(sys.argv[1:] if argv is None else argv)
-    args = tyro.cli(Args, args=rest, default=Args(config=training.PRESETS[preset]()),
-                    description=f"{Args.__doc__}\n\nPreset: {preset}.")  # fmt: skip
+    recipe, rest = _recipe(sys.argv[1:] if argv is None else argv)
+    args = tyro.cli(Args, args=rest, default=Args(config=training.RECIPES[recipe]()),
+                    description=f"{Args.__doc__}\n\nRecipe: {recipe}.")  # fmt: skip
     config = args.config
     modes = [m for m in ("resume", "eval_only", "predict") if getattr(args, m)] + (["export"] if args.export else [])
     if len(modes) > 1:

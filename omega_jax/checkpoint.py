@@ -15,6 +15,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
@@ -151,8 +152,11 @@ def load_inference(path: str | Path) -> tuple[str, Any, nnx.State]:
     spec, config = models.get_spec(meta["model"]), model_config(meta)
     abstract = nnx.eval_shape(lambda: spec.module(config, rngs=nnx.Rngs(0)))
     graphdef, params, rest = nnx.split(abstract, nnx.Param, ...)
+    # Onto this process's default device, whichever device the checkpoint was written from (e.g. a GPU).
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), {"params": params, "rest": rest})
     restored = ocp.Checkpointer(ocp.StandardCheckpointHandler()).restore(
-        step_dir.absolute() / "model", args=ocp.args.StandardRestore({"params": params, "rest": rest})
+        step_dir.absolute() / "model", args=ocp.args.StandardRestore(target)
     )
     model = nnx.merge(graphdef, restored["params"], restored["rest"])
     model.eval()

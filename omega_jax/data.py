@@ -75,7 +75,8 @@ class DataConfig:
     @property
     def box_origin(self) -> tuple[float, float, float]:
         """metres: the samples' lower corner."""
-        return tuple(float(o + self.voxel_size * k) for o, k in zip(self.origin, self.crop_offset))
+        # Rounded so that a crop's origin reads as the metres it is (-3.2, not -3.1999999999999993).
+        return tuple(round(o + self.voxel_size * k, 9) for o, k in zip(self.origin, self.crop_offset))
 
     @property
     def upper(self) -> np.ndarray:

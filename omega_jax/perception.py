@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from omega_jax import kitti, local_map, models, sim_export
+from omega_jax import checkpoint, kitti, local_map, models, sim_export
 
 # Crop of the official grid used by the closed loop (and by the pretrained tiny model).
 GRID = {"grid_shape": (32, 32, 16), "origin": (0.0, -3.2, -0.4), "voxel_size": 0.2}
@@ -63,10 +63,6 @@ def checkpoint_perception(path: str | Path) -> Perception:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"--checkpoint {path}: no such file or folder")
-    try:
-        from omega_jax import checkpoint
-    except ImportError as err:  # the checkpoint module ships with train.py
-        raise RuntimeError(f"--checkpoint {path}: omega_jax.checkpoint is not available ({err})") from err
     name, config, state = checkpoint.load_inference(path)
     spec = models.get_spec(name)
     abstract = nnx.eval_shape(lambda: spec.module(config, rngs=nnx.Rngs(0)))

@@ -242,7 +242,7 @@ def fit(config: TrainConfig, resume: bool = False, progress: bool = True) -> dic
                 log.write(step, "train", row)
                 bar.set_postfix(loss=f"{row['loss']:.3f}", step_s=f"{seconds:.2f}", samples_s=f"{row['samples_per_s']:.1f}")
             bar.update(1)
-            if epoch_end or step == n_steps:
+            if (epoch_end and (step // per_epoch) % config.eval_every == 0) or step == n_steps:
                 summary["valid"] = _validate(session, state, eval_step, log, step)
                 summary["best_iou"] = max(summary["best_iou"], summary["valid"]["iou"])
                 _save(ckpts, state, batches, config, session.model, step // per_epoch, summary["valid"])

@@ -30,6 +30,9 @@ from omega_jax import data, kitti, metrics, models
 __all__ = [
     "OptimConfig",
     "TrainConfig",
+    "RECIPES",
+    "tiny_synthetic",
+    "paper",
     "TrainState",
     "Model",
     "build_model",
@@ -38,6 +41,10 @@ __all__ = [
     "make_train_step",
     "make_eval_step",
     "model_batch",
+    "model_config",
+    "scores_row",
+    "steps_per_epoch",
+    "total_steps",
     "DEVICE_KEYS",
 ]
 
@@ -87,14 +94,17 @@ class TrainConfig:
     log_every: int = 10
     """steps between metric fetches (tqdm, TensorBoard, JSONL); also the NaN check"""
     checkpoint_every: int = 200
-    """steps between checkpoints for --resume (one is also written after every epoch)"""
+    """steps between checkpoints for --resume (one is also written after every validation)"""
+    eval_every: int = 1
+    """epochs between validations (the last epoch is always validated)"""
     eval_batch_size: int = 1
     mixed_precision: bool = False
     """bfloat16 convolutions and linears (scans, statistics and losses stay float32)"""
 
     def __post_init__(self):
         models.get_spec(self.model)
-        for name in ("batch_size", "epochs", "log_every", "checkpoint_every", "eval_batch_size", "frame_stride"):
+        for name in ("batch_size", "epochs", "log_every", "checkpoint_every", "eval_every", "eval_batch_size",
+                     "frame_stride"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
 
@@ -111,7 +121,7 @@ def paper() -> TrainConfig:
     return TrainConfig(preset="paper", batch_size=6, epochs=80, run_dir=Path("runs/occmamba_paper"))
 
 
-PRESETS: dict[str, Callable[[], TrainConfig]] = {"tiny-synthetic": tiny_synthetic, "paper": paper}
+RECIPES: dict[str, Callable[[], TrainConfig]] = {"tiny-synthetic": tiny_synthetic, "paper": paper}
 
 
 @flax.struct.dataclass
