@@ -221,6 +221,9 @@ def fit(config: TrainConfig, resume: bool = False, progress: bool = True) -> dic
         state = _resume(ckpts, state, batches, config)
     elif ckpts.last.latest_step() is not None:
         raise FileExistsError(f"{config.run_dir}: holds checkpoints; pass --resume to continue, or another --run-dir")
+    # Restored arrays come back committed to a device and fresh ones do not; committing both gives the step the
+    # same input shardings, hence the same program (and compilation-cache entry) in a fresh and a resumed run.
+    state = jax.device_put(state, jax.devices()[0])
     log = RunLog(config.run_dir, int(state.step) if resume else None)
     train_step, eval_step = training.make_train_step(session.model, tx), training.make_eval_step(session.model)
     summary = {"best_iou": _best_iou(ckpts), "valid": {}}

@@ -1,0 +1,159 @@
+"""The training program on a small synthetic set: learning against the copy-the-input baseline, exact resumption
+after SIGKILL, the NaN stop, the export round trip, and the --eval-only / --predict command lines."""
+
+import dataclasses
+import json
+import os
+import runpy
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from omega_jax import checkpoint, data, kitti, metrics, synth, trainer, training
+
+REPO = Path(__file__).resolve().parents[1]
+# A 32 x 32 x 16 crop in front of the sensor: the road, the curbs and the nearest objects, small enough for CPU.
+CROP = data.DataConfig(crop_offset=(0, 112, 0), crop_shape=(32, 32, 16), max_points=12_000)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synthetic")
+    lidar = dataclasses.replace(synth.LidarConfig(), azimuths=512)
+    synth.write_dataset(root, synth.SynthConfig(sequences=2, frames=8, test_sequences=1, voxel_stride=1, lidar=lidar))
+    return root
+
+
+def _config(dataset, run_dir, **overrides):
+    base = dict(preset="tiny", dataset=dataset, data=CROP, frame_stride=1, batch_size=2, epochs=50, max_steps=8,
+                run_dir=run_dir, log_every=2, checkpoint_every=4, seed=3)  # fmt: skip
+    return training.TrainConfig(**(base | overrides))
+
+
+@pytest.fixture(scope="module")
+def trained(dataset, tmp_path_factory):
+    """An uninterrupted 8-step run: 2 epochs of the 8 training frames at batch 2."""
+    config = _config(dataset, tmp_path_factory.mktemp("run"))
+    summary = trainer.fit(config, progress=False)
+    return config, summary
+
+
+def test_tiny_learns_beyond_copying_the_input(dataset, tmp_path):
+    """120 steps (30 epochs of the 8-frame split): the loss falls and the validation completion IoU beats the
+    occupancy of the scan itself taken as the completed scene."""
+    config = _config(dataset, tmp_path / "learn", max_steps=120, eval_every=10, checkpoint_every=1000, log_every=20)
+    summary = trainer.fit(config, progress=False)
+    rows = [json.loads(line) for line in (config.run_dir / "metrics.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in rows if r["split"] == "train"]
+    assert losses[-1] < 0.6 * losses[0]
+    session = trainer.open_session(config)
+    confusion = np.zeros((20, 20), np.int64)
+    for frame in session.frames("valid"):
+        sample = data.load_sample(frame, session.label_config, config.data)
+        confusion += np.asarray(metrics.ssc_confusion(sample["occupancy"], sample["label"]))  # occupied = class 1
+    copy_iou = metrics.ssc_scores(confusion)["iou"]
+    assert summary["valid"]["iou"] > copy_iou + 0.1, (summary["valid"]["iou"], copy_iou)
+
+
+def _params(run_dir: Path):
+    _, _, state = checkpoint.load_inference(Path(run_dir) / "checkpoints" / "last")
+    return jax.tree.leaves(state)
+
+
+def test_run_writes_logs_and_checkpoints(trained):
+    config, summary = trained
+    assert summary["step"] == 8 and summary["epoch"] == 2
+    rows = [json.loads(line) for line in (config.run_dir / "metrics.jsonl").read_text().splitlines()]
+    train_rows = [r for r in rows if r["split"] == "train"]
+    valid_rows = [r for r in rows if r["split"] == "valid"]
+    assert [r["step"] for r in train_rows] == [2, 4, 6, 8] and [r["step"] for r in valid_rows] == [4, 8]
+    assert all(np.isfinite(r["loss"]) and r["samples_per_s"] > 0 for r in train_rows)
+    assert {"iou", "precision", "recall", "miou", "iou_car"} <= set(valid_rows[-1])
+    assert summary["best_iou"] == max(r["iou"] for r in valid_rows)
+    assert list((config.run_dir / "tb").glob("events.out.tfevents.*"))
+    meta = checkpoint.load_meta(checkpoint.latest_step_dir(config.run_dir))
+    assert meta["scores"]["iou"] == summary["best_iou"]  # the run directory resolves to its best checkpoint
+    assert checkpoint.from_json(training.TrainConfig, meta["train_config"]) == config
+
+
+def test_resume_after_sigkill_is_exact(trained, dataset, tmp_path):
+    config, _ = trained
+    run_dir = tmp_path / "killed"
+    killed = dataclasses.replace(config, run_dir=run_dir)
+    script = (
+        "import sys, dataclasses; from pathlib import Path; from omega_jax import trainer, training, checkpoint;"
+        f"config = checkpoint.from_json(training.TrainConfig, {checkpoint.to_json(killed)!r});"
+        "trainer.fit(config, progress=False)"
+    )
+    # The same compilation cache and numerics settings as this process (conftest), so that the compiled step is
+    # shared and the two runs execute the same program.
+    env = os.environ | {"PYTHONUNBUFFERED": "1", "JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir,
+                        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5", "JAX_DEFAULT_MATMUL_PRECISION": "highest"}
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, env=env)
+    step_4 = run_dir / "checkpoints" / "last" / "4"
+    deadline = time.monotonic() + 900
+    while not (step_4 / "meta").is_dir() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert proc.poll() is None, "the run ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)  # after the checkpoint of step 4 (the end of epoch 1), before step 8
+    proc.wait()
+    summary = trainer.fit(killed, resume=True, progress=False)
+    assert summary["step"] == 8
+    for a, b in zip(_params(config.run_dir), _params(run_dir), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="started with other settings.*seed"):
+        trainer.fit(dataclasses.replace(killed, seed=4), resume=True, progress=False)
+    with pytest.raises(FileExistsError, match="pass --resume"):
+        trainer.fit(killed, progress=False)
+
+
+def test_non_finite_step_keeps_the_state_and_stops(trained):
+    config, _ = trained
+    session = trainer.open_session(config, config.run_dir)
+    tx = training.make_optimizer(config.optim, 2)
+    state = training.init_state(session.params, session.rest, tx, config.seed)
+    leaves, tree = jax.tree.flatten(state.params)
+    poisoned = state.replace(params=jax.tree.unflatten(tree, [leaves[0].at[(0,) * leaves[0].ndim].set(jnp.nan)] + leaves[1:]))
+    before = [np.asarray(x) for x in jax.tree.leaves(poisoned.params)]
+    batch = next(iter(data.make_dataset(session.frames("train"), session.label_config, config.data, batch_size=2, train=True)))
+    step = training.make_train_step(session.model, tx)
+    after, out = step(poisoned, training.model_batch(batch))
+    assert not np.isfinite(float(out["loss"]))
+    assert int(after.bad_step) == 0 and int(after.step) == 0
+    for a, b in zip(before, jax.tree.leaves(after.params)):
+        np.testing.assert_array_equal(a, np.asarray(b))
+    with pytest.raises(trainer.NonFiniteLoss, match="training step 0 gave a non-finite loss.*last good checkpoint"):
+        trainer._check_finite(after, config)
+
+
+def test_export_round_trip(trained, tmp_path):
+    config, _ = trained
+    session = trainer.open_session(config, config.run_dir)
+    path = trainer.export_predict(session, session.params, session.rest, tmp_path / "tiny.jax")
+    run = trainer.load_exported(path)
+    frames = session.frames("valid")
+    batch = training.model_batch(data.load_sample(frames[0], session.label_config, config.data))
+    batch = {k: v[None] for k, v in batch.items()}
+    ids, _ = training.make_eval_step(session.model)(session.params, session.rest, batch)
+    np.testing.assert_array_equal(run(batch["points"], batch["point_mask"], batch["occupancy"]), ids)
+
+
+def test_eval_and_predict_command_lines(trained, capsys, tmp_path):
+    main = runpy.run_path(str(REPO / "train.py"))["main"]
+    config, summary = trained
+    scores = main(["--run-dir", str(config.run_dir), "--eval-only"])
+    assert scores["iou"] == pytest.approx(summary["best_iou"])
+    assert f"IoU Cmpltn =\t{np.round(scores['iou'] * 100, 2)}" in capsys.readouterr().out
+    out = tmp_path / "submission"
+    assert main(["--run-dir", str(config.run_dir), "--predict", "--predictions", str(out)]) == {"predictions": 8}
+    pred = kitti.read_voxel_labels(kitti.prediction_path(out, 11, 0))
+    assert pred.shape == kitti.GRID_SHAPE
+    with pytest.raises(SystemExit):
+        main(["--run-dir", str(config.run_dir), "--eval-only", "--predict"])
