@@ -110,9 +110,10 @@ class TrainConfig:
 
 
 def tiny_synthetic() -> TrainConfig:
-    """The default: the tiny network on a 64 x 64 x 32 crop of synthetic scans (minutes on a laptop CPU)."""
-    crop = data.DataConfig(crop_offset=(0, 96, 0), crop_shape=(64, 64, 32), max_points=20_000)
-    return TrainConfig(preset="tiny", data=crop, frame_stride=1, batch_size=2, epochs=20,
+    """The default: the tiny network on a 32 x 32 x 16 crop (6.4 m ahead, 6.4 m across, the road up to 1.2 m)
+    of synthetic scans, 10 epochs of 20 frames: the loss falls and the IoU rises within minutes on a CPU."""
+    crop = data.DataConfig(crop_offset=(0, 112, 0), crop_shape=(32, 32, 16), max_points=60_000)
+    return TrainConfig(preset="tiny", data=crop, frame_stride=1, batch_size=2, epochs=10,
                        run_dir=Path("runs/tiny_synthetic"), log_every=5, checkpoint_every=50)  # fmt: skip
 
 
