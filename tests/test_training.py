@@ -117,8 +117,9 @@ def test_resume_after_sigkill_is_exact(trained, dataset, tmp_path):
 def test_non_finite_step_keeps_the_state_and_stops(trained):
     config, _ = trained
     session = trainer.open_session(config, config.run_dir)
-    tx = training.make_optimizer(config.optim, 2)
-    state = training.init_state(session.params, session.rest, tx, config.seed)
+    # The optimizer and device placement of fit(), so that the step is the program fit() compiled.
+    tx = training.make_optimizer(config.optim, training.steps_per_epoch(len(session.frames("train")), config.batch_size))
+    state = jax.device_put(training.init_state(session.params, session.rest, tx, config.seed), jax.devices()[0])
     leaves, tree = jax.tree.flatten(state.params)
     poisoned = state.replace(params=jax.tree.unflatten(tree, [leaves[0].at[(0,) * leaves[0].ndim].set(jnp.nan)] + leaves[1:]))
     before = [np.asarray(x) for x in jax.tree.leaves(poisoned.params)]
