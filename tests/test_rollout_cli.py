@@ -2,13 +2,9 @@
 test_closed_loop compiles, so the persistent cache serves it), and its option errors."""
 
 import json
-import sys
-from pathlib import Path
-
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import rollout  # noqa: E402
+import rollout
 
 TINY = ["--worlds", "toy", "--trials", "2", "--methods", "agr", "--perception", "none", "--time-limit", "8",
         "--latency-problems", "0", "--no-progress"]

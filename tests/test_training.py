@@ -4,7 +4,6 @@ after SIGKILL, the NaN stop, the export round trip, and the --eval-only / --pred
 import dataclasses
 import json
 import os
-import runpy
 import signal
 import subprocess
 import sys
@@ -16,11 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import train
 from omega_jax import checkpoint, data, kitti, metrics, synth, trainer, training
 
 REPO = Path(__file__).resolve().parents[1]
 # A 32 x 32 x 16 crop in front of the sensor: the road, the curbs and the nearest objects, small enough for CPU.
-CROP = data.DataConfig(crop_offset=(0, 112, 0), crop_shape=(32, 32, 16), max_points=12_000)
+CROP = data.DataConfig(crop_offset=(0, 112, 0), crop_shape=(32, 32, 16), max_points=16_000)
 
 
 @pytest.fixture(scope="module")
@@ -147,14 +147,13 @@ def test_export_round_trip(trained, tmp_path):
 
 
 def test_eval_and_predict_command_lines(trained, capsys, tmp_path):
-    main = runpy.run_path(str(REPO / "train.py"))["main"]
     config, summary = trained
-    scores = main(["--run-dir", str(config.run_dir), "--eval-only"])
+    scores = train.main(["--run-dir", str(config.run_dir), "--eval-only"])
     assert scores["iou"] == pytest.approx(summary["best_iou"])
     assert f"IoU Cmpltn =\t{np.round(scores['iou'] * 100, 2)}" in capsys.readouterr().out
     out = tmp_path / "submission"
-    assert main(["--run-dir", str(config.run_dir), "--predict", "--predictions", str(out)]) == {"predictions": 8}
+    assert train.main(["--run-dir", str(config.run_dir), "--predict", "--predictions", str(out)]) == {"predictions": 8}
     pred = kitti.read_voxel_labels(kitti.prediction_path(out, 11, 0))
     assert pred.shape == kitti.GRID_SHAPE
     with pytest.raises(SystemExit):
-        main(["--run-dir", str(config.run_dir), "--eval-only", "--predict"])
+        train.main(["--run-dir", str(config.run_dir), "--eval-only", "--predict"])
