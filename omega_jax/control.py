@@ -37,7 +37,8 @@ class ControlConfig:
     min_lift: float = 0.3  # fraction of the weight kept as thrust on the ground (attitude authority)
     max_lift: float = 0.8  # fraction of the weight the ground thrust may lift: the wheels stay loaded
     heading_gain: float = 1.5  # 1/s: lateral position error that turns the desired heading
-    heading_speed: float = 0.05  # m/s: below this the reference yaw is kept instead of the heading of motion
+    heading_speed: float = 0.05  # m/s: below this the robot keeps its current yaw
+    max_yaw_error: float = 0.6  # rad: the yaw commanded to the attitude loop is at most this far from the current one
 
 
 @flax.struct.dataclass
@@ -119,19 +120,27 @@ def desired_force(
 
     Air: F = -kp e_p - kv e_v + m a_d + m g e3. Ground: the horizontal part of the tracking force along the desired
     heading, plus just enough lift to lean the thrust by it (at most ``max_tilt``, at least ``min_lift`` of the
-    weight, at most ``max_lift`` of it, so the robot never leaves the ground in ground mode); the heading follows the reference velocity, turned toward the lateral position error.
+    weight, at most ``max_lift`` of it, so the robot never leaves the ground in ground mode); the heading follows
+    the reference velocity, turned toward the lateral position error, forwards or backwards, whichever is nearer
+    the current heading: the wheels roll both ways, so a target behind is reached by reversing, not by a U-turn.
+    Below ``heading_speed`` (a hold, a hover) the robot keeps its yaw.
     """
     m = robot.mass
     e_p, e_v = pos - ref.pos, vel - ref.vel
     f_air = -cfg.kp * e_p - cfg.kv * e_v + m * ref.acc + m * GRAVITY * _E3
+    current = jnp.arctan2(heading[1], heading[0])
     steer = (ref.vel - cfg.heading_gain * e_p)[:2]
     fast = jnp.linalg.norm(steer) > cfg.heading_speed
-    yaw_ground = jnp.where(fast, jnp.arctan2(steer[1], steer[0]), ref.yaw)
+    along = jnp.arctan2(steer[1], steer[0])
+    behind = jnp.abs(jnp.mod(along - current + np.pi, 2 * np.pi) - np.pi) > np.pi / 2
+    along = jnp.where(behind, along + np.pi, along)
+    yaw_ground = jnp.where(fast, along, current)
+    yaw_air = jnp.where(jnp.linalg.norm(ref.vel[:2]) > cfg.heading_speed, ref.yaw, current)
     max_push = cfg.max_lift * m * GRAVITY * np.tan(cfg.max_tilt)
     push = jnp.clip((-cfg.ground_kp * e_p - cfg.ground_kv * e_v + m * ref.acc) @ heading, -max_push, max_push)
     lift = jnp.maximum(jnp.abs(push) / np.tan(cfg.max_tilt), cfg.min_lift * m * GRAVITY)
     f_ground = push * heading + lift * _E3
-    return jnp.where(ref.ground, f_ground, f_air), jnp.where(ref.ground, yaw_ground, ref.yaw)
+    return jnp.where(ref.ground, f_ground, f_air), jnp.where(ref.ground, yaw_ground, yaw_air)
 
 
 def mixer_matrix(robot: RobotConfig) -> np.ndarray:
@@ -148,6 +157,10 @@ def rotor_thrusts(
     heading = jnp.array([rot[0, 0], rot[1, 0], 0.0])
     heading = heading / jnp.maximum(jnp.linalg.norm(heading), 1e-6)
     force, yaw = desired_force(cfg, robot, ref, pos, vel, heading)
+    # The geometric controller's attitude error degrades as the yaw error nears pi (the tilt part of e_R then has
+    # the wrong sign): the yaw is approached at most max_yaw_error at a time.
+    current = jnp.arctan2(heading[1], heading[0])
+    yaw = current + jnp.clip(jnp.mod(yaw - current + np.pi, 2 * np.pi) - np.pi, -cfg.max_yaw_error, cfg.max_yaw_error)
     b3 = force / jnp.maximum(jnp.linalg.norm(force), 1e-6)
     rot_d = _desired_rot(b3, yaw)
     e_r = 0.5 * _vee(rot_d.T @ rot - rot.T @ rot_d)

@@ -85,6 +85,36 @@ def test_ground_force_leans_along_heading_and_never_lifts_off():
     np.testing.assert_allclose(float(force[2]), CFG.min_lift * ROBOT.mass * GRAVITY, rtol=1e-5)
 
 
+def test_ground_target_behind_is_reached_in_reverse_and_rest_keeps_yaw():
+    heading = jnp.array([np.cos(0.3), np.sin(0.3), 0.0])
+    pos = jnp.array([0.0, 0, 0.1])
+    behind = control.Reference(pos - 2.0 * heading, jnp.zeros(3), jnp.zeros(3), jnp.asarray(0.0), jnp.asarray(True))
+    force, yaw = control.desired_force(CFG, ROBOT, behind, pos, jnp.zeros(3), heading)
+    assert np.mod(float(yaw) - 0.3 + np.pi, 2 * np.pi) - np.pi == pytest.approx(0.0, abs=1e-5)
+    np.testing.assert_allclose(np.asarray(force)[:2] @ np.asarray(heading)[:2], -np.linalg.norm(np.asarray(force)[:2]), rtol=1e-5)
+    assert np.asarray(force)[:2] @ np.asarray(heading)[:2] < 0  # pushes backwards
+    for ground in (True, False):  # a reference at rest (yaw 0 by its own definition) keeps the robot's yaw
+        hold = behind.replace(pos=pos, ground=jnp.asarray(ground))
+        _, yaw = control.desired_force(CFG, ROBOT, hold, pos, jnp.zeros(3), heading)
+        assert float(yaw) == pytest.approx(0.3, abs=1e-5)
+
+
+def test_large_yaw_error_keeps_the_tilt_authority():
+    """Hovering level with the commanded yaw nearly opposite: the pitch torque still leans the thrust toward the
+    commanded force about as hard as with the yaw aligned (Lee's e_R alone fades to zero, tilt and yaw parts
+    both, as the yaw error nears pi: the robot then neither turns nor leans and cannot brake)."""
+    pos, rot, vel, omega = _level_state(1.0)
+
+    def pitch_torque(yaw):
+        ref = control.Reference(jnp.array([0.0, 0, 1.0]), jnp.array([-1.0, 0, 0]), jnp.zeros(3), jnp.asarray(yaw), jnp.asarray(False))
+        return float((control.mixer_matrix(ROBOT) @ np.asarray(control.rotor_thrusts(CFG, ROBOT, ref, pos, rot, vel, omega)))[2])
+
+    aligned = pitch_torque(0.0)
+    assert aligned < 0  # the force wants -x (the velocity error): b3 tips toward -x, a negative torque about body y
+    for yaw in (2.0, np.pi - 0.01):
+        assert pitch_torque(yaw) < 0.5 * aligned, yaw
+
+
 def test_attitude_error_produces_restoring_torque():
     ref = control.Reference(jnp.array([0.0, 0, 1.0]), jnp.zeros(3), jnp.zeros(3), jnp.asarray(0.0), jnp.asarray(False))
     roll = 0.2

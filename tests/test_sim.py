@@ -14,7 +14,8 @@ from omega_jax.robot import GRAVITY
 DT_KNOT = 1.2
 STEPS = 2400  # 12 s at 5 ms: 8 spline segments (9.6 s) and 2.4 s of holding the end point
 CFG = sim.SimConfig(world=worlds.world_config("toy"))
-HOVER, GROUND, HYBRID = 0, 1, 2
+HOVER, GROUND, HYBRID, BRAKE = 0, 1, 2, 3
+BRAKE_SPEED = 1.2  # m/s: the BRAKE world starts rolling forward at this speed and is told to stop where it is
 
 
 def _spline(points):
@@ -25,22 +26,27 @@ def _spline(points):
 
 
 def _tasks(starts):
-    """Hover at 1 m, an S-curve on the ground, and drive / take off / fly / land / drive, from each start."""
+    """Hover at 1 m, an S-curve on the ground, drive / take off / fly / land / drive, and hold still, from each
+    start."""
     h, g, y = np.array([0, 0, 0.9]), np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
     hover = [starts[0] + [0, 0, 0.9]] * 7
     ground = [starts[1] + k * g + s * 0.4 * y for k, s in zip(range(7), [0, 1, -1, 1, 0, 0, 0])]
     hybrid = [starts[2] + k * 0.85 * g + f * h for k, f in zip(range(7), [0, 0, 1, 1, 1, 0, 0])]
-    splines = [_spline(np.array(p, np.float32)) for p in (hover, ground, hybrid)]
+    hold = [starts[3]] * 7
+    splines = [_spline(np.array(p, np.float32)) for p in (hover, ground, hybrid, hold)]
     return jax.tree.map(lambda *xs: jnp.stack(xs), *splines)
 
 
 @pytest.fixture(scope="module")
 def world():
     s = sim.make_sim(CFG)
-    layouts = sim.sample_layouts(s, jax.random.key(0), 3)
+    layouts = sim.sample_layouts(s, jax.random.key(0), 4)
     states = jax.vmap(lambda lay: sim.reset(s, lay))(layouts)
-    # The hover world starts in the air, at its reference.
-    states = states.replace(data=states.data.replace(qpos=states.data.qpos.at[HOVER, 2].add(0.9)))
+    # The hover world starts in the air, at its reference; the brake world rolls toward its goal (its heading).
+    heading = np.array(layouts.goal[BRAKE] - layouts.start[BRAKE])
+    heading[2] = 0.0
+    qvel = states.data.qvel.at[BRAKE, :3].set(BRAKE_SPEED * heading / np.linalg.norm(heading))
+    states = states.replace(data=states.data.replace(qpos=states.data.qpos.at[HOVER, 2].add(0.9), qvel=qvel))
     splines = _tasks(np.asarray(layouts.start))
     run = jax.jit(jax.vmap(lambda st, sp: sim.rollout(s, st, sp, STEPS)))
     final, trace = run(states, splines)
@@ -67,6 +73,20 @@ def test_ground_path_is_driven_with_bounded_error(world):
     assert np.all(np.abs(z - CFG.robot.wheel_radius) < 0.01)  # stays on its wheels
     assert err.mean() < 0.1 and err.max() < 0.25, (err.mean(), err.max())
     assert err[-1] < 0.1
+
+
+def test_ground_stop_brakes_and_returns_without_turning_around(world):
+    """Told to hold while rolling, the robot brakes by leaning its thrust back (the wheels roll both ways) and
+    returns to the point: its heading stays put and it never runs away (a U-turn demand used to flip the
+    geometric controller's tilt error and accelerate the robot away from the hold point)."""
+    _, layouts, states, _, _, final, trace = world
+    err = _err(trace, BRAKE)
+    assert err.max() < 0.6, err.max()
+    assert err[-1] < 0.1 and np.linalg.norm(np.asarray(final.data.qvel[BRAKE, :3])) < 0.05
+    assert np.all(np.abs(trace.pos[BRAKE, :, 2] - CFG.robot.wheel_radius) < 0.01)
+    yaw = lambda q: np.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))  # noqa: E731
+    turn = np.mod(yaw(np.asarray(final.data.qpos[BRAKE, 3:7])) - yaw(np.asarray(states.data.qpos[BRAKE, 3:7])) + np.pi, 2 * np.pi) - np.pi
+    assert abs(turn) < 0.2, turn
 
 
 def test_take_off_flight_and_landing(world):
@@ -100,7 +120,7 @@ def test_energy_is_the_integral_of_power(world):
 def test_movers_follow_their_trajectories(world):
     s, layouts, _, _, _, final, _ = world
     t = float(final.t[0])
-    for w in range(3):
+    for w in range(layouts.start.shape[0]):
         lay = jax.tree.map(lambda a: a[w], layouts)
         expected = np.asarray(worlds.mover_state(CFG.world, lay, jnp.asarray(t))[0])
         np.testing.assert_allclose(final.data.mocap_pos[w], expected, atol=1e-5)
@@ -130,7 +150,7 @@ def test_per_world_layouts_differ_in_the_batched_model(world):
     ring_body = s.tables.ring_bodies[0]
     rings = np.asarray(states.data.xpos)[:, ring_body]
     np.testing.assert_allclose(rings, layouts.ring_pos[:, 0], atol=1e-5)
-    again = sim.sample_layouts(s, jax.random.key(0), 3)
+    again = sim.sample_layouts(s, jax.random.key(0), 4)
     assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), layouts, again))  # deterministic per seed
 
 
@@ -138,9 +158,9 @@ def test_nan_in_one_world_is_flagged_and_does_not_spread(world):
     _, _, states, splines, run, final, trace = world
     poisoned = states.replace(data=states.data.replace(qvel=states.data.qvel.at[HYBRID, 0].set(jnp.nan)))
     final_p, trace_p = run(poisoned, splines)
-    assert list(np.asarray(final_p.nan)) == [False, False, True]
+    assert list(np.asarray(final_p.nan)) == [False, False, True, False]
     assert not np.asarray(final.nan).any()
-    for w in (HOVER, GROUND):
+    for w in (HOVER, GROUND, BRAKE):
         np.testing.assert_array_equal(np.asarray(trace_p.pos[w]), trace.pos[w])
     assert np.all(np.isfinite(np.asarray(final_p.data.qpos)))  # the bad world is frozen at finite state
     np.testing.assert_array_equal(np.asarray(final_p.data.qpos[HYBRID]), np.asarray(poisoned.data.qpos[HYBRID]))
