@@ -83,6 +83,9 @@ class OptimizerConfig:
     feasibility_tolerance: float = 0.05
     goal_tolerance: float = 0.3
     check_samples: int = 1024
+    check_fraction: float = 1.0
+    """share of the duration the collision checks cover. 1: a success is collision-free to its end. EGO-Planner
+    checks only the nearer 2/3, which suits a receding horizon (the closed loop replans before the rest)"""
 
 
 @flax.struct.dataclass
@@ -270,9 +273,10 @@ def minimize_lbfgs(fun, x0: jax.Array, stop_fn, max_iterations: int, g_epsilon: 
 # ----------------------------------------------------------------------------------------------
 
 
-def check_trajectory(m: OccupancyMap, q: jax.Array, mask: jax.Array, dt: jax.Array, samples: int):
-    """Sample the curve at ``samples`` uniform times: (any sample occupied, one occupied at t <= dt)."""
-    t = jnp.linspace(0.0, 1.0, samples) * (num_valid(mask) - 3) * dt
+def check_trajectory(m: OccupancyMap, q: jax.Array, mask: jax.Array, dt: jax.Array, samples: int, fraction: float = 1.0):
+    """Sample the first ``fraction`` of the curve's duration at ``samples`` uniform times: (any sample occupied,
+    one occupied at t <= dt)."""
+    t = jnp.linspace(0.0, fraction, samples) * (num_valid(mask) - 3) * dt
     pos, _, _ = evaluate_bspline(q, mask, dt, t)
     hit = is_occupied(m, pos)
     return jnp.any(hit), jnp.any(hit & (t <= dt))
@@ -350,7 +354,7 @@ def _rebound_round(cfg, term, problem, m, st: _Outer) -> _Outer:
         return s.replace(data=data, ground=ground, restarts=s.restarts + 1, lambda_collision=2.0 * s.lambda_collision)
 
     def after_convergence(s):
-        hit, hit_early = check_trajectory(m, q, problem.mask, problem.dt, cfg.check_samples)
+        hit, hit_early = check_trajectory(m, q, problem.mask, problem.dt, cfg.check_samples, cfg.check_fraction)
         restart = hit & ~hit_early & (s.restarts < cfg.max_restarts)
         status = jnp.where(hit, jnp.where(restart, RUNNING, FAILED), SUCCESS)
         # New pairs only when restarting (a single plan then skips building them on success).
@@ -405,7 +409,7 @@ def optimize(term: CollisionTerm, data, m: OccupancyMap, problem: Problem, groun
 
     q, mask, dt, refine_iters = jax.lax.cond(needs_time, retimed, lambda _: (q, problem.mask, problem.dt, jnp.int32(0)), None)
     final = problem.replace(base=q, mask=mask, dt=dt)
-    hit, _ = check_trajectory(m, q, mask, dt, cfg.check_samples)
+    hit, _ = check_trajectory(m, q, mask, dt, cfg.check_samples, cfg.check_fraction)
     kappa, triple = ground_curvatures(q, mask, st.ground)
     tol = 1.0 + cfg.feasibility_tolerance
     feasible = feasibility_ratio(q, mask, dt, cfg.v_max, cfg.a_max) <= tol

@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from omega_jax import control, kinodynamic_astar, local_map, occupancy_map, perception, planner, planner_esdf, raycast
+from omega_jax import bspline_optimizer, control, kinodynamic_astar, local_map, occupancy_map, perception, planner, planner_esdf, raycast
 from omega_jax import sim, sim_export, worlds
 
 OUTCOMES = ("running", "success", "collision", "timeout", "numerical")
@@ -51,8 +51,12 @@ LIDAR = raycast.Lidar(n_azimuth=180, n_elevation=16, elevation_deg=(-15.0, 15.0)
 # 6.4 x 6.4 x 3.2 m around the robot at 0.1 m, floor at z = 0: high enough to fly over the 2 m walls.
 MAP = local_map.MapConfig(shape=(64, 64, 32), resolution=0.1, z_min=0.0, max_range=5.0)
 # Inflation: the hull sphere (0.25 m) plus 0.1 m for tracking error (about 0.1 m on the ground, design/sim.md 2.2):
-# with the hull alone, tracked paths grazed obstacles (clearance -0.01 m). 4 voxels of 0.1 m.
-PLANNER = planner.PlannerConfig(robot_radius=0.35, max_inflation_voxels=4)
+# with the hull alone, tracked paths grazed obstacles (clearance -0.01 m). 4 voxels of 0.1 m. The back end starts
+# from the kinodynamic search's path (Fast-Planner's initialisation) instead of EGO's obstacle-blind minimum-jerk
+# curve: in the local map, inflated this much, the blind start rarely converged. As in EGO-Planner's receding
+# horizon, only the nearer 2/3 of a plan must be clear: the loop replans before the rest.
+PLANNER = planner.PlannerConfig(robot_radius=0.35, max_inflation_voxels=4, init_from_guide=True,
+                                solver=bspline_optimizer.OptimizerConfig(check_fraction=2.0 / 3.0))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +69,7 @@ class LoopConfig:
     ground_cut: returns below this height are the floor; self_clear: predicted voxels closer than this to the
     robot are dropped (the robot stands there, and a prediction on it would block every plan's start; 0.9 m
     covers the 4-voxel inflation cube's diagonal).
+    target_clearance: a local target (other than the goal itself) needs this much free space (m) around it.
     guide_fallback: when the back end fails but the kinodynamic search reached the target, track the search's
     path instead (if it is clear of the inflated map); counted in ``guide_plans``. Off: the planner as published.
     """
@@ -84,6 +89,7 @@ class LoopConfig:
     safety_samples: int = 12
     ground_cut: float = 0.05
     self_clear: float = 0.9
+    target_clearance: float = 0.2
     guide_fallback: bool = False
     plan_batch: int = 1
     chunk_ticks: int = 20
@@ -94,6 +100,8 @@ class LoopConfig:
         for name in ("sensor_steps", "perception_every", "replan_every", "safety_samples", "chunk_ticks"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.target_clearance < 0:
+            raise ValueError(f"target_clearance must be >= 0, got {self.target_clearance}")
         if self.plan_batch < 0:
             raise ValueError(f"plan_batch must be >= 0 (0 = all worlds at once), got {self.plan_batch}")
         for name in ("horizon", "goal_radius", "time_limit", "safety_time"):
@@ -256,8 +264,10 @@ def local_target(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array
     xy = pos[:2] + (a * reach)[:, None] * ahead + l[:, None] * side
     cand = jnp.concatenate([xy, jnp.minimum(floor + h, top)[:, None]], -1)
     cand = jnp.concatenate([jnp.concatenate([goal[:2], floor[None]])[None], cand])
-    ok = ~occupancy_map.is_occupied(om, cand)
-    ok = ok.at[0].set(ok[0] & (dist <= cfg.horizon))
+    # Free with a margin: a target on the edge of the inflated map leaves the back end no room to converge.
+    ring = cfg.target_clearance * jnp.array([[0.0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]])
+    ok = ~jnp.any(occupancy_map.is_occupied(om, cand[:, None] + ring), axis=1)
+    ok = ok.at[0].set(~occupancy_map.is_occupied(om, cand[0]) & (dist <= cfg.horizon))
     rank = jnp.cumsum(ok) - 1  # index of each free candidate among the free ones
     pick = ok & (rank == skip % jnp.maximum(jnp.sum(ok), 1))
     return jnp.where(jnp.any(ok), cand[jnp.argmax(pick)], cand[1])

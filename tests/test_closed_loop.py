@@ -1,6 +1,7 @@
 """Closed loop in the toy world: reaches the goal under jit, worlds of a batch do not interact, a collision is a
 failure, runs are deterministic, perception's grid mapping. One compiled loop (2 worlds, no network) serves all."""
 
+import dataclasses
 import types
 
 import jax
@@ -8,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from omega_jax import closed_loop, local_map, perception, sim
+from omega_jax import closed_loop, local_map, occupancy_map, perception, sim
 
 CFG = closed_loop.LoopConfig(time_limit=8.0)
 REACH, CRASH = 0, 1
@@ -70,6 +71,25 @@ def test_config_errors():
         closed_loop.LoopConfig(replan_every=0)
     with pytest.raises(ValueError, match="horizon"):
         closed_loop.LoopConfig(horizon=5.0)
+    with pytest.raises(ValueError, match="target_clearance"):
+        closed_loop.LoopConfig(target_clearance=-0.1)
+
+
+def test_local_target_keeps_its_clearance():
+    """A wall across the way 3 m ahead: the straight-ahead ground target 2.5 m out is free but 0.2 m from the
+    inflated wall, so the target moves to the next candidate with room around it (0.75 of the horizon)."""
+    cfg = closed_loop.LoopConfig()
+    occ = np.zeros(closed_loop.MAP.shape, bool)
+    occ[62] = True  # x in [6.2, 6.3] m: inflated from about 5.9 m
+    origin = jnp.array([0.0, 0.0, 0.05])
+    om = closed_loop._inflated(cfg, jnp.asarray(occ), origin)
+    pos, goal = jnp.array([3.2, 3.2, 0.1]), jnp.array([13.2, 3.2, 0.1])
+    ahead = closed_loop.local_target(dataclasses.replace(cfg, target_clearance=0.0), om, pos, goal, jnp.asarray(0))
+    np.testing.assert_allclose(np.asarray(ahead), [3.2 + cfg.horizon, 3.2, 0.1], atol=1e-5)
+    target = closed_loop.local_target(cfg, om, pos, goal, jnp.asarray(0))
+    np.testing.assert_allclose(np.asarray(target), [3.2 + 0.75 * cfg.horizon, 3.2, 0.1], atol=1e-5)
+    ring = np.asarray(target) + cfg.target_clearance * np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]])
+    assert not np.any(np.asarray(occupancy_map.is_occupied(om, jnp.asarray(ring, jnp.float32))))
 
 
 def test_perception_grid_round_trip():
