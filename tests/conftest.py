@@ -1,8 +1,12 @@
-"""Shared pytest set-up: the slow/gpu markers and a persistent compilation cache for repeat runs."""
+"""Shared pytest set-up: the slow/gpu markers, a persistent compilation cache for repeat runs, and the order in
+which pytest-xdist hands out the test files (``-n 2 --dist loadfile`` in pyproject.toml)."""
 
 import os
 
-import jax
+# Two xdist workers share one accelerator: neither may take 75% of its memory up front.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+import jax  # noqa: E402
 import pytest
 
 jax.config.update("jax_compilation_cache_dir", os.environ.get("OMEGA_JAX_CACHE", os.path.expanduser("~/.cache/omega_jax/jax")))
@@ -15,7 +19,13 @@ def pytest_addoption(parser):
     parser.addoption("--runslow", action="store_true", default=False, help="also run tests marked slow")
 
 
+# The files that compile the biggest programs (training steps, the closed loop) go first, so the two workers end
+# together instead of one starting the longest file last. Measured order, slowest first.
+FIRST = ("test_training.py", "test_baselines.py", "test_closed_loop.py", "test_occmamba.py", "test_rollout_cli.py")
+
+
 def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: FIRST.index(item.path.name) if item.path.name in FIRST else len(FIRST))
     skip_slow = pytest.mark.skip(reason="slow: run with --runslow")
     skip_gpu = pytest.mark.skip(reason="needs a GPU backend")
     on_cpu = jax.default_backend() == "cpu"
