@@ -38,8 +38,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from omega_jax import bspline_optimizer, control, kinodynamic_astar, local_map, occupancy_map, perception, planner, planner_esdf, raycast
-from omega_jax import sim, sim_export, worlds
+from omega_jax import bspline_optimizer, control, kinodynamic_astar, local_map, occupancy_map, perception, planner
+from omega_jax import planner_esdf, raycast, sim, sim_export, worlds
 
 OUTCOMES = ("running", "success", "collision", "timeout", "numerical")
 RUNNING, SUCCESS, COLLISION, TIMEOUT, NUMERICAL = range(len(OUTCOMES))

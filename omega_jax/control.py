@@ -91,6 +91,11 @@ def spline_through(points: np.ndarray, dt: float, ground: np.ndarray) -> Spline:
     return Spline(jnp.asarray(ctrl, jnp.float32), jnp.asarray(dt, jnp.float32), jnp.asarray(ground))
 
 
+def _wrap(angle):
+    """Angle (rad) wrapped into [-pi, pi)."""
+    return jnp.mod(angle + np.pi, 2 * np.pi) - np.pi
+
+
 def _vee(m):
     return jnp.array([m[2, 1], m[0, 2], m[1, 0]])
 
@@ -132,7 +137,7 @@ def desired_force(
     steer = (ref.vel - cfg.heading_gain * e_p)[:2]
     fast = jnp.linalg.norm(steer) > cfg.heading_speed
     along = jnp.arctan2(steer[1], steer[0])
-    behind = jnp.abs(jnp.mod(along - current + np.pi, 2 * np.pi) - np.pi) > np.pi / 2
+    behind = jnp.abs(_wrap(along - current)) > np.pi / 2
     along = jnp.where(behind, along + np.pi, along)
     yaw_ground = jnp.where(fast, along, current)
     yaw_air = jnp.where(jnp.linalg.norm(ref.vel[:2]) > cfg.heading_speed, ref.yaw, current)
@@ -157,10 +162,10 @@ def rotor_thrusts(
     heading = jnp.array([rot[0, 0], rot[1, 0], 0.0])
     heading = heading / jnp.maximum(jnp.linalg.norm(heading), 1e-6)
     force, yaw = desired_force(cfg, robot, ref, pos, vel, heading)
-    # The geometric controller's attitude error degrades as the yaw error nears pi (the tilt part of e_R then has
-    # the wrong sign): the yaw is approached at most max_yaw_error at a time.
+    # The geometric controller's attitude error fades to zero, tilt and yaw parts both, as the yaw error nears pi
+    # (the robot then neither turns nor leans): the yaw is approached at most max_yaw_error at a time.
     current = jnp.arctan2(heading[1], heading[0])
-    yaw = current + jnp.clip(jnp.mod(yaw - current + np.pi, 2 * np.pi) - np.pi, -cfg.max_yaw_error, cfg.max_yaw_error)
+    yaw = current + jnp.clip(_wrap(yaw - current), -cfg.max_yaw_error, cfg.max_yaw_error)
     b3 = force / jnp.maximum(jnp.linalg.norm(force), 1e-6)
     rot_d = _desired_rot(b3, yaw)
     e_r = 0.5 * _vee(rot_d.T @ rot - rot.T @ rot_d)
