@@ -11,7 +11,6 @@ separate timed calls on the recorded planning problems, batched as in the loop.
 from __future__ import annotations
 
 import dataclasses
-import os
 import platform
 import sys
 import time
@@ -22,7 +21,7 @@ import jax
 import numpy as np
 import tyro
 
-from omega_jax import closed_loop, models, perception, rollout_report, sim, worlds
+from omega_jax import closed_loop, compile_cache, models, perception, rollout_report, sim, worlds
 
 METHODS = {  # name -> (planner, uses perception)
     "omega": ("agr", True),
@@ -191,8 +190,7 @@ def save_traces(path: Path, traces) -> Path:
 def main(argv: list[str] | None = None) -> dict:
     args = tyro.cli(Args, args=argv)
     methods, net_name = check_args(args)
-    jax.config.update("jax_compilation_cache_dir", os.environ.get("OMEGA_JAX_CACHE", os.path.expanduser("~/.cache/omega_jax/jax")))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    compile_cache.enable()
     net = None
     if net_name is not None:
         try:

@@ -23,7 +23,7 @@ from typing import Annotated
 
 import tyro
 
-from omega_jax import checkpoint, trainer, training
+from omega_jax import checkpoint, compile_cache, trainer, training
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +60,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = tyro.cli(Args, args=rest, default=Args(config=training.RECIPES[recipe]()),
                     description=f"{Args.__doc__}\n\nRecipe: {recipe}.")  # fmt: skip
     config = args.config
+    compile_cache.enable()
     modes = [m for m in ("resume", "eval_only", "predict") if getattr(args, m)] + (["export"] if args.export else [])
     if len(modes) > 1:
         raise SystemExit(f"train.py: choose one of --resume, --eval-only, --predict, --export (got {', '.join(modes)})")

@@ -7,10 +7,11 @@ import os
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 import jax  # noqa: E402
-import pytest
+import pytest  # noqa: E402
 
-jax.config.update("jax_compilation_cache_dir", os.environ.get("OMEGA_JAX_CACHE", os.path.expanduser("~/.cache/omega_jax/jax")))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+from omega_jax import compile_cache  # noqa: E402
+
+compile_cache.enable()
 # Tests compare against float32/float64 references: no TF32 matrix products on GPUs.
 jax.config.update("jax_default_matmul_precision", "highest")
 
