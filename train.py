@@ -8,8 +8,7 @@
     python train.py --run-dir runs/x --export m.jax   # serialized inference function (jax.export)
 
 ``--recipe`` picks the defaults (tiny-synthetic, paper; ``--preset`` is the network's width preset); every other
-option overrides them. The package does the
-work (omega_jax.trainer); this file only reads the command line.
+option overrides them. The package does the work (omega_jax.trainer); this file only reads the command line.
 """
 
 from __future__ import annotations
