@@ -9,8 +9,10 @@ axis W). Each tick (``sensor_steps`` physics steps, 0.1 s by default, the LiDAR'
    (:mod:`omega_jax.perception`), predicted obstacles fused by ``local_map.mark_predicted``;
 3. replan, every ``replan_every`` ticks and whenever the next ``safety_time`` seconds of the current trajectory
    cross the inflated map: AGR-Planner or the ESDF baseline from the robot's state to a local target
-   ``horizon`` metres toward the goal (moved to a free spot when that is occupied); a failed plan keeps the old
-   trajectory, or stops the robot where it is if the old one is unsafe;
+   ``horizon`` metres toward the goal (moved to a free spot when that is occupied); a robot inside the inflated
+   map (it may graze the inflation while tracking) plans from the nearest free point instead; a failed plan
+   keeps the old trajectory, or stops the robot where it is if the old one is unsafe; movers the scan saw block
+   the planner's map along their next ``mover_horizon`` seconds of constant-velocity motion;
 4. ``sensor_steps`` steps of control and physics (:func:`omega_jax.sim.step`) tracking the trajectory;
 5. scoring: success (within ``goal_radius`` of the goal), collision, numerical failure (non-finite physics) or
    timeout; a world with an outcome is frozen, so its energy, path length and air time stop there.
@@ -54,8 +56,11 @@ MAP = local_map.MapConfig(shape=(64, 64, 32), resolution=0.1, z_min=0.0, max_ran
 # with the hull alone, tracked paths grazed obstacles (clearance -0.01 m). 4 voxels of 0.1 m. The back end starts
 # from the kinodynamic search's path (Fast-Planner's initialisation) instead of EGO's obstacle-blind minimum-jerk
 # curve: in the local map, inflated this much, the blind start rarely converged. As in EGO-Planner's receding
-# horizon, only the nearer 2/3 of a plan must be clear: the loop replans before the rest.
-PLANNER = planner.PlannerConfig(robot_radius=0.35, max_inflation_voxels=4, init_from_guide=True,
+# horizon, only the nearer 2/3 of a plan must be clear: the loop replans before the rest. No ground curvature
+# limit (kappa_max 100 1/m, a 1 cm radius): the robot yaws on the spot, and the standalone planner's 1 1/m made
+# the back end swing wide loops around the search path's corners into the walls (of 246 planner calls recorded
+# in 8 static worlds, 41 % did not converge, 25 % without the limit; the loop's successes went from 2 to 5 of 8).
+PLANNER = planner.PlannerConfig(robot_radius=0.35, max_inflation_voxels=4, init_from_guide=True, kappa_max=100.0,
                                 solver=bspline_optimizer.OptimizerConfig(check_fraction=2.0 / 3.0))
 
 
@@ -70,6 +75,12 @@ class LoopConfig:
     robot are dropped (the robot stands there, and a prediction on it would block every plan's start; 0.9 m
     covers the 4-voxel inflation cube's diagonal).
     target_clearance: a local target (other than the goal itself) needs this much free space (m) around it.
+    escape_radius: a robot inside the inflated map plans from the nearest free point up to this far (m), at rest;
+    0 = never (the planner then reports START_IN_OBSTACLE, and the robot stays until the map changes).
+    mover_horizon: each mover the LiDAR saw this tick blocks the planner's map (and the safety check) along the
+    disc it sweeps in this many seconds at its current velocity; 0 = movers are only what the map holds. The
+    simulator's mover states stand in for a tracker: a mover counts as seen when a return of the mover class
+    lies on it, and is then known exactly (position, velocity), as a perfect track of it would be.
     guide_fallback: when the back end fails but the kinodynamic search reached the target, track the search's
     path instead (if it is clear of the inflated map); counted in ``guide_plans``. Off: the planner as published.
     """
@@ -90,6 +101,8 @@ class LoopConfig:
     ground_cut: float = 0.05
     self_clear: float = 0.9
     target_clearance: float = 0.2
+    escape_radius: float = 0.8
+    mover_horizon: float = 1.0
     guide_fallback: bool = False
     plan_batch: int = 1
     chunk_ticks: int = 20
@@ -100,8 +113,9 @@ class LoopConfig:
         for name in ("sensor_steps", "perception_every", "replan_every", "safety_samples", "chunk_ticks"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.target_clearance < 0:
-            raise ValueError(f"target_clearance must be >= 0, got {self.target_clearance}")
+        for name in ("target_clearance", "escape_radius", "mover_horizon"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.plan_batch < 0:
             raise ValueError(f"plan_batch must be >= 0 (0 = all worlds at once), got {self.plan_batch}")
         for name in ("horizon", "goal_radius", "time_limit", "safety_time"):
@@ -140,7 +154,8 @@ class WorldState:
     """One world of the loop. sim: physics; map: local map; spline: the trajectory tracked, started at plan_t0 (s);
     outcome: an :data:`OUTCOMES` code and t_end (s) when it was decided (the moving time of a success);
     path_length (m), air_time (s). Counters: replans (planner calls), plan_failures, failure_streak (failed
-    plans since the last success), guide_plans (search paths tracked, ``guide_fallback``), statuses (6,)
+    plans since the last success), guide_plans (search paths tracked, ``guide_fallback``), escapes (plans
+    started from a free point beside a robot inside the inflated map), statuses (6,)
     planner calls per ``planner`` status code, nan_plans (non-finite planner output), unsafe (ticks whose
     trajectory crossed the map), stops (emergency stops), perceptions (network runs), nan_perceptions
     (non-finite logits). problem: the last planner call's inputs."""
@@ -157,6 +172,7 @@ class WorldState:
     plan_failures: jax.Array
     failure_streak: jax.Array
     guide_plans: jax.Array
+    escapes: jax.Array
     statuses: jax.Array
     nan_plans: jax.Array
     unsafe: jax.Array
@@ -226,7 +242,7 @@ def init_world(cfg: LoopConfig, s: sim.Sim, layout: worlds.Layout) -> WorldState
     i = _zeros_i()
     return WorldState(
         sim=state, map=m, spline=hold_spline(cfg, start, jnp.asarray(True)), plan_t0=zero, outcome=i, t_end=zero,
-        path_length=zero, air_time=zero, replans=i, plan_failures=i, failure_streak=i, guide_plans=i,
+        path_length=zero, air_time=zero, replans=i, plan_failures=i, failure_streak=i, guide_plans=i, escapes=i,
         statuses=jnp.zeros(6, jnp.int32), nan_plans=i, unsafe=i, stops=i, perceptions=i, nan_perceptions=i,
         problem=problem)
 
@@ -273,6 +289,22 @@ def local_target(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array
     return jnp.where(jnp.any(ok), cand[jnp.argmax(pick)], cand[1])
 
 
+def escape_start(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array, toward: jax.Array) -> jax.Array:
+    """(3,) the planner's start for a robot at ``pos``: pos itself when it is outside the inflated map, else the
+    nearest free point at the same height within ``escape_radius`` (of equally near ones, the one most toward
+    ``toward``), else pos. The robot then stands within the inflation margin, not in the obstacle: EGO-style
+    planners refuse such a start, and a robot that grazed the margin would stop there for good."""
+    radii = cfg.escape_radius * jnp.arange(1, 5) / 4
+    angles = jnp.arange(16) * (2 * jnp.pi / 16)
+    r, a = (x.ravel() for x in jnp.meshgrid(radii, angles, indexing="ij"))
+    cand = pos + jnp.stack([r * jnp.cos(a), r * jnp.sin(a), jnp.zeros_like(r)], -1)
+    heading = jnp.arctan2(*(toward - pos)[1::-1])
+    off = jnp.abs(jnp.mod(a - heading + jnp.pi, 2 * jnp.pi) - jnp.pi)  # angle from the heading, 0..pi
+    score = jnp.where(occupancy_map.is_occupied(om, cand), jnp.inf, r + 1e-3 * off)
+    inside = occupancy_map.is_occupied(om, pos) & (cfg.escape_radius > 0)
+    return jnp.where(inside & jnp.isfinite(jnp.min(score)), cand[jnp.argmin(score)], pos)
+
+
 def trajectory_unsafe(cfg: LoopConfig, om: occupancy_map.OccupancyMap, spline: control.Spline, t: jax.Array) -> jax.Array:
     """Whether the next ``safety_time`` seconds of ``spline`` (at spline time t) cross the inflated map."""
     ts = t + jnp.linspace(0.0, cfg.safety_time, cfg.safety_samples)
@@ -288,13 +320,47 @@ def _plan(cfg: LoopConfig, problem: PlanProblem) -> planner.PlanResult:
 
 
 @flax.struct.dataclass
+class Movers:
+    """Movers of one world as a tracker reports them: xy (M, 2) m, vel (M, 2) m/s, seen (M,) bool."""
+
+    xy: jax.Array
+    vel: jax.Array
+    seen: jax.Array
+
+
+def seen_movers(cfg: LoopConfig, xy: jax.Array, vel: jax.Array, points: jax.Array, hit: jax.Array,
+                cls: jax.Array) -> Movers:
+    """The movers at ``xy`` (M, 2) m moving at ``vel`` (M, 2) m/s that a scan (world points (R, 3), hit (R,),
+    class (R,)) saw: some mover-class return within 0.1 m of a mover's surface."""
+    mover = hit & (cls == worlds.CLASS_NAMES.index("mover"))
+    d = jnp.linalg.norm(points[None, :, :2] - xy[:, None], axis=-1)
+    return Movers(xy, vel, jnp.any(mover[None] & (d < cfg.sim.world.mover_radius + 0.1), axis=1))
+
+
+def mover_sweep(cfg: LoopConfig, origin: jax.Array, movers: Movers) -> jax.Array:
+    """(X, Y, Z) bool: voxels of the map at ``origin`` (3,) whose column centre lies within the mover radius of
+    a seen mover's path over the next ``mover_horizon`` s (movers span the map's full height)."""
+    nx, ny, _ = cfg.map.shape
+    ij = jnp.stack(jnp.meshgrid(jnp.arange(nx), jnp.arange(ny), indexing="ij"), -1)
+    centres = origin[:2] + (ij + 0.5) * cfg.map.resolution  # (X, Y, 2)
+    seg = movers.vel * cfg.mover_horizon  # (M, 2)
+    rel = centres[None] - movers.xy[:, None, None]  # (M, X, Y, 2)
+    u = jnp.sum(rel * seg[:, None, None], -1) / jnp.maximum(jnp.sum(seg**2, -1), 1e-9)[:, None, None]
+    gap = rel - jnp.clip(u, 0.0, 1.0)[..., None] * seg[:, None, None]
+    cols = jnp.any(movers.seen[:, None, None] & (jnp.sum(gap**2, -1) <= cfg.sim.world.mover_radius**2), axis=0)
+    return jnp.broadcast_to(cols[..., None], cfg.map.shape)
+
+
+@flax.struct.dataclass
 class _Motion:
-    """The part of a world's physics the planner step reads: qpos, qvel, t () s, goal (3,) m."""
+    """The part of a world's physics the planner step reads: qpos, qvel, t () s, goal (3,) m, movers (None
+    without mover prediction)."""
 
     qpos: jax.Array
     qvel: jax.Array
     t: jax.Array
     goal: jax.Array
+    movers: Movers | None = None
 
 
 def _start_state(cfg: LoopConfig, ws: WorldState, motion: _Motion):
@@ -315,12 +381,17 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
     read: mapped loops slice every leaf, and MJX data has empty ones). Returns the world with its spline,
     plan_t0, counters and problem updated."""
     occ, origin = planner_grid(cfg, ws.map)
+    if motion.movers is not None:
+        occ = occ | mover_sweep(cfg, origin, motion.movers)
     om = _inflated(cfg, occ, origin)
     t = motion.t
     unsafe = trajectory_unsafe(cfg, om, ws.spline, t - ws.plan_t0)
     need = (periodic | unsafe) & (ws.outcome == RUNNING)
     pos, vel, acc, ground = _start_state(cfg, ws, motion)
-    problem = PlanProblem(occ, origin, pos, vel, acc, local_target(cfg, om, pos, motion.goal, ws.failure_streak))
+    start = escape_start(cfg, om, pos, motion.goal)
+    escaped = jnp.any(start != pos)
+    vel, acc = jnp.where(escaped, 0.0, vel), jnp.where(escaped, 0.0, acc)
+    problem = PlanProblem(occ, origin, start, vel, acc, local_target(cfg, om, start, motion.goal, ws.failure_streak))
     plan = functools.partial(_plan, cfg)
     blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(plan, problem))
     res = jax.lax.cond(need, plan, lambda _: blank, problem)
@@ -335,7 +406,7 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
     ok = need & ((res.success & finite) | use_guide)
     stop = need & ~ok & unsafe
     spline = jax.tree.map(lambda a, b, c: jnp.where(ok, a, jnp.where(stop, b, c)),
-                          planned, hold_spline(cfg, pos, ground), ws.spline)
+                          planned, hold_spline(cfg, start, ground), ws.spline)
     i32 = lambda x: x.astype(jnp.int32)  # noqa: E731
     return ws.replace(
         spline=spline,
@@ -345,6 +416,7 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
         failure_streak=jnp.where(ok, 0, ws.failure_streak + i32(need)),
         statuses=ws.statuses.at[res.status].add(i32(need)),
         guide_plans=ws.guide_plans + i32(use_guide),
+        escapes=ws.escapes + i32(need & escaped),
         nan_plans=ws.nan_plans + i32(need & ~finite),
         unsafe=ws.unsafe + i32(unsafe & (ws.outcome == RUNNING)),
         stops=ws.stops + i32(stop),
@@ -422,7 +494,11 @@ def _tick(cfg: LoopConfig, s: sim.Sim, net, net_state, use_net, ws: WorldState, 
         run = use_net & (k % cfg.perception_every == 0)
         ws = jax.lax.cond(run, lambda w: _perceive(cfg, net, net_state, w, cloud), lambda w: w, ws)
     periodic = k % cfg.replan_every == 0
-    motion = _Motion(ws.sim.data.qpos, ws.sim.data.qvel, ws.sim.t, ws.sim.layout.goal)
+    movers = None
+    if cfg.sim.world.n_movers and cfg.mover_horizon > 0:
+        state = jax.vmap(lambda lay, t: worlds.mover_state(cfg.sim.world, lay, t))(ws.sim.layout, ws.sim.t)
+        movers = jax.vmap(lambda p, v, *c: seen_movers(cfg, p[:, :2], v[:, :2], *c))(*state, *cloud)
+    motion = _Motion(ws.sim.data.qpos, ws.sim.data.qvel, ws.sim.t, ws.sim.layout.goal, movers)
 
     def replan(args):
         light, mo = args
@@ -491,8 +567,8 @@ class ClosedLoop:
 
 def trial_metrics(ws: WorldState) -> dict[str, np.ndarray]:
     """Per-world results (W,) of final states: outcome (code), success, moving_time (s, NaN unless success),
-    path_length (m), energy (J), air_time (s), replans, plan_failures, guide_plans, nan_plans, unsafe, stops, perceptions,
-    nan_perceptions, min_clearance (m), statuses (W, 6) planner calls per status code."""
+    path_length (m), energy (J), air_time (s), replans, plan_failures, guide_plans, escapes, nan_plans, unsafe, stops,
+    perceptions, nan_perceptions, min_clearance (m), statuses (W, 6) planner calls per status code."""
     outcome = np.asarray(ws.outcome)
     success = outcome == SUCCESS
     out = {
@@ -504,7 +580,7 @@ def trial_metrics(ws: WorldState) -> dict[str, np.ndarray]:
         "air_time": np.asarray(ws.air_time),
         "min_clearance": np.asarray(ws.sim.min_clearance),
     }
-    for name in ("replans", "plan_failures", "guide_plans", "nan_plans", "unsafe", "stops", "perceptions", "nan_perceptions",
+    for name in ("replans", "plan_failures", "guide_plans", "escapes", "nan_plans", "unsafe", "stops", "perceptions", "nan_perceptions",
                  "statuses"):
         out[name] = np.asarray(getattr(ws, name))
     return out

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from omega_jax import closed_loop, local_map, occupancy_map, perception, sim
+from omega_jax import closed_loop, local_map, occupancy_map, perception, sim, worlds
 
 CFG = closed_loop.LoopConfig(time_limit=8.0)
 REACH, CRASH = 0, 1
@@ -73,6 +73,8 @@ def test_config_errors():
         closed_loop.LoopConfig(horizon=5.0)
     with pytest.raises(ValueError, match="target_clearance"):
         closed_loop.LoopConfig(target_clearance=-0.1)
+    with pytest.raises(ValueError, match="escape_radius"):
+        closed_loop.LoopConfig(escape_radius=-0.1)
 
 
 def test_local_target_keeps_its_clearance():
@@ -92,6 +94,37 @@ def test_local_target_keeps_its_clearance():
     assert not np.any(np.asarray(occupancy_map.is_occupied(om, jnp.asarray(ring, jnp.float32))))
 
 
+def test_escape_start_leaves_the_inflation_by_the_nearest_way():
+    """A robot 0.1 m inside the inflated margin of a wall plans from a free point on its own side of the wall,
+    at most one radial step farther than the nearest free point (brute force over a 1 cm disc); a robot
+    outside the margin, or with escape_radius 0, or with no free point in reach, keeps its position."""
+    cfg = closed_loop.LoopConfig()
+    occ = np.zeros(closed_loop.MAP.shape, bool)
+    occ[62] = True
+    origin = jnp.array([0.0, 0.0, 0.05])
+    om = closed_loop._inflated(cfg, jnp.asarray(occ), origin)
+    goal = jnp.array([13.0, 3.2, 0.1])
+    xs = np.arange(4.0, 6.2, 0.01)
+    free_x = xs[~np.asarray(occupancy_map.is_occupied(om, jnp.asarray(np.stack([xs, 3.2 + 0 * xs, 0.1 + 0 * xs], -1))))]
+    edge = free_x.max()  # the wall's margin begins just past this x
+    pos = jnp.array([edge + 0.1, 3.2, 0.1])
+    assert bool(occupancy_map.is_occupied(om, pos))
+    start = np.asarray(closed_loop.escape_start(cfg, om, pos, goal))
+    assert not bool(occupancy_map.is_occupied(om, jnp.asarray(start)))
+    assert start[0] < float(pos[0]) and start[2] == pytest.approx(0.1)  # away from the wall, at its height
+    g = np.stack(np.meshgrid(np.arange(-0.4, 0.41, 0.01), np.arange(-0.4, 0.41, 0.01), indexing="ij"), -1).reshape(-1, 2)
+    g = g[np.linalg.norm(g, axis=1) <= cfg.escape_radius]
+    pts = np.concatenate([np.asarray(pos)[:2] + g, np.full((len(g), 1), 0.1)], 1)
+    nearest = np.linalg.norm(g[~np.asarray(occupancy_map.is_occupied(om, jnp.asarray(pts, jnp.float32)))], axis=1).min()
+    assert np.linalg.norm(start - np.asarray(pos)) <= nearest + cfg.escape_radius / 4 + 1e-6
+    outside = jnp.array([edge - 0.5, 3.2, 0.1])
+    np.testing.assert_array_equal(np.asarray(closed_loop.escape_start(cfg, om, outside, goal)), np.asarray(outside))
+    off = dataclasses.replace(cfg, escape_radius=0.0)
+    np.testing.assert_array_equal(np.asarray(closed_loop.escape_start(off, om, pos, goal)), np.asarray(pos))
+    walled = closed_loop._inflated(cfg, jnp.ones(closed_loop.MAP.shape, bool), origin)
+    np.testing.assert_array_equal(np.asarray(closed_loop.escape_start(cfg, walled, pos, goal)), np.asarray(pos))
+
+
 def test_perception_grid_round_trip():
     """A point cloud voxelised into the network grid and that grid looked up at the local map's voxel centres
     marks the map voxels holding the points (robot turned 90 degrees: the frames are applied both ways)."""
@@ -109,3 +142,35 @@ def test_perception_grid_round_trip():
     assert 2 * 8 <= int(marked.sum()) <= 2 * 27  # one 0.2 m voxel covers 8 map voxels (more when straddling)
     obstacle = perception.obstacle_classes(20)
     assert not obstacle[0] and not obstacle[9] and obstacle[13] and obstacle[14] and obstacle[5]
+
+
+def test_mover_sweep_is_the_swept_disc():
+    """The planner's mover blocking equals a brute-force check of every column centre against the disc a seen
+    mover sweeps in mover_horizon (sampled finely along its path); unseen movers block nothing."""
+    cfg = dataclasses.replace(closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config("dynamic"))),
+                              mover_horizon=1.5)
+    origin = jnp.array([-3.2, -3.2, 0.05])
+    xy = jnp.array([[0.0, 0.0], [1.5, -2.0], [-2.0, 2.0]])
+    vel = jnp.array([[0.8, 0.3], [0.0, 0.0], [1.0, 0.0]])
+    movers = closed_loop.Movers(xy, vel, jnp.array([True, True, False]))
+    got = np.asarray(closed_loop.mover_sweep(cfg, origin, movers))
+    assert got.shape == closed_loop.MAP.shape and np.all(got == got[..., :1])
+    res, (nx, ny, _) = closed_loop.MAP.resolution, closed_loop.MAP.shape
+    centres = np.asarray(origin[:2]) + (np.stack(np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij"), -1) + 0.5) * res
+    path = np.asarray(xy[:2])[:, None] + np.linspace(0, 1, 2001)[None, :, None] * np.asarray(vel[:2])[:, None] * 1.5
+    d = np.linalg.norm(centres[:, :, None, None] - path[None, None], axis=-1).min(axis=(2, 3))
+    r = cfg.sim.world.mover_radius
+    clear_cut = np.abs(d - r) > 1e-3  # away from the rim, where the sampled path's error could flip a cell
+    np.testing.assert_array_equal(got[..., 0][clear_cut], (d <= r)[clear_cut])
+    assert got[..., 0].sum() > 0 and not got[..., 0][np.linalg.norm(centres - np.array([-2.0, 2.0]), axis=-1) < 0.5].any()
+
+
+def test_seen_movers_needs_a_mover_return_on_it():
+    cfg = closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config("dynamic")))
+    mover, wall = worlds.CLASS_NAMES.index("mover"), worlds.CLASS_NAMES.index("wall")
+    xy = jnp.array([[2.0, 0.0], [0.0, 3.0], [-2.0, 0.0]])
+    points = jnp.array([[1.7, 0.0, 0.5], [0.0, 2.7, 0.5], [-1.7, 0.0, 0.5], [-1.0, 0.0, 0.5]])
+    hit = jnp.array([True, True, False, True])
+    cls = jnp.array([mover, wall, mover, mover])  # a wall return, a missed ray, a mover return 1 m off
+    got = closed_loop.seen_movers(cfg, xy, jnp.zeros_like(xy), points, hit, cls)
+    np.testing.assert_array_equal(np.asarray(got.seen), [True, False, False])
