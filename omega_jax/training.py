@@ -221,7 +221,7 @@ def make_train_step(model: Model, tx: optax.GradientTransformation) -> Callable[
             step=state.step + ok.astype(jnp.int32), key=jnp.where(ok, jax.random.key_data(key), state.key),
             bad_step=jnp.where(ok | (state.bad_step >= 0), state.bad_step, state.step),
         )  # fmt: skip
-        out = {"loss": loss, "grad_norm": optax.global_norm(grads), **terms}
+        out = {"loss": loss, "grad_norm": optax.tree.norm(grads), **terms}
         return new, jax.tree.map(lambda x: x.astype(jnp.float32), out)
 
     return step
