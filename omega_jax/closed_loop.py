@@ -11,8 +11,9 @@ axis W). Each tick (``sensor_steps`` physics steps, 0.1 s by default, the LiDAR'
    cross the inflated map: AGR-Planner or the ESDF baseline from the robot's state to a local target
    ``horizon`` metres toward the goal (moved to a free spot when that is occupied); a robot inside the inflated
    map (it may graze the inflation while tracking) plans from the nearest free point instead; a failed plan
-   keeps the old trajectory, or stops the robot where it is if the old one is unsafe; movers the scan saw block
-   the planner's map along their next ``mover_horizon`` seconds of constant-velocity motion;
+   keeps the old trajectory, or stops the robot if the old one is unsafe (where it is, or at the free point it
+   planned from); movers the scan saw block the planner's map along their next ``mover_horizon`` seconds of
+   constant-velocity motion;
 4. ``sensor_steps`` steps of control and physics (:func:`omega_jax.sim.step`) tracking the trajectory;
 5. scoring: success (within ``goal_radius`` of the goal), collision, numerical failure (non-finite physics) or
    timeout; a world with an outcome is frozen, so its energy, path length and air time stop there.
@@ -580,8 +581,8 @@ def trial_metrics(ws: WorldState) -> dict[str, np.ndarray]:
         "air_time": np.asarray(ws.air_time),
         "min_clearance": np.asarray(ws.sim.min_clearance),
     }
-    for name in ("replans", "plan_failures", "guide_plans", "escapes", "nan_plans", "unsafe", "stops", "perceptions", "nan_perceptions",
-                 "statuses"):
+    for name in ("replans", "plan_failures", "guide_plans", "escapes", "nan_plans", "unsafe", "stops", "perceptions",
+                 "nan_perceptions", "statuses"):
         out[name] = np.asarray(getattr(ws, name))
     return out
 

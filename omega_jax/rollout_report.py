@@ -22,7 +22,8 @@ COLUMNS = ("method", "world", "trials", "successes", "success_rate", "ci_low", "
            "numerical", "moving_time_s", "moving_time_std_s", "path_length_m", "energy_J", "air_time_s", "replans",
            "planning_ms")
 PLAN_STATUSES = ("ok", "start_in_obstacle", "goal_in_obstacle", "no_path", "not_converged", "off_map")  # planner codes
-_INT_METRICS = ("replans", "plan_failures", "guide_plans", "escapes", "nan_plans", "unsafe", "stops", "perceptions", "nan_perceptions")
+_INT_METRICS = ("replans", "plan_failures", "guide_plans", "escapes", "nan_plans", "unsafe", "stops", "perceptions",
+                "nan_perceptions")
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:

@@ -112,7 +112,8 @@ def test_escape_start_leaves_the_inflation_by_the_nearest_way():
     start = np.asarray(closed_loop.escape_start(cfg, om, pos, goal))
     assert not bool(occupancy_map.is_occupied(om, jnp.asarray(start)))
     assert start[0] < float(pos[0]) and start[2] == pytest.approx(0.1)  # away from the wall, at its height
-    g = np.stack(np.meshgrid(np.arange(-0.4, 0.41, 0.01), np.arange(-0.4, 0.41, 0.01), indexing="ij"), -1).reshape(-1, 2)
+    axis = np.arange(-cfg.escape_radius, cfg.escape_radius + 1e-9, 0.01)
+    g = np.stack(np.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)
     g = g[np.linalg.norm(g, axis=1) <= cfg.escape_radius]
     pts = np.concatenate([np.asarray(pos)[:2] + g, np.full((len(g), 1), 0.1)], 1)
     nearest = np.linalg.norm(g[~np.asarray(occupancy_map.is_occupied(om, jnp.asarray(pts, jnp.float32)))], axis=1).min()
@@ -156,13 +157,15 @@ def test_mover_sweep_is_the_swept_disc():
     got = np.asarray(closed_loop.mover_sweep(cfg, origin, movers))
     assert got.shape == closed_loop.MAP.shape and np.all(got == got[..., :1])
     res, (nx, ny, _) = closed_loop.MAP.resolution, closed_loop.MAP.shape
-    centres = np.asarray(origin[:2]) + (np.stack(np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij"), -1) + 0.5) * res
+    ij = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij"), -1)
+    centres = np.asarray(origin[:2]) + (ij + 0.5) * res
     path = np.asarray(xy[:2])[:, None] + np.linspace(0, 1, 2001)[None, :, None] * np.asarray(vel[:2])[:, None] * 1.5
     d = np.linalg.norm(centres[:, :, None, None] - path[None, None], axis=-1).min(axis=(2, 3))
     r = cfg.sim.world.mover_radius
     clear_cut = np.abs(d - r) > 1e-3  # away from the rim, where the sampled path's error could flip a cell
     np.testing.assert_array_equal(got[..., 0][clear_cut], (d <= r)[clear_cut])
-    assert got[..., 0].sum() > 0 and not got[..., 0][np.linalg.norm(centres - np.array([-2.0, 2.0]), axis=-1) < 0.5].any()
+    near_unseen = np.linalg.norm(centres - np.array([-2.0, 2.0]), axis=-1) < 0.5
+    assert got[..., 0].sum() > 0 and not got[..., 0][near_unseen].any()
 
 
 def test_seen_movers_needs_a_mover_return_on_it():
