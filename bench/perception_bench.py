@@ -61,6 +61,9 @@ class Args:
     infer_dtypes: tuple[DType, ...] = ("float32", "bfloat16")
     train_dtypes: tuple[DType, ...] = ("float32",)
     """compute dtypes of the train step (bfloat16 = TrainConfig.mixed_precision)"""
+    remat: bool = False
+    """recompute the dense stages' activations in the backward pass (OccMambaConfig.remat; networks without
+    the option are skipped)"""
     seed: int = 0
     json: Path | None = None
 
@@ -77,11 +80,11 @@ class Job:
 def net_config(args: Args, name: str, dtype: DType):
     """The network config on the benchmark grid, or None when the network has no ``compute_dtype`` for ``dtype``."""
     config = models.make_config(name, args.preset, grid_shape=args.grid)
-    if dtype == "float32":
-        return config
-    if "compute_dtype" not in {f.name for f in dataclasses.fields(config)}:
+    fields = {f.name for f in dataclasses.fields(config)}
+    if (dtype != "float32" and "compute_dtype" not in fields) or (args.remat and "remat" not in fields):
         return None
-    return dataclasses.replace(config, compute_dtype=dtype)
+    changes = ({"compute_dtype": dtype} if dtype != "float32" else {}) | ({"remat": True} if args.remat else {})
+    return dataclasses.replace(config, **changes)
 
 
 def synthetic_batch(config, points: int, batch: int, rng: np.random.Generator, labels: bool) -> dict[str, jax.Array]:
@@ -182,7 +185,7 @@ def run_isolated(args: Args, job: Job) -> dict:
     """``measure`` in a spawned process (a fresh JAX runtime); a failure (e.g. out of memory) becomes an error."""
     row = dataclasses.asdict(job)
     if net_config(args, job.model, job.dtype) is None:
-        return row | {"note": f"skipped: {job.model} has no compute_dtype"}
+        return row | {"note": f"skipped: {job.model} has no compute_dtype or no remat option"}
     context = multiprocessing.get_context("spawn")  # fork would copy this process's state, spawn starts clean
     try:
         with concurrent.futures.ProcessPoolExecutor(1, mp_context=context) as pool:
@@ -245,7 +248,7 @@ def main(args: Args) -> dict:
     header = (
         f"# perception_bench: {measured.get('device', '?')}, jax {measured.get('jax', '?')}, "
         f"{time.strftime('%Y-%m-%d')}, preset {args.preset}, grid {args.grid}, {args.points} points, "
-        f"train batch {args.batch}, inference batch 1"
+        f"train batch {args.batch}, inference batch 1{', remat' if args.remat else ''}"
     )
     print("\n".join([header, *table(args, rows)]))
     result = {"header": header, "args": json.loads(json.dumps(dataclasses.asdict(args), default=str)), "rows": rows}

@@ -91,7 +91,8 @@ class OccMambaConfig:
     aux_heads: build the train-only heads (19-class semantic, 2-class completion). vfe_centre_quirk: the
     reference measures the scale-0.5 voxel centre with the 0.2 m spacing (False: the true 0.1 m).
     compute_dtype: "float32" or "bfloat16" for the convolutions and linears; scans, statistics and logits stay
-    float32.
+    float32. remat: recompute the activations of every dense stage (the geometry ResBlocks, the Mamba layers and
+    the U-Net's double convs) in the backward pass instead of saving them: less training memory, more compute.
     """
 
     grid_shape: tuple[int, int, int] = (256, 256, 32)
@@ -115,6 +116,7 @@ class OccMambaConfig:
     aux_heads: bool = True
     vfe_centre_quirk: bool = True
     compute_dtype: str = "float32"
+    remat: bool = False
 
     def __post_init__(self):
         nx, ny, nz = self.grid_shape
@@ -174,6 +176,15 @@ def _max_pool(x: jax.Array) -> jax.Array:
     b, *spatial, c = x.shape
     split = [d for n in spatial for d in (n // 2, 2)]
     return x.reshape(b, *split, c).max(axis=tuple(range(2, 2 * len(spatial) + 1, 2)))
+
+
+def _apply(module: nnx.Module, *args):
+    return module(*args)
+
+
+def _run(module: nnx.Module, remat: bool, *args):
+    """``module(*args)``; with ``remat`` its activations are recomputed in the backward pass, not saved."""
+    return nnx.remat(_apply)(module, *args) if remat else module(*args)
 
 
 def _leaky(x: jax.Array, slope: float) -> jax.Array:
@@ -413,6 +424,7 @@ class SemanticStage(nnx.Module):
         self.sfe = SparseBasicBlock(cin, dtype=dtype, rngs=rngs)
         self.sgfe = SGFE(cin, cout, cin, dtype=dtype, rngs=rngs)
         self.mamba = _mamba_layer(cout, config, rngs) if config.sem_mamba else None
+        self.remat = config.remat
         self.head = (
             SemanticHead(cout, config.semantic_aux_hidden, config.num_classes - 1, dtype=dtype, rngs=rngs)
             if config.aux_heads else None
@@ -424,7 +436,7 @@ class SemanticStage(nnx.Module):
         out = scatter_max(projected, vout.point_row, vout.capacity)
         bev = bev_max(out, vout).astype(jnp.float32)
         if self.mamba is not None:
-            bev = self.mamba(bev)
+            bev = _run(self.mamba, self.remat, bev)
         logits = self.head(out, vout.mask) if aux else None
         return out, bev, logits
 
@@ -498,6 +510,7 @@ class GeometryBranch(nnx.Module):
         b1, hidden = config.geometry_bev_channels
         nz = config.grid_shape[2]
         self.dtype = dtype
+        self.remat = config.remat
         self.in_layer = _conv(1, c1, 7, 3, stride=2, dtype=dtype, rngs=rngs)
         self.blocks = nnx.List([
             ResBlock3d(c1, c1, dtype=dtype, rngs=rngs),
@@ -517,9 +530,9 @@ class GeometryBranch(nnx.Module):
         x = jax.nn.relu(self.in_layer(occupancy[..., None].astype(self.dtype)))
         stages = []
         for k, block in enumerate(self.blocks):
-            x = block(_max_pool(x) if k else x)
+            x = _run(block, self.remat, _max_pool(x) if k else x)
             if self.mambas is not None:
-                x = self.mambas[k](x.astype(jnp.float32)).astype(self.dtype)
+                x = _run(self.mambas[k], self.remat, x.astype(jnp.float32)).astype(self.dtype)
             stages.append(x)
         res1, res2, res3 = stages
         bevs = [
@@ -578,6 +591,7 @@ class BEVUNet(nnx.Module):
         c3 = config.geometry_channels[2]
         com_channels = (config.geometry_bev_channels[0], config.geometry_bev_channels[1], c3 * nz // 8)
         self.dtype = dtype
+        self.remat = config.remat
         self.in_norm = BatchNorm(nz + config.point_features)
         self.inc = DoubleConv(nz + config.point_features, chans[0], dtype=dtype, rngs=rngs)
         self.downs = nnx.List([DoubleConv(chans[k], chans[k + 1], dtype=dtype, rngs=rngs) for k in range(4)])
@@ -592,15 +606,15 @@ class BEVUNet(nnx.Module):
         self.head = _linear(ups[3], config.num_classes * nz, dtype=dtype, rngs=rngs)
 
     def __call__(self, x: jax.Array, sem: list[jax.Array], com: list[jax.Array], dropout_key: jax.Array | None):
-        x = self.inc(self.in_norm(x.astype(self.dtype)))
+        x = _run(self.inc, self.remat, self.in_norm(x.astype(self.dtype)))
         skips = [x]
         for k, down in enumerate(self.downs):
-            x = down(_max_pool(x))
+            x = _run(down, self.remat, _max_pool(x))
             if k < 3:
                 x = self.fusions[k](x, sem[k].astype(self.dtype), com[k].astype(self.dtype))
                 skips.append(x)
         for up, skip in zip(self.ups, reversed(skips)):
-            x = up(jnp.concatenate([skip, upsample_bilinear_align_corners(x)], axis=-1))
+            x = _run(up, self.remat, jnp.concatenate([skip, upsample_bilinear_align_corners(x)], axis=-1))
         return self.head(self.dropout(x, rngs=dropout_key))
 
 

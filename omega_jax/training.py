@@ -100,9 +100,14 @@ class TrainConfig:
     eval_batch_size: int = 1
     mixed_precision: bool = False
     """bfloat16 convolutions and linears (scans, statistics and losses stay float32)"""
+    remat: bool = False
+    """recompute the dense stages' activations in the backward pass instead of keeping them (OccMamba, SSC-RS):
+    less memory per sample, more compute"""
 
     def __post_init__(self):
         models.get_spec(self.model)
+        if self.remat and "remat" not in {f.name for f in dataclasses.fields(models.make_config(self.model, self.preset))}:
+            raise ValueError(f"TrainConfig.remat: network {self.model!r} has no remat option")
         for name in ("batch_size", "epochs", "log_every", "checkpoint_every", "eval_every", "eval_batch_size",
                      "frame_stride"):
             if getattr(self, name) < 1:
@@ -155,6 +160,8 @@ def model_config(config: TrainConfig):
     overrides = dict(grid_shape=dc.box_shape, origin=dc.box_origin, voxel_size=dc.voxel_size)
     if config.mixed_precision:
         overrides["compute_dtype"] = "bfloat16"
+    if config.remat:
+        overrides["remat"] = True
     return models.make_config(config.model, config.preset, **overrides)
 
 

@@ -9,7 +9,7 @@ import optax
 import pytest
 from flax import nnx
 
-from omega_jax import kitti, lmscnet, losses, models, occmamba, sconet
+from omega_jax import kitti, lmscnet, losses, models, occmamba, sconet, training
 
 GRID = (32, 32, 8)
 ORIGIN = (0.0, -3.2, -0.8)
@@ -98,6 +98,9 @@ def test_registry_and_errors():
         model(None, None, jnp.zeros((1, 32, 32, 16), jnp.uint8))
     with pytest.raises(ValueError, match="aux=True"):
         lmscnet.loss(model.config, lmscnet.LMSCNetOutput(jnp.zeros((1, *GRID, 20))), _batch())
+    with pytest.raises(ValueError, match="'sconet' has no remat option"):
+        training.TrainConfig(model="sconet", remat=True)
+    assert training.model_config(training.TrainConfig(model="ssc_rs", remat=True)).remat
 
 
 def test_class_weights_are_lmscnets():

@@ -215,13 +215,9 @@ def test_voxel_majority_label_matches_counter(voxelized):
 # ----------------------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def tiny():
-    config = _tiny_config()
-    model = models.init_model(models.MODELS['occmamba'], config, seed=0)
-    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+def _compiled_train_step(config, graphdef, params, rest, batch):
+    """The tiny network's loss and gradients as one compiled program: (loss, (out, batch stats)), grads."""
 
-    @jax.jit
     def train_step(params, rest, batch, key):
         def loss(params):
             model = nnx.merge(graphdef, params, rest, copy=True)
@@ -232,7 +228,16 @@ def tiny():
 
         return jax.value_and_grad(loss, has_aux=True)(params)
 
+    return jax.jit(train_step).lower(params, rest, batch, jax.random.key(1)).compile()
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    config = _tiny_config()
+    model = models.init_model(models.MODELS['occmamba'], config, seed=0)
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
     batch = _batch(config)
+    train_step = _compiled_train_step(config, graphdef, params, rest, batch)
     result = train_step(params, rest, batch, jax.random.key(1))
     return dict(config=config, model=model, params=params, rest=rest, batch=batch, step=train_step, result=result)
 
@@ -255,6 +260,22 @@ def test_tiny_train_step(tiny):
     old = nnx.state(tiny["rest"], nnx.BatchStat)
     moved = [not np.allclose(a, b) for a, b in zip(jax.tree.leaves(old), jax.tree.leaves(batch_stats))]
     assert all(moved)
+
+
+def test_remat_gives_the_same_step_in_less_memory(tiny):
+    config = _tiny_config(remat=True)
+    graphdef, params, rest = nnx.split(models.init_model(models.MODELS['occmamba'], config, seed=0), nnx.Param, ...)
+    step = _compiled_train_step(config, graphdef, params, rest, tiny["batch"])
+    (loss, (out, stats)), grads = step(params, rest, tiny["batch"], jax.random.key(1))
+    (loss0, (out0, stats0)), grads0 = tiny["result"]
+    np.testing.assert_allclose(loss, loss0, rtol=1e-6)
+    np.testing.assert_allclose(out.logits, out0.logits, rtol=1e-5, atol=1e-6)
+    for new, old in ((grads, grads0), (stats, stats0)):
+        # One tolerance per tree: some gradients are rounding noise (a conv bias before a batch norm has none).
+        a, b = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(t)]) for t in (new, old))
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * np.abs(b).max())
+    saved = step.memory_analysis().temp_size_in_bytes
+    assert saved < 0.9 * tiny["step"].memory_analysis().temp_size_in_bytes  # 16 % less on this small grid
 
 
 def test_tiny_determinism(tiny):
