@@ -82,9 +82,12 @@ def voxel_index(cfg: MapConfig, m: LocalMap, points: jax.Array) -> tuple[jax.Arr
     return flat, inside
 
 
-def integrate(cfg: MapConfig, m: LocalMap, origin: jax.Array, dirs: jax.Array, dist: jax.Array) -> LocalMap:
+def integrate(cfg: MapConfig, m: LocalMap, origin: jax.Array, dirs: jax.Array, dist: jax.Array,
+              mark: jax.Array | None = None) -> LocalMap:
     """Update the map with one scan: rays from ``origin`` (3,) along unit ``dirs`` (R, 3) (world frame) that
-    returned at ``dist`` (R,) m (``inf`` = no return: free up to ``max_range``)."""
+    returned at ``dist`` (R,) m (``inf`` = no return: free up to ``max_range``). ``mark`` (R,) bool: the
+    returns that mark their voxel occupied (default all); the others only clear the ray up to them (returns
+    on tracked movers, which the planner sees through their predicted paths instead)."""
     hit = jnp.isfinite(dist)
     reach = jnp.where(hit, jnp.minimum(dist, cfg.max_range), cfg.max_range)
     n = int(np.ceil(cfg.max_range / (cfg.free_step * cfg.resolution)))
@@ -95,7 +98,8 @@ def integrate(cfg: MapConfig, m: LocalMap, origin: jax.Array, dirs: jax.Array, d
     hit_idx, hit_in = voxel_index(cfg, m, origin + jnp.where(hit, dist, 0.0)[:, None] * dirs)
     size = int(np.prod(cfg.shape))
     free = jnp.zeros(size, bool).at[free_idx.ravel()].max((along & free_in).ravel())
-    occ = jnp.zeros(size, bool).at[hit_idx].max(hit & hit_in & (dist <= cfg.max_range))
+    marks = hit & hit_in & (dist <= cfg.max_range)
+    occ = jnp.zeros(size, bool).at[hit_idx].max(marks if mark is None else marks & mark)
     free, occ = free.reshape(cfg.shape), occ.reshape(cfg.shape)
     delta = jnp.where(occ, cfg.hit, jnp.where(free, cfg.miss, 0.0))
     seen = occ | free
@@ -105,10 +109,11 @@ def integrate(cfg: MapConfig, m: LocalMap, origin: jax.Array, dirs: jax.Array, d
     return m.replace(logodds=logodds, observed=m.observed | seen)
 
 
-def integrate_cloud(cfg: MapConfig, m: LocalMap, pos: jax.Array, rot: jax.Array, sensor_offset, dirs_body, dist):
+def integrate_cloud(cfg: MapConfig, m: LocalMap, pos: jax.Array, rot: jax.Array, sensor_offset, dirs_body, dist,
+                    mark: jax.Array | None = None):
     """:func:`integrate` for a sensor on the robot at ``pos`` (3,) / ``rot`` (3, 3) with body-frame ``dirs_body``
     (R, 3) mounted at ``sensor_offset`` (3,) m, e.g. the fields of a :class:`omega_jax.raycast.PointCloud`."""
-    return integrate(cfg, m, pos + rot @ jnp.asarray(sensor_offset), jnp.asarray(dirs_body) @ rot.T, dist)
+    return integrate(cfg, m, pos + rot @ jnp.asarray(sensor_offset), jnp.asarray(dirs_body) @ rot.T, dist, mark)
 
 
 def mark_predicted(cfg: MapConfig, m: LocalMap, predicted: jax.Array) -> LocalMap:

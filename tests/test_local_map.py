@@ -50,6 +50,31 @@ def test_hits_are_occupied_ray_space_free_and_the_rest_unknown(integrate):
     assert np.all(np.asarray(m.logodds)[~np.asarray(m.observed)] == 0)
 
 
+def test_unmarked_returns_clear_their_rays_only(integrate):
+    """A return with mark False (a tracked mover) frees its ray as a marked one does and leaves its end voxel
+    unknown."""
+    dirs, dist = _scan()
+    hit = np.isfinite(np.asarray(dist))
+    mark = jnp.asarray(np.arange(len(hit)) % 2 == 0)
+    m0 = lm.empty_map(CFG, CENTRE)
+    marked = integrate(m0, CENTRE, dirs, dist)
+    m = jax.jit(lambda m, o, d, r, k: lm.integrate(CFG, m, o, d, r, k))(m0, CENTRE, dirs, dist, mark)
+    ends = np.asarray(CENTRE) + np.asarray(dirs) * np.where(hit, np.asarray(dist), 0)[:, None]
+    flat, _ = lm.voxel_index(CFG, m, jnp.asarray(ends))
+    end_voxel = np.zeros(np.prod(CFG.shape), bool)
+    end_voxel[np.asarray(flat)[hit & np.asarray(mark)]] = True
+    unmarked_only = np.zeros_like(end_voxel)
+    unmarked_only[np.asarray(flat)[hit & ~np.asarray(mark)]] = True
+    unmarked_only &= ~end_voxel
+    assert unmarked_only.sum() > 5
+    lo, lo0 = np.asarray(m.logodds).ravel(), np.asarray(marked.logodds).ravel()
+    assert np.all(lo[end_voxel] == pytest.approx(CFG.hit))
+    assert np.all(lo[unmarked_only] == 0) and not np.asarray(m.observed).ravel()[unmarked_only].any()
+    # Everywhere else (the free rays) the map is the fully marked scan's.
+    rest = ~end_voxel & ~unmarked_only
+    np.testing.assert_array_equal(lo[rest], lo0[rest])
+
+
 def test_repeated_scans_clamp(integrate):
     m = lm.empty_map(CFG, CENTRE)
     dirs, dist = _scan()
