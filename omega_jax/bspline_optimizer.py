@@ -1,12 +1,14 @@
 """Gradient-based B-spline optimisation (EGO-Planner's back end) with a pluggable collision term.
 
 Cost (one pure function; every gradient by ``jax.grad``):
-    J = ls Js + lc' Jc + lf Jf + lt Jt + ln Jn          (rebound stage)
-    J = ls Js + lfit Jfit + lf Jf + ln Jn               (refine stage, after time re-allocation)
+    J = ls Js + lc' Jc + lf Jf + lt Jt + ln Jn + ld Jd      (rebound stage)
+    J = ls Js + lfit Jfit + lf Jf + ln Jn + ld Jd           (refine stage, after time re-allocation)
 Js jerk of the control polygon; Jc the collision term (EGO's {p, v} barrier or the ESDF baseline's
 distance penalty: a ``CollisionTerm``); Jf per-axis velocity/acceleration excess (velocity part over
 dt^2, as EGO codes it); Jt distance of the end point to the goal (EGO-Swarm free end); Jn the ground
-curvature excess on consecutive ground points (angle by atan2(|a x b|, a . b), never arccos).
+curvature excess on consecutive ground points (angle by atan2(|a x b|, a . b), never arccos); Jd the
+moving obstacles (EGO-Swarm's swarm term with constant-velocity predictions): each control point, at
+its knot time, against each mover's predicted position. The final check samples movers in time too.
 
 Variables: control points 3..n-1 (the first three encode the start state); ground points keep z on
 the floor (``jnp.where`` on the variable, so their z gradient is exactly zero).
@@ -41,6 +43,8 @@ __all__ = [
     "check_trajectory",
     "cost_terms",
     "curvature_cost",
+    "dynamic_cost",
+    "dynamic_hits",
     "feasibility_cost",
     "feasibility_ratio",
     "fitness_cost",
@@ -72,6 +76,9 @@ class OptimizerConfig:
     lambda_terminal: float = 1.0
     lambda_curvature: float = 1.0
     lambda_fitness: float = 1.0
+    lambda_dynamic: float = 1.0
+    mover_margin: float = 0.3
+    """the dynamic term pushes control points this far (m) beyond a mover's collision radius"""
     lbfgs_memory: int = 16
     max_iterations: int = 150
     g_epsilon: float = 0.001
@@ -91,7 +98,9 @@ class OptimizerConfig:
 @flax.struct.dataclass
 class Problem:
     """What the cost needs besides the variables: fixed rows ``base`` (N, 3), ``free`` (N,) and ``mask``
-    (N,) rows, ``dt`` s, ``goal`` (3,) m, ``z_ground`` () m, and refine ``reference`` (N, 3) knots."""
+    (N,) rows, ``dt`` s, ``goal`` (3,) m, ``z_ground`` () m, refine ``reference`` (N, 3) knots, and
+    ``movers`` (M, 5) or None: per moving obstacle x, y (m) at the curve's t = 0, vx, vy (m/s) and the
+    collision radius (m, its radius plus the robot's) of a vertical cylinder of unbounded height."""
 
     base: jax.Array
     free: jax.Array
@@ -100,6 +109,7 @@ class Problem:
     goal: jax.Array
     z_ground: jax.Array
     reference: jax.Array
+    movers: jax.Array | None = None
 
 
 @flax.struct.dataclass
@@ -112,6 +122,7 @@ class CostTerms:
     terminal: jax.Array
     curvature: jax.Array
     fitness: jax.Array
+    dynamic: jax.Array
 
 
 class CollisionTerm(Protocol):
@@ -208,6 +219,29 @@ def fitness_cost(q: jax.Array, mask: jax.Array, reference: jax.Array) -> jax.Arr
     return jnp.sum(jnp.where(rows, along**2 / 25.0 + lateral, 0.0))
 
 
+def _mover_gaps(movers: jax.Array, xy: jax.Array, t: jax.Array) -> jax.Array:
+    """(K, M) distance (m) beyond each mover's collision radius of points xy (K, 2) at times t (K,) s."""
+    at = movers[None, :, :2] + t[:, None, None] * movers[None, :, 2:4]
+    d2 = jnp.sum((xy[:, None] - at) ** 2, -1)
+    return jnp.sqrt(d2 + _EPS) - movers[None, :, 4]
+
+
+def dynamic_cost(q: jax.Array, rows: jax.Array, dt: jax.Array, movers: jax.Array, margin: float) -> jax.Array:
+    """Sum over control points i of ``rows`` and movers of max(0, margin - gap)^3 (m^3), where gap is the
+    xy distance beyond the collision radius between q_i and the mover's predicted position at q_i's knot
+    time (i - 1) dt (a cubic B-spline passes near q_i then)."""
+    t = (jnp.arange(q.shape[0]) - 1.0) * dt
+    gap = _mover_gaps(movers, q[:, :2], t)
+    return jnp.sum(jnp.where(rows[:, None], jnp.maximum(margin - gap, 0.0) ** 3, 0.0))
+
+
+def dynamic_hits(movers: jax.Array | None, pos: jax.Array, t: jax.Array) -> jax.Array:
+    """(K,) whether curve samples pos (K, 3) at times t (K,) s lie inside a mover's collision radius."""
+    if movers is None:
+        return jnp.zeros(t.shape, bool)
+    return jnp.any(_mover_gaps(movers, pos[:, :2], t) < 0.0, axis=1)
+
+
 def cost_terms(x, problem: Problem, ground, cfg: OptimizerConfig, term: CollisionTerm, data, m: OccupancyMap, refine: bool):
     """All terms of the cost at variables x (N, 3). ``refine`` (static) selects the fitness stage."""
     q = assemble(x, problem, ground)
@@ -221,6 +255,8 @@ def cost_terms(x, problem: Problem, ground, cfg: OptimizerConfig, term: Collisio
         terminal=zero if refine else terminal_cost(q, mask, problem.goal),
         curvature=curvature_cost(q, mask, ground, cfg.kappa_max),
         fitness=fitness_cost(q, mask, problem.reference) if refine else zero,
+        dynamic=zero if problem.movers is None else dynamic_cost(q, problem.free, problem.dt, problem.movers,
+                                                                 cfg.mover_margin),
     )
 
 
@@ -232,6 +268,7 @@ def _weighted(terms: CostTerms, cfg: OptimizerConfig, lambda_collision) -> jax.A
         + cfg.lambda_terminal * terms.terminal
         + cfg.lambda_curvature * terms.curvature
         + cfg.lambda_fitness * terms.fitness
+        + cfg.lambda_dynamic * terms.dynamic
     )
 
 
@@ -273,12 +310,13 @@ def minimize_lbfgs(fun, x0: jax.Array, stop_fn, max_iterations: int, g_epsilon: 
 # ----------------------------------------------------------------------------------------------
 
 
-def check_trajectory(m: OccupancyMap, q: jax.Array, mask: jax.Array, dt: jax.Array, samples: int, fraction: float = 1.0):
-    """Sample the first ``fraction`` of the curve's duration at ``samples`` uniform times: (any sample occupied,
-    one occupied at t <= dt)."""
+def check_trajectory(m: OccupancyMap, q: jax.Array, mask: jax.Array, dt: jax.Array, samples: int, fraction: float = 1.0,
+                     movers: jax.Array | None = None):
+    """Sample the first ``fraction`` of the curve's duration at ``samples`` uniform times: (any sample occupied
+    or inside a mover, one so at t <= dt)."""
     t = jnp.linspace(0.0, fraction, samples) * (num_valid(mask) - 3) * dt
     pos, _, _ = evaluate_bspline(q, mask, dt, t)
-    hit = is_occupied(m, pos)
+    hit = is_occupied(m, pos) | dynamic_hits(movers, pos, t)
     return jnp.any(hit), jnp.any(hit & (t <= dt))
 
 
@@ -354,7 +392,8 @@ def _rebound_round(cfg, term, problem, m, st: _Outer) -> _Outer:
         return s.replace(data=data, ground=ground, restarts=s.restarts + 1, lambda_collision=2.0 * s.lambda_collision)
 
     def after_convergence(s):
-        hit, hit_early = check_trajectory(m, q, problem.mask, problem.dt, cfg.check_samples, cfg.check_fraction)
+        hit, hit_early = check_trajectory(m, q, problem.mask, problem.dt, cfg.check_samples, cfg.check_fraction,
+                                          problem.movers)
         restart = hit & ~hit_early & (s.restarts < cfg.max_restarts)
         status = jnp.where(hit, jnp.where(restart, RUNNING, FAILED), SUCCESS)
         # New pairs only when restarting (a single plan then skips building them on success).
@@ -409,7 +448,7 @@ def optimize(term: CollisionTerm, data, m: OccupancyMap, problem: Problem, groun
 
     q, mask, dt, refine_iters = jax.lax.cond(needs_time, retimed, lambda _: (q, problem.mask, problem.dt, jnp.int32(0)), None)
     final = problem.replace(base=q, mask=mask, dt=dt)
-    hit, _ = check_trajectory(m, q, mask, dt, cfg.check_samples, cfg.check_fraction)
+    hit, _ = check_trajectory(m, q, mask, dt, cfg.check_samples, cfg.check_fraction, problem.movers)
     kappa, triple = ground_curvatures(q, mask, st.ground)
     tol = 1.0 + cfg.feasibility_tolerance
     feasible = feasibility_ratio(q, mask, dt, cfg.v_max, cfg.a_max) <= tol

@@ -12,8 +12,9 @@ axis W). Each tick (``sensor_steps`` physics steps, 0.1 s by default, the LiDAR'
    ``horizon`` metres toward the goal (moved to a free spot when that is occupied); a robot inside the inflated
    map (it may graze the inflation while tracking) plans from the nearest free point instead; a failed plan
    keeps the old trajectory, or stops the robot if the old one is unsafe (where it is, or at the free point it
-   planned from); movers the scan saw block the planner's map along their next ``mover_horizon`` seconds of
-   constant-velocity motion;
+   planned from); movers the scan saw are tracked: they stay out of the local map (step 1), block the
+   planner's map along their next ``mover_horizon`` seconds of constant-velocity motion, and the planner's
+   back end and the safety check keep clear of their predicted positions in time;
 4. ``sensor_steps`` steps of control and physics (:func:`omega_jax.sim.step`) tracking the trajectory;
 5. scoring: success (within ``goal_radius`` of the goal), collision, numerical failure (non-finite physics) or
    timeout; a world with an outcome is frozen, so its energy, path length and air time stop there.
@@ -78,10 +79,14 @@ class LoopConfig:
     target_clearance: a local target (other than the goal itself) needs this much free space (m) around it.
     escape_radius: a robot inside the inflated map plans from the nearest free point up to this far (m), at rest;
     0 = never (the planner then reports START_IN_OBSTACLE, and the robot stays until the map changes).
-    mover_horizon: each mover the LiDAR saw this tick blocks the planner's map (and the safety check) along the
-    disc it sweeps in this many seconds at its current velocity; 0 = movers are only what the map holds. The
+    track_movers: movers the LiDAR saw this tick are tracked (off: movers are only what the map holds). The
     simulator's mover states stand in for a tracker: a mover counts as seen when a return of the mover class
-    lies on it, and is then known exactly (position, velocity), as a perfect track of it would be.
+    lies on it, and is then known exactly (position, velocity), as a perfect track of it would be. Returns
+    on movers then clear their rays without marking the map (no trails of stale voxels behind movers).
+    mover_horizon: each tracked mover blocks the planner's map (and the safety check) along the disc it sweeps
+    in this many seconds at its current velocity (0: its disc now).
+    predict_movers: the planner's back end and the safety check also test the tracked movers in time, at
+    their constant-velocity predictions (``planner.plan``'s ``movers``).
     guide_fallback: when the back end fails but the kinodynamic search reached the target, track the search's
     path instead (if it is clear of the inflated map); counted in ``guide_plans``. Off: the planner as published.
     """
@@ -103,7 +108,9 @@ class LoopConfig:
     self_clear: float = 0.9
     target_clearance: float = 0.2
     escape_radius: float = 0.8
-    mover_horizon: float = 1.0
+    track_movers: bool = True
+    mover_horizon: float = 0.0
+    predict_movers: bool = True
     guide_fallback: bool = False
     plan_batch: int = 1
     chunk_ticks: int = 20
@@ -140,7 +147,7 @@ class LoopConfig:
 @flax.struct.dataclass
 class PlanProblem:
     """A planner call's inputs: occupancy (X, Y, Z) bool (raw, not inflated), origin (3,) m, start_pos, start_vel,
-    start_acc, goal (3,) m, m/s, m/s^2."""
+    start_acc, goal (3,) m, m/s, m/s^2; movers (M, 5) (``planner.plan``'s, at the call's time) or None."""
 
     occupancy: jax.Array
     origin: jax.Array
@@ -148,6 +155,7 @@ class PlanProblem:
     start_vel: jax.Array
     start_acc: jax.Array
     goal: jax.Array
+    movers: jax.Array | None = None
 
 
 @flax.struct.dataclass
@@ -239,7 +247,8 @@ def init_world(cfg: LoopConfig, s: sim.Sim, layout: worlds.Layout) -> WorldState
     start = layout.start
     zero = jnp.asarray(0.0, jnp.float32)
     m = local_map.empty_map(cfg.map, start.at[2].set(0.0))
-    problem = PlanProblem(jnp.zeros(cfg.map.shape, bool), m.origin, start, jnp.zeros(3), jnp.zeros(3), start)
+    movers = jnp.zeros((cfg.sim.world.n_movers, 5)) if _predicts_movers(cfg) else None
+    problem = PlanProblem(jnp.zeros(cfg.map.shape, bool), m.origin, start, jnp.zeros(3), jnp.zeros(3), start, movers)
     i = _zeros_i()
     return WorldState(
         sim=state, map=m, spline=hold_spline(cfg, start, jnp.asarray(True)), plan_t0=zero, outcome=i, t_end=zero,
@@ -306,18 +315,20 @@ def escape_start(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array
     return jnp.where(inside & jnp.isfinite(jnp.min(score)), cand[jnp.argmin(score)], pos)
 
 
-def trajectory_unsafe(cfg: LoopConfig, om: occupancy_map.OccupancyMap, spline: control.Spline, t: jax.Array) -> jax.Array:
-    """Whether the next ``safety_time`` seconds of ``spline`` (at spline time t) cross the inflated map."""
-    ts = t + jnp.linspace(0.0, cfg.safety_time, cfg.safety_samples)
-    pos = jax.vmap(lambda u: control.reference_at(spline, u).pos)(ts)
+def trajectory_unsafe(cfg: LoopConfig, om: occupancy_map.OccupancyMap, spline: control.Spline, t: jax.Array,
+                      movers: jax.Array | None = None) -> jax.Array:
+    """Whether the next ``safety_time`` seconds of ``spline`` (at spline time t) cross the inflated map, or come
+    within the collision radius of a mover (``planner.plan``'s movers (M, 5) at spline time t) predicted then."""
+    ahead = jnp.linspace(0.0, cfg.safety_time, cfg.safety_samples)
+    pos = jax.vmap(lambda u: control.reference_at(spline, u).pos)(t + ahead)
     pos = pos.at[:, 2].set(jnp.maximum(pos[:, 2], occupancy_map.floor_height(om)))
-    return jnp.any(occupancy_map.is_occupied(om, pos))
+    return jnp.any(occupancy_map.is_occupied(om, pos) | bspline_optimizer.dynamic_hits(movers, pos, ahead))
 
 
 def _plan(cfg: LoopConfig, problem: PlanProblem) -> planner.PlanResult:
     p = problem
     return PLANNERS[cfg.planner_kind](p.occupancy, p.origin, cfg.map.resolution, p.start_pos, p.start_vel,
-                                      p.start_acc, p.goal, cfg.planner)
+                                      p.start_acc, p.goal, cfg.planner, p.movers)
 
 
 @flax.struct.dataclass
@@ -336,6 +347,14 @@ def seen_movers(cfg: LoopConfig, xy: jax.Array, vel: jax.Array, points: jax.Arra
     mover = hit & (cls == worlds.CLASS_NAMES.index("mover"))
     d = jnp.linalg.norm(points[None, :, :2] - xy[:, None], axis=-1)
     return Movers(xy, vel, jnp.any(mover[None] & (d < cfg.sim.world.mover_radius + 0.1), axis=1))
+
+
+def planner_movers(cfg: LoopConfig, movers: Movers) -> jax.Array:
+    """(M, 5) the planner's movers: the seen ones with their collision radius (theirs plus the planner's robot
+    radius); unseen ones far away, where they cost and block nothing."""
+    xy = jnp.where(movers.seen[:, None], movers.xy, 1e4)
+    radius = jnp.full(movers.seen.shape, cfg.sim.world.mover_radius + cfg.planner.robot_radius)
+    return jnp.concatenate([xy, movers.vel, radius[:, None]], -1)
 
 
 def mover_sweep(cfg: LoopConfig, origin: jax.Array, movers: Movers) -> jax.Array:
@@ -382,17 +401,20 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
     read: mapped loops slice every leaf, and MJX data has empty ones). Returns the world with its spline,
     plan_t0, counters and problem updated."""
     occ, origin = planner_grid(cfg, ws.map)
+    predicted = None
     if motion.movers is not None:
         occ = occ | mover_sweep(cfg, origin, motion.movers)
+        predicted = planner_movers(cfg, motion.movers) if _predicts_movers(cfg) else None
     om = _inflated(cfg, occ, origin)
     t = motion.t
-    unsafe = trajectory_unsafe(cfg, om, ws.spline, t - ws.plan_t0)
+    unsafe = trajectory_unsafe(cfg, om, ws.spline, t - ws.plan_t0, predicted)
     need = (periodic | unsafe) & (ws.outcome == RUNNING)
     pos, vel, acc, ground = _start_state(cfg, ws, motion)
     start = escape_start(cfg, om, pos, motion.goal)
     escaped = jnp.any(start != pos)
     vel, acc = jnp.where(escaped, 0.0, vel), jnp.where(escaped, 0.0, acc)
-    problem = PlanProblem(occ, origin, start, vel, acc, local_target(cfg, om, start, motion.goal, ws.failure_streak))
+    problem = PlanProblem(occ, origin, start, vel, acc, local_target(cfg, om, start, motion.goal, ws.failure_streak),
+                          predicted)
     plan = functools.partial(_plan, cfg)
     blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(plan, problem))
     res = jax.lax.cond(need, plan, lambda _: blank, problem)
@@ -425,6 +447,14 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
     )
 
 
+def _tracks_movers(cfg: LoopConfig) -> bool:
+    return bool(cfg.sim.world.n_movers) and cfg.track_movers
+
+
+def _predicts_movers(cfg: LoopConfig) -> bool:
+    return _tracks_movers(cfg) and cfg.predict_movers
+
+
 def _sense(cfg: LoopConfig, s: sim.Sim, ws: WorldState):
     """LiDAR scan and map update of one world; returns the world and the cloud (world points (R, 3), hit (R,),
     classes (R,)) for perception."""
@@ -433,9 +463,12 @@ def _sense(cfg: LoopConfig, s: sim.Sim, ws: WorldState):
     world_pts = pos + cloud.points @ rot.T
     obstacle = cloud.hit & (world_pts[:, 2] >= cfg.ground_cut)
     dist = jnp.where(obstacle, cloud.dist, jnp.inf)
+    # Tracked movers stay out of the map: mapped, a mover leaves a trail of occupied voxels that only rays
+    # through them clear, and the planner sees its predicted path instead.
+    mark = cloud.cls != worlds.CLASS_NAMES.index("mover") if _tracks_movers(cfg) else None
     m = local_map.recenter(cfg.map, ws.map, pos.at[2].set(0.0))
     dirs = jnp.asarray(cfg.lidar.directions(), jnp.float32)
-    m = local_map.integrate_cloud(cfg.map, m, pos, rot, cfg.lidar.offset, dirs, dist)
+    m = local_map.integrate_cloud(cfg.map, m, pos, rot, cfg.lidar.offset, dirs, dist, mark)
     return ws.replace(map=m), (world_pts, cloud.hit, cloud.cls)
 
 
@@ -496,7 +529,7 @@ def _tick(cfg: LoopConfig, s: sim.Sim, net, net_state, use_net, ws: WorldState, 
         ws = jax.lax.cond(run, lambda w: _perceive(cfg, net, net_state, w, cloud), lambda w: w, ws)
     periodic = k % cfg.replan_every == 0
     movers = None
-    if cfg.sim.world.n_movers and cfg.mover_horizon > 0:
+    if _tracks_movers(cfg):
         state = jax.vmap(lambda lay, t: worlds.mover_state(cfg.sim.world, lay, t))(ws.sim.layout, ws.sim.t)
         movers = jax.vmap(lambda p, v, *c: seen_movers(cfg, p[:, :2], v[:, :2], *c))(*state, *cloud)
     motion = _Motion(ws.sim.data.qpos, ws.sim.data.qvel, ws.sim.t, ws.sim.layout.goal, movers)

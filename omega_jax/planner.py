@@ -255,7 +255,8 @@ def _air_time(m, q, mask, dt, ground_judge, samples):
     return jnp.mean(height_above_floor(m, pos) > ground_judge) * t[-1]
 
 
-def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, goal, config: PlannerConfig) -> PlanResult:
+def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, goal, config: PlannerConfig,
+                        movers: jax.Array | None = None) -> PlanResult:
     """The planning pipeline on an inflated map with any collision term (see ``plan``)."""
     cfg = config
     status0 = _precheck(m, start_pos, goal)
@@ -278,7 +279,8 @@ def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, 
     # EGO-Planner keeps the last three points (the goal at rest) fixed; EGO-Swarm frees them.
     rows = (index >= 3) & (index <= jnp.sum(mask) - (1 if cfg.free_end else 4))
     data, valid, ground = term.initial(m, assemble_ground(q0, ground0, m), rows, ground0, path.samples)
-    problem = Problem(base=q0, free=rows, mask=mask, dt=dt, goal=goal, z_ground=floor_height(m), reference=q0)
+    problem = Problem(base=q0, free=rows, mask=mask, dt=dt, goal=goal, z_ground=floor_height(m), reference=q0,
+                      movers=None if movers is None else jnp.asarray(movers, jnp.float32))
 
     def run(candidate_data):
         return optimize(term, candidate_data, m, problem, ground, cfg.optimizer, start_vel, start_acc)
@@ -334,12 +336,16 @@ def pair_term(config: PlannerConfig) -> PairCollision:
     )
 
 
-def plan(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal, config: PlannerConfig = PlannerConfig()) -> PlanResult:
+def plan(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal, config: PlannerConfig = PlannerConfig(),
+         movers=None) -> PlanResult:
     """Plan from the start state to ``goal`` on a raw occupancy grid.
 
     occupancy (X, Y, Z) bool/uint8 (non-zero = occupied, not yet inflated); origin (3,) m; resolution () m;
     start_pos, start_vel, start_acc, goal (3,) in m, m/s, m/s^2. ``config`` is static under jit.
+    movers (M, 5) or None: moving obstacles predicted at constant velocity (x, y m at the start time, vx, vy
+    m/s, collision radius m: theirs plus the robot's); the back end keeps the curve clear of them in time
+    (``bspline_optimizer.dynamic_cost``) and its checks test them; the kinodynamic search does not see them.
     """
     m = make_map(occupancy, origin, resolution, config.robot_radius, config.max_inflation_voxels)
     start_pos, start_vel, start_acc, goal = (jnp.asarray(a, jnp.float32) for a in (start_pos, start_vel, start_acc, goal))
-    return plan_with_collision(pair_term(config), m, start_pos, start_vel, start_acc, goal, config)
+    return plan_with_collision(pair_term(config), m, start_pos, start_vel, start_acc, goal, config, movers)

@@ -11,6 +11,8 @@ from omega_jax.bspline_optimizer import (
     Problem,
     cost_terms,
     curvature_cost,
+    dynamic_cost,
+    dynamic_hits,
     feasibility_cost,
     fitness_cost,
     smoothness_cost,
@@ -64,14 +66,53 @@ def test_term_gradients_match_finite_differences():
         _check(lambda x: jnp.sum(trilinear(field, m, x)), inside)
 
 
+def _movers(rng, q, m=3):
+    """Movers that pass near the curve q (N, 3): x, y, vx, vy, collision radius."""
+    xy = np.asarray(q[rng.integers(3, N - 2, m), :2]) + rng.normal(scale=0.3, size=(m, 2))
+    return jnp.asarray(np.concatenate([xy, rng.normal(scale=0.5, size=(m, 2)), np.full((m, 1), 0.6)], 1))
+
+
+def test_dynamic_cost_gradient_and_value():
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(3)
+        q = _points(rng)
+        rows = jnp.asarray(MASK) & (jnp.arange(N) >= 3)
+        movers = _movers(rng, q)
+        dt = 0.4
+        _check(lambda x: dynamic_cost(x, rows, dt, movers, 0.5), q)
+        # A direct sum over control points and movers.
+        expected = 0.0
+        for i in np.flatnonzero(np.asarray(rows)):
+            t = (i - 1) * dt
+            for mx, my, vx, vy, r in np.asarray(movers):
+                gap = np.hypot(q[i, 0] - (mx + vx * t), q[i, 1] - (my + vy * t)) - r
+                expected += max(0.5 - gap, 0.0) ** 3
+        assert expected > 0
+        np.testing.assert_allclose(float(dynamic_cost(q, rows, dt, movers, 0.5)), expected, rtol=1e-6)
+
+
+def test_dynamic_hits_brute_force():
+    rng = np.random.default_rng(4)
+    pos = rng.uniform(-2, 2, size=(200, 3))
+    t = rng.uniform(0, 3, size=200)
+    movers = np.concatenate([rng.uniform(-2, 2, (4, 2)), rng.normal(scale=0.5, size=(4, 2)), np.full((4, 1), 0.7)], 1)
+    hits = np.asarray(dynamic_hits(jnp.asarray(movers, jnp.float32), jnp.asarray(pos, jnp.float32), jnp.asarray(t, jnp.float32)))
+    at = movers[None, :, :2] + t[:, None, None] * movers[None, :, 2:4]
+    expected = (np.linalg.norm(pos[:, None, :2] - at, axis=-1) < movers[None, :, 4]).any(1)
+    assert 10 < expected.sum() < 190
+    np.testing.assert_array_equal(hits, expected)
+    assert not np.asarray(dynamic_hits(None, jnp.asarray(pos), jnp.asarray(t))).any()
+
+
 def test_total_cost_finite_on_straight_and_degenerate_curves():
     cfg = OptimizerConfig()
     straight = jnp.stack([jnp.linspace(0, 3, N), jnp.zeros(N), jnp.zeros(N)], 1)
     repeated = jnp.zeros((N, 3)).at[6:].set(1.0)  # zero-length segments and one jump
     term = PairCollision(clearance=0.5, slots=2, march_steps=4, edge_samples=4, ground_judge=0.1, topo_segments=1, air_margin=1)
     for q in (straight, repeated):
+        # A mover standing on the curve, where the distance's gradient would be 0 / 0 without its epsilon.
         problem = Problem(base=q, free=jnp.asarray(MASK), mask=jnp.asarray(MASK), dt=jnp.float32(0.3), goal=q[9],
-                          z_ground=jnp.float32(0.0), reference=q)
+                          z_ground=jnp.float32(0.0), reference=q, movers=jnp.array([[*q[5, :2], 0.0, 0.0, 0.5]]))
         pairs = PairSet(p=q[:, None] - 0.1, v=jnp.ones((N, 2, 3)) / np.sqrt(3), valid=jnp.ones((N, 2), bool), count=jnp.ones(N, jnp.int32))
         data = PairData(pairs=pairs, guide=q)
         ground = jnp.ones(N, bool)

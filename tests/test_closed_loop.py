@@ -177,3 +177,20 @@ def test_seen_movers_needs_a_mover_return_on_it():
     cls = jnp.array([mover, wall, mover, mover])  # a wall return, a missed ray, a mover return 1 m off
     got = closed_loop.seen_movers(cfg, xy, jnp.zeros_like(xy), points, hit, cls)
     np.testing.assert_array_equal(np.asarray(got.seen), [True, False, False])
+
+
+def test_safety_check_sees_movers_in_time():
+    """A robot holding at the origin is unsafe when a seen mover's prediction reaches it within safety_time, not
+    when the same mover heads away or was not seen (planner_movers puts it out of reach)."""
+    cfg = closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config("dynamic")))
+    om = closed_loop._inflated(cfg, jnp.zeros(cfg.map.shape, bool), jnp.array([-3.2, -3.2, 0.05]))
+    pos = jnp.array([0.0, 0.0, 0.1])
+    hold = closed_loop.hold_spline(cfg, pos, jnp.asarray(True))
+    reach = cfg.sim.world.mover_radius + cfg.planner.robot_radius
+    start = jnp.array([[reach + 0.5, 0.0]])  # 0.5 m beyond the collision radius
+    for vel, seen, unsafe in (((-1.0, 0.0), True, True), ((1.0, 0.0), True, False), ((-1.0, 0.0), False, False),
+                              ((-0.3, 0.0), True, False)):  # the slow one closes only 0.3 m in safety_time
+        movers = closed_loop.planner_movers(cfg, closed_loop.Movers(start, jnp.array([vel]), jnp.array([seen])))
+        np.testing.assert_allclose(np.asarray(movers[0, 4]), reach)
+        assert bool(closed_loop.trajectory_unsafe(cfg, om, hold, jnp.asarray(0.0), movers)) == unsafe
+    assert not bool(closed_loop.trajectory_unsafe(cfg, om, hold, jnp.asarray(0.0)))

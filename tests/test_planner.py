@@ -116,6 +116,29 @@ def test_energy_preference_ground_detour_vs_flight(single):
     assert bool(far.success) and np.any(np.asarray(far.air))
 
 
+def test_plan_keeps_clear_of_a_crossing_mover():
+    """A mover that crosses the straight plan where the robot would be: the mover-blind plan meets it, the plan
+    that is given its prediction succeeds and keeps clear of it at every time (dense samples)."""
+    occ = np.zeros((64, 64, 16), bool)
+    start, goal = np.array([0.5, 3.2, 0.05], np.float32), np.array([5.9, 3.2, 0.05], np.float32)
+    run = jax.jit(lambda movers: plan(occ, ZERO, 0.1, start, ZERO, ZERO, goal, CFG, movers))
+    blind = run(np.zeros((1, 5), np.float32))  # a mover of radius 0 at the origin: harmless
+    assert bool(blind.success)
+    t_meet = 2.0
+    (meet,), _, _ = evaluate_bspline(blind.control_points, blind.mask, blind.dt, jnp.array([t_meet]))
+    radius = 0.65
+    mover = np.array([[meet[0], meet[1] - 1.5 * t_meet / 2, 0.0, 0.75, radius]], np.float32)  # at `meet` at t_meet
+    aware = run(mover)
+    assert bool(aware.success)
+    for r, clear in ((blind, False), (aware, True)):
+        pos, _, _ = _sample_every_cm(r)
+        n = int(r.mask.sum())
+        t = np.linspace(0.0, (n - 3) * float(r.dt), len(pos))
+        at = mover[0, :2] + t[:, None] * mover[0, 2:4]
+        gap = np.linalg.norm(np.asarray(pos)[:, :2] - at, axis=1) - radius
+        assert (gap.min() > 0) == clear, gap.min()
+
+
 def test_failures_give_status_and_no_nan(single):
     occ = _wall_map(14)
     res = np.float32(0.1)
