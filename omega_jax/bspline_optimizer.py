@@ -45,6 +45,7 @@ __all__ = [
     "curvature_cost",
     "dynamic_cost",
     "dynamic_hits",
+    "mover_gaps",
     "feasibility_cost",
     "feasibility_ratio",
     "fitness_cost",
@@ -219,7 +220,7 @@ def fitness_cost(q: jax.Array, mask: jax.Array, reference: jax.Array) -> jax.Arr
     return jnp.sum(jnp.where(rows, along**2 / 25.0 + lateral, 0.0))
 
 
-def _mover_gaps(movers: jax.Array, xy: jax.Array, t: jax.Array) -> jax.Array:
+def mover_gaps(movers: jax.Array, xy: jax.Array, t: jax.Array) -> jax.Array:
     """(K, M) distance (m) beyond each mover's collision radius of points xy (K, 2) at times t (K,) s."""
     at = movers[None, :, :2] + t[:, None, None] * movers[None, :, 2:4]
     d2 = jnp.sum((xy[:, None] - at) ** 2, -1)
@@ -231,7 +232,7 @@ def dynamic_cost(q: jax.Array, rows: jax.Array, dt: jax.Array, movers: jax.Array
     xy distance beyond the collision radius between q_i and the mover's predicted position at q_i's knot
     time (i - 1) dt (a cubic B-spline passes near q_i then)."""
     t = (jnp.arange(q.shape[0]) - 1.0) * dt
-    gap = _mover_gaps(movers, q[:, :2], t)
+    gap = mover_gaps(movers, q[:, :2], t)
     return jnp.sum(jnp.where(rows[:, None], jnp.maximum(margin - gap, 0.0) ** 3, 0.0))
 
 
@@ -239,7 +240,7 @@ def dynamic_hits(movers: jax.Array | None, pos: jax.Array, t: jax.Array) -> jax.
     """(K,) whether curve samples pos (K, 3) at times t (K,) s lie inside a mover's collision radius."""
     if movers is None:
         return jnp.zeros(t.shape, bool)
-    return jnp.any(_mover_gaps(movers, pos[:, :2], t) < 0.0, axis=1)
+    return jnp.any(mover_gaps(movers, pos[:, :2], t) < 0.0, axis=1)
 
 
 def cost_terms(x, problem: Problem, ground, cfg: OptimizerConfig, term: CollisionTerm, data, m: OccupancyMap, refine: bool):

@@ -87,6 +87,8 @@ class LoopConfig:
     in this many seconds at its current velocity (0: its disc now).
     predict_movers: the planner's back end and the safety check also test the tracked movers in time, at
     their constant-velocity predictions (``planner.plan``'s ``movers``).
+    evade_time: with predicted movers, a robot whose plan failed holds at the nearby free point that keeps
+    farthest from them over this many seconds (:func:`evade_point`), not where it stands; 0 = where it stands.
     guide_fallback: when the back end fails but the kinodynamic search reached the target, track the search's
     path instead (if it is clear of the inflated map); counted in ``guide_plans``. Off: the planner as published.
     """
@@ -111,6 +113,7 @@ class LoopConfig:
     track_movers: bool = True
     mover_horizon: float = 0.0
     predict_movers: bool = True
+    evade_time: float = 2.0
     guide_fallback: bool = False
     plan_batch: int = 1
     chunk_ticks: int = 20
@@ -121,7 +124,7 @@ class LoopConfig:
         for name in ("sensor_steps", "perception_every", "replan_every", "safety_samples", "chunk_ticks"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("target_clearance", "escape_radius", "mover_horizon"):
+        for name in ("target_clearance", "escape_radius", "mover_horizon", "evade_time"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.plan_batch < 0:
@@ -315,6 +318,22 @@ def escape_start(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array
     return jnp.where(inside & jnp.isfinite(jnp.min(score)), cand[jnp.argmin(score)], pos)
 
 
+def evade_point(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array, movers: jax.Array) -> jax.Array:
+    """(3,) where a robot whose plan failed should hold: of ``pos`` and the points within ``escape_radius`` around
+    it (4 radii x 16 angles, same height) outside the inflated map, the one whose least gap to the predicted movers
+    (``planner.plan``'s (M, 5)) over the next ``evade_time`` s is largest, gaps counted up to 0.5 m (beyond that
+    every point is as good, and the nearest wins). Standing where a mover is about to pass gets the robot hit."""
+    radii = cfg.escape_radius * jnp.arange(5) / 4
+    angles = jnp.arange(16) * (2 * jnp.pi / 16)
+    r, a = (x.ravel() for x in jnp.meshgrid(radii, angles, indexing="ij"))
+    cand = pos + jnp.stack([r * jnp.cos(a), r * jnp.sin(a), jnp.zeros_like(r)], -1)
+    ts = jnp.linspace(0.0, cfg.evade_time, 9)
+    gaps = jax.vmap(lambda t: bspline_optimizer.mover_gaps(movers, cand[:, :2], jnp.full(r.shape, t)))(ts)
+    least = jnp.minimum(jnp.min(gaps, axis=(0, 2)), 0.5)
+    score = jnp.where(occupancy_map.is_occupied(om, cand) & (r > 0), -jnp.inf, least - 1e-3 * r)
+    return cand[jnp.argmax(score)]
+
+
 def trajectory_unsafe(cfg: LoopConfig, om: occupancy_map.OccupancyMap, spline: control.Spline, t: jax.Array,
                       movers: jax.Array | None = None) -> jax.Array:
     """Whether the next ``safety_time`` seconds of ``spline`` (at spline time t) cross the inflated map, or come
@@ -428,8 +447,9 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
         planned = jax.tree.map(lambda a, b: jnp.where(use_guide, a, b), guide, planned)
     ok = need & ((res.success & finite) | use_guide)
     stop = need & ~ok & unsafe
+    hold = start if predicted is None or cfg.evade_time == 0 else evade_point(cfg, om, start, predicted)
     spline = jax.tree.map(lambda a, b, c: jnp.where(ok, a, jnp.where(stop, b, c)),
-                          planned, hold_spline(cfg, start, ground), ws.spline)
+                          planned, hold_spline(cfg, hold, ground), ws.spline)
     i32 = lambda x: x.astype(jnp.int32)  # noqa: E731
     return ws.replace(
         spline=spline,

@@ -194,3 +194,25 @@ def test_safety_check_sees_movers_in_time():
         np.testing.assert_allclose(np.asarray(movers[0, 4]), reach)
         assert bool(closed_loop.trajectory_unsafe(cfg, om, hold, jnp.asarray(0.0), movers)) == unsafe
     assert not bool(closed_loop.trajectory_unsafe(cfg, om, hold, jnp.asarray(0.0)))
+
+
+def test_evade_point_steps_out_of_a_movers_path():
+    """Holding where a mover will pass: the hold moves out of its predicted path (brute-force least gap over
+    evade_time), never into the inflated map (a wall on one side); with no mover near, it stays where it is."""
+    cfg = closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config("dynamic")))
+    origin = jnp.array([-3.2, -3.2, 0.05])
+    occ = np.zeros(cfg.map.shape, bool)
+    occ[:, 40:, :] = True  # a wall from y = 0.8 m up (its inflation reaches y = 0.45 m): no escape that way
+    om = closed_loop._inflated(cfg, jnp.asarray(occ), origin)
+    pos = jnp.array([0.0, 0.0, 0.1])
+    reach = cfg.sim.world.mover_radius + cfg.planner.robot_radius
+    movers = jnp.array([[2.0, 0.0, -1.0, 0.0, reach]])  # reaches the robot in 2 s
+    got = np.asarray(closed_loop.evade_point(cfg, om, pos, movers))
+    assert not bool(occupancy_map.is_occupied(om, jnp.asarray(got)))
+    ts = np.linspace(0, cfg.evade_time, 201)
+    path = np.asarray(movers[0, :2]) + ts[:, None] * np.asarray(movers[0, 2:4])
+    least = np.min(np.linalg.norm(path - got[:2], axis=1)) - reach
+    assert least > 0.0
+    assert np.linalg.norm(got - np.asarray(pos)) <= cfg.escape_radius + 1e-6
+    far = jnp.array([[50.0, 0.0, -1.0, 0.0, reach]])
+    np.testing.assert_allclose(np.asarray(closed_loop.evade_point(cfg, om, pos, far)), np.asarray(pos))
