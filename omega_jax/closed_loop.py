@@ -86,7 +86,8 @@ class LoopConfig:
     mover_horizon: each tracked mover blocks the planner's map (and the safety check) along the disc it sweeps
     in this many seconds at its current velocity (0: its disc now).
     predict_movers: the planner's back end and the safety check also test the tracked movers in time, at
-    their constant-velocity predictions (``planner.plan``'s ``movers``).
+    their constant-velocity predictions (``planner.plan``'s ``movers``): the ``max_movers`` seen ones nearest to
+    the robot (each costs the back end a term per control point and the checks a test per sample).
     evade_time: with predicted movers, a robot whose plan failed holds at the nearby free point that keeps
     farthest from them over this many seconds (:func:`evade_point`), not where it stands; 0 = where it stands.
     guide_fallback: when the back end fails but the kinodynamic search reached the target, track the search's
@@ -113,6 +114,7 @@ class LoopConfig:
     track_movers: bool = True
     mover_horizon: float = 0.0
     predict_movers: bool = True
+    max_movers: int = 8
     evade_time: float = 2.0
     guide_fallback: bool = False
     plan_batch: int = 1
@@ -121,7 +123,7 @@ class LoopConfig:
     def __post_init__(self):
         if self.planner_kind not in PLANNERS:
             raise ValueError(f"planner_kind {self.planner_kind!r} not in {sorted(PLANNERS)}")
-        for name in ("sensor_steps", "perception_every", "replan_every", "safety_samples", "chunk_ticks"):
+        for name in ("sensor_steps", "perception_every", "replan_every", "safety_samples", "chunk_ticks", "max_movers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("target_clearance", "escape_radius", "mover_horizon", "evade_time"):
@@ -250,7 +252,7 @@ def init_world(cfg: LoopConfig, s: sim.Sim, layout: worlds.Layout) -> WorldState
     start = layout.start
     zero = jnp.asarray(0.0, jnp.float32)
     m = local_map.empty_map(cfg.map, start.at[2].set(0.0))
-    movers = jnp.zeros((cfg.sim.world.n_movers, 5)) if _predicts_movers(cfg) else None
+    movers = jnp.zeros((_num_planner_movers(cfg), 5)) if _predicts_movers(cfg) else None
     problem = PlanProblem(jnp.zeros(cfg.map.shape, bool), m.origin, start, jnp.zeros(3), jnp.zeros(3), start, movers)
     i = _zeros_i()
     return WorldState(
@@ -368,12 +370,13 @@ def seen_movers(cfg: LoopConfig, xy: jax.Array, vel: jax.Array, points: jax.Arra
     return Movers(xy, vel, jnp.any(mover[None] & (d < cfg.sim.world.mover_radius + 0.1), axis=1))
 
 
-def planner_movers(cfg: LoopConfig, movers: Movers) -> jax.Array:
-    """(M, 5) the planner's movers: the seen ones with their collision radius (theirs plus the planner's robot
-    radius); unseen ones far away, where they cost and block nothing."""
+def planner_movers(cfg: LoopConfig, movers: Movers, pos: jax.Array) -> jax.Array:
+    """(K, 5) the planner's movers, K = min(``max_movers``, M): the seen ones nearest to ``pos`` (3,) with their
+    collision radius (theirs plus the planner's robot radius); unseen ones far away, where they cost nothing."""
     xy = jnp.where(movers.seen[:, None], movers.xy, 1e4)
-    radius = jnp.full(movers.seen.shape, cfg.sim.world.mover_radius + cfg.planner.robot_radius)
-    return jnp.concatenate([xy, movers.vel, radius[:, None]], -1)
+    nearest = jnp.argsort(jnp.sum((xy - pos[:2]) ** 2, -1))[: _num_planner_movers(cfg)]
+    radius = jnp.full(nearest.shape, cfg.sim.world.mover_radius + cfg.planner.robot_radius)
+    return jnp.concatenate([xy[nearest], movers.vel[nearest], radius[:, None]], -1)
 
 
 def mover_sweep(cfg: LoopConfig, origin: jax.Array, movers: Movers) -> jax.Array:
@@ -423,7 +426,7 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
     predicted = None
     if motion.movers is not None:
         occ = occ | mover_sweep(cfg, origin, motion.movers)
-        predicted = planner_movers(cfg, motion.movers) if _predicts_movers(cfg) else None
+        predicted = planner_movers(cfg, motion.movers, motion.qpos[:3]) if _predicts_movers(cfg) else None
     om = _inflated(cfg, occ, origin)
     t = motion.t
     unsafe = trajectory_unsafe(cfg, om, ws.spline, t - ws.plan_t0, predicted)
@@ -473,6 +476,10 @@ def _tracks_movers(cfg: LoopConfig) -> bool:
 
 def _predicts_movers(cfg: LoopConfig) -> bool:
     return _tracks_movers(cfg) and cfg.predict_movers
+
+
+def _num_planner_movers(cfg: LoopConfig) -> int:
+    return min(cfg.max_movers, cfg.sim.world.n_movers)
 
 
 def _sense(cfg: LoopConfig, s: sim.Sim, ws: WorldState):

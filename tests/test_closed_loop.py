@@ -190,10 +190,16 @@ def test_safety_check_sees_movers_in_time():
     start = jnp.array([[reach + 0.5, 0.0]])  # 0.5 m beyond the collision radius
     for vel, seen, unsafe in (((-1.0, 0.0), True, True), ((1.0, 0.0), True, False), ((-1.0, 0.0), False, False),
                               ((-0.3, 0.0), True, False)):  # the slow one closes only 0.3 m in safety_time
-        movers = closed_loop.planner_movers(cfg, closed_loop.Movers(start, jnp.array([vel]), jnp.array([seen])))
+        movers = closed_loop.planner_movers(cfg, closed_loop.Movers(start, jnp.array([vel]), jnp.array([seen])), pos)
         np.testing.assert_allclose(np.asarray(movers[0, 4]), reach)
         assert bool(closed_loop.trajectory_unsafe(cfg, om, hold, jnp.asarray(0.0), movers)) == unsafe
     assert not bool(closed_loop.trajectory_unsafe(cfg, om, hold, jnp.asarray(0.0)))
+    # Of many movers the planner gets the max_movers seen ones nearest to the robot.
+    xy = jnp.stack([jnp.arange(12.0), jnp.zeros(12)], -1)[::-1]
+    seen = jnp.arange(12) % 3 != 0
+    got = closed_loop.planner_movers(cfg, closed_loop.Movers(xy, jnp.zeros_like(xy), seen), pos)
+    nearest = sorted(float(x) for x, s in zip(xy[:, 0], seen) if s)[: cfg.max_movers]
+    assert got.shape == (cfg.max_movers, 5) and sorted(np.asarray(got[:, 0]).tolist()) == nearest
 
 
 def test_evade_point_steps_out_of_a_movers_path():
