@@ -51,7 +51,9 @@ class Perception:
 
 def random_perception(name: str = "occmamba", preset: str = "tiny", seed: int = 0) -> Perception:
     """Network ``name`` at ``preset`` on :data:`GRID` with random (initialiser) weights, inference only."""
-    config = models.make_config(name, preset, aux_heads=False, **GRID)
+    config = models.make_config(name, preset, **GRID)
+    if "aux_heads" in {f.name for f in dataclasses.fields(config)}:  # LMSCNet and SCONet have no such switch
+        config = dataclasses.replace(config, aux_heads=False)
     model = models.init_model(models.get_spec(name), config, seed)
     model.eval()
     graphdef, state = nnx.split(model)

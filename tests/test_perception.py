@@ -1,0 +1,27 @@
+"""Every completion network as the closed loop's perception: a scan in, obstacle voxels of the network's grid out."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from omega_jax import models, perception, worlds
+
+
+@pytest.mark.parametrize("name", sorted(models.MODELS))
+def test_every_network_predicts_obstacles_from_a_scan(name):
+    """Random weights (what the loop falls back to): the outputs have the grid's shape, are finite, and obstacle
+    voxels are exactly those whose arg-max class is an obstacle class."""
+    net = perception.random_perception(name)
+    rng = np.random.default_rng(0)
+    pts = jnp.asarray(np.stack([rng.uniform(0.5, 6.0, 400), rng.uniform(-3.0, 3.0, 400), rng.uniform(0.0, 1.5, 400)], -1),
+                      jnp.float32)
+    cls = jnp.full(400, worlds.CLASS_NAMES.index("wall"))
+    inputs = perception.network_inputs(net.config, pts, jnp.ones(400, bool), cls, jnp.zeros(3), jnp.asarray(0.0), 0.1)
+    batch = jax.tree.map(lambda a: a[None], inputs)
+    obstacle, finite = jax.jit(lambda s, *b: perception.predict_obstacles(net, s, *b))(net.state, *batch)
+    assert obstacle.shape == (1, *net.config.grid_shape) and obstacle.dtype == jnp.bool_ and bool(finite[0])
+    logits = net.logits(net.state, *batch)
+    expected = perception.obstacle_classes(logits.shape[-1])[np.asarray(jnp.argmax(logits, -1))]
+    np.testing.assert_array_equal(np.asarray(obstacle), expected)
+    assert int(batch[1].sum()) > 100  # most points lie in the grid
