@@ -304,15 +304,20 @@ def local_target(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array
     return jnp.where(jnp.any(ok), cand[jnp.argmax(pick)], cand[1])
 
 
+def _around(pos: jax.Array, radii: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Candidate points (K, 3) at ``pos``'s height on rings of ``radii`` (R,) m, 16 angles each, and their
+    radius and angle (K,)."""
+    angles = jnp.arange(16) * (2 * jnp.pi / 16)
+    r, a = (x.ravel() for x in jnp.meshgrid(radii, angles, indexing="ij"))
+    return pos + jnp.stack([r * jnp.cos(a), r * jnp.sin(a), jnp.zeros_like(r)], -1), r, a
+
+
 def escape_start(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array, toward: jax.Array) -> jax.Array:
     """(3,) the planner's start for a robot at ``pos``: pos itself when it is outside the inflated map, else the
     nearest free point at the same height within ``escape_radius`` (of equally near ones, the one most toward
     ``toward``), else pos. The robot then stands within the inflation margin, not in the obstacle: EGO-style
     planners refuse such a start, and a robot that grazed the margin would stop there for good."""
-    radii = cfg.escape_radius * jnp.arange(1, 5) / 4
-    angles = jnp.arange(16) * (2 * jnp.pi / 16)
-    r, a = (x.ravel() for x in jnp.meshgrid(radii, angles, indexing="ij"))
-    cand = pos + jnp.stack([r * jnp.cos(a), r * jnp.sin(a), jnp.zeros_like(r)], -1)
+    cand, r, a = _around(pos, cfg.escape_radius * jnp.arange(1, 5) / 4)
     heading = jnp.arctan2(*(toward - pos)[1::-1])
     off = jnp.abs(jnp.mod(a - heading + jnp.pi, 2 * jnp.pi) - jnp.pi)  # angle from the heading, 0..pi
     score = jnp.where(occupancy_map.is_occupied(om, cand), jnp.inf, r + 1e-3 * off)
@@ -325,10 +330,7 @@ def evade_point(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array,
     it (4 radii x 16 angles, same height) outside the inflated map, the one whose least gap to the predicted movers
     (``planner.plan``'s (M, 5)) over the next ``evade_time`` s is largest, gaps counted up to 0.5 m (beyond that
     every point is as good, and the nearest wins). Standing where a mover is about to pass gets the robot hit."""
-    radii = cfg.escape_radius * jnp.arange(5) / 4
-    angles = jnp.arange(16) * (2 * jnp.pi / 16)
-    r, a = (x.ravel() for x in jnp.meshgrid(radii, angles, indexing="ij"))
-    cand = pos + jnp.stack([r * jnp.cos(a), r * jnp.sin(a), jnp.zeros_like(r)], -1)
+    cand, r, _ = _around(pos, cfg.escape_radius * jnp.arange(5) / 4)
     ts = jnp.linspace(0.0, cfg.evade_time, 9)
     gaps = jax.vmap(lambda t: bspline_optimizer.mover_gaps(movers, cand[:, :2], jnp.full(r.shape, t)))(ts)
     least = jnp.minimum(jnp.min(gaps, axis=(0, 2)), 0.5)
