@@ -13,11 +13,12 @@ its knot time, against each mover's predicted position. The final check samples 
 Variables: control points 3..n-1 (the first three encode the start state); ground points keep z on
 the floor (``jnp.where`` on the variable, so their z gradient is exactly zero).
 
-Solver: ``optax.lbfgs`` with its zoom line search inside ``lax.while_loop``, stopped by the LBFGS-Lite
-criterion |g| < eps max(1, |x|), the iteration cap, or a rebound (a point newly in collision once the
-curve is smooth enough). Outer ``while_loop``: rebound -> new pairs and resume; converged -> check the
-curve for collisions: hit in the first segment fails, another hit restarts with lc' doubled (at most
-``max_restarts``), none succeeds. Then time re-allocation if the feasibility ratio exceeds 1 + tol.
+Solver: ``optax.lbfgs`` with its zoom line search, stopped by the LBFGS-Lite criterion |g| < eps max(1, |x|),
+the iteration cap, or a rebound (a point newly in collision once the curve is smooth enough). Rounds:
+rebound -> new pairs and resume; converged -> check the curve for collisions: hit in the first segment
+fails, another hit restarts with lc' doubled (at most ``max_restarts``), none succeeds. Then time
+re-allocation if the feasibility ratio exceeds 1 + tol. All of it is one ``lax.while_loop`` of L-BFGS
+iterations (see "Solver" below: what that buys under ``vmap``).
 """
 
 from __future__ import annotations
@@ -50,7 +51,6 @@ __all__ = [
     "feasibility_ratio",
     "fitness_cost",
     "ground_curvatures",
-    "minimize_lbfgs",
     "optimize",
     "smoothness_cost",
     "terminal_cost",
@@ -88,6 +88,10 @@ class OptimizerConfig:
     refine_g_epsilon: float = 0.001
     max_rounds: int = 6
     max_restarts: int = 3
+    max_total_iterations: int = 300
+    """L-BFGS iterations of a plan, all rounds and the refine stage together; a plan that uses them up ends
+    unconverged. On the benchmark problems 1 % of plans need more, 9 of 10 of them to fail; under ``vmap``
+    the batch runs as long as its longest plan, so the cap bounds a batch's time (491 iterations uncapped)."""
     feasibility_tolerance: float = 0.05
     goal_tolerance: float = 0.3
     check_samples: int = 1024
@@ -243,19 +247,20 @@ def dynamic_hits(movers: jax.Array | None, pos: jax.Array, t: jax.Array) -> jax.
     return jnp.any(mover_gaps(movers, pos[:, :2], t) < 0.0, axis=1)
 
 
-def cost_terms(x, problem: Problem, ground, cfg: OptimizerConfig, term: CollisionTerm, data, m: OccupancyMap, refine: bool):
-    """All terms of the cost at variables x (N, 3). ``refine`` (static) selects the fitness stage."""
+def cost_terms(x, problem: Problem, ground, cfg: OptimizerConfig, term: CollisionTerm, data, m: OccupancyMap, refine):
+    """All terms of the cost at variables x (N, 3). ``refine`` (bool, traced or not) selects the fitness
+    stage: collision and terminal are zero there, fitness zero otherwise. Every term is computed either way,
+    so one loop body serves both stages of ``optimize``."""
     q = assemble(x, problem, ground)
     mask = problem.mask
     zero = jnp.zeros((), q.dtype)
-    collision = zero if refine else term.cost(data, m, q, problem.free)
     return CostTerms(
         smoothness=smoothness_cost(q, mask),
-        collision=collision,
+        collision=jnp.where(refine, zero, term.cost(data, m, q, problem.free)),
         feasibility=feasibility_cost(q, mask, problem.dt, cfg.v_max, cfg.a_max),
-        terminal=zero if refine else terminal_cost(q, mask, problem.goal),
+        terminal=jnp.where(refine, zero, terminal_cost(q, mask, problem.goal)),
         curvature=curvature_cost(q, mask, ground, cfg.kappa_max),
-        fitness=fitness_cost(q, mask, problem.reference) if refine else zero,
+        fitness=jnp.where(refine, fitness_cost(q, mask, problem.reference), zero),
         dynamic=zero if problem.movers is None else dynamic_cost(q, problem.free, problem.dt, problem.movers,
                                                                  cfg.mover_margin),
     )
@@ -271,39 +276,6 @@ def _weighted(terms: CostTerms, cfg: OptimizerConfig, lambda_collision) -> jax.A
         + cfg.lambda_fitness * terms.fitness
         + cfg.lambda_dynamic * terms.dynamic
     )
-
-
-# ----------------------------------------------------------------------------------------------
-# Solver
-# ----------------------------------------------------------------------------------------------
-
-
-def minimize_lbfgs(fun, x0: jax.Array, stop_fn, max_iterations: int, g_epsilon: float, memory: int, linesearch_steps: int):
-    """Minimise scalar ``fun`` from x0 with optax L-BFGS + zoom line search in a ``lax.while_loop``.
-
-    ``stop_fn(x, iteration) -> bool`` may end the run early (the rebound). Returns (x, iterations,
-    stopped_by_stop_fn).
-    """
-    opt = optax.lbfgs(memory_size=memory, linesearch=optax.scale_by_zoom_linesearch(linesearch_steps, initial_guess_strategy="one"))
-    value_and_grad = optax.value_and_grad_from_state(fun)
-
-    def cond(c):
-        _, _, it, converged, stopped = c
-        return (it < max_iterations) & ~converged & ~stopped
-
-    def body(c):
-        x, state, it, _, _ = c
-        value, grad = value_and_grad(x, state=state)
-        converged = jnp.sqrt(jnp.sum(grad**2)) < g_epsilon * jnp.maximum(1.0, jnp.sqrt(jnp.sum(x**2)))
-        updates, new_state = opt.update(grad, state, x, value=value, grad=grad, value_fn=fun)
-        new_x = optax.apply_updates(x, updates)
-        finite = jnp.all(jnp.isfinite(new_x))
-        new_x = jnp.where(converged | ~finite, x, new_x)
-        return new_x, new_state, it + 1, converged | ~finite, stop_fn(new_x, it)
-
-    init = (x0, opt.init(x0), jnp.int32(0), jnp.array(False), jnp.array(False))
-    x, _, it, _, stopped = jax.lax.while_loop(cond, body, init)
-    return x, it, stopped
 
 
 # ----------------------------------------------------------------------------------------------
@@ -330,13 +302,40 @@ def feasibility_ratio(q: jax.Array, mask: jax.Array, dt: jax.Array, v_max: float
 
 
 # ----------------------------------------------------------------------------------------------
-# Outer loop
+# Solver: one while loop, one L-BFGS iteration per pass
 # ----------------------------------------------------------------------------------------------
+#
+# The rebound rounds, restarts and the refine stage are phases of a single ``lax.while_loop`` whose body
+# is one L-BFGS iteration of whichever minimisation a plan is in. Nested loops (a loop of rounds around
+# an L-BFGS loop) give the same result for one plan, but under ``vmap`` each round would run until the
+# slowest plan of the batch ends *that round*: the batch paid the sum over rounds of the maxima (9x the
+# work of the plans one by one on the benchmark problems). Here it pays the maximum of the totals.
+
+_ROUND, _REFINE, _DONE = 0, 1, 2
+
+
+def _when(pred: jax.Array, fn, state):
+    """``fn(state)`` where ``pred``, else ``state``. Like ``lax.cond`` for one plan, but under ``vmap``
+    ``fn`` runs only when some plan of the batch needs it (a batched ``cond`` runs both branches always)."""
+    return jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros_like(c[0]), fn(c[1])), (pred, state))[1]
+
+
+def _lbfgs(cfg: OptimizerConfig) -> optax.GradientTransformationExtraArgs:
+    return optax.lbfgs(memory_size=cfg.lbfgs_memory,
+                       linesearch=optax.scale_by_zoom_linesearch(cfg.linesearch_steps, initial_guess_strategy="one"))
 
 
 @flax.struct.dataclass
-class _Outer:
+class _Loop:
+    """The optimiser's state: the running minimisation (x, opt_state and its iteration count it) of the
+    current phase, the phase's problem (the re-timed one in the refine phase), the collision model's data
+    and the ground flags, and the rebound bookkeeping (status: RUNNING while rounds remain)."""
+
     x: jax.Array
+    opt_state: Any
+    it: jax.Array
+    phase: jax.Array
+    problem: Problem
     ground: jax.Array
     data: Any
     lambda_collision: jax.Array
@@ -367,69 +366,106 @@ class OptResult:
     restarts: jax.Array
 
 
-def _rebound_round(cfg, term, problem, m, st: _Outer) -> _Outer:
-    rows = problem.free
+def _restart_lbfgs(s: _Loop, x: jax.Array, opt) -> _Loop:
+    return s.replace(x=x, opt_state=opt.init(x), it=jnp.int32(0))
 
-    def fun(x):
-        return _weighted(cost_terms(x, problem, st.ground, cfg, term, st.data, m, False), cfg, st.lambda_collision)
 
-    n_inner = jnp.maximum(num_valid(problem.mask) - 6, 1)
-
-    def stop_fn(x, it):
-        q = assemble(x, problem, st.ground)
-        smooth_enough = smoothness_cost(q, problem.mask) / n_inner < 0.1
-        return (it > 3) & smooth_enough & jnp.any(term.new_hits(st.data, m, q, rows))
-
-    x, iters, rebound = minimize_lbfgs(fun, st.x, stop_fn, cfg.max_iterations, cfg.g_epsilon, cfg.lbfgs_memory, cfg.linesearch_steps)
-    q = assemble(x, problem, st.ground)
-    st = st.replace(x=q, rounds=st.rounds + 1, iterations=st.iterations + iters)
+def _end_round(cfg, term, m, opt, start_vel, start_acc, s: _Loop, rebound: jax.Array) -> _Loop:
+    """A rebound round ended (``rebound``: a new collision stopped it; else it converged or hit the cap):
+    new pairs and another round, a restart, or the verdict, then the refine phase or the end."""
+    problem, rows = s.problem, s.problem.free
+    q = assemble(s.x, problem, s.ground)
+    s = s.replace(x=q, rounds=s.rounds + 1)
 
     def after_rebound(s):
         data, ground = term.on_rebound(s.data, m, q, rows, s.ground)
         return s.replace(data=data, ground=ground, rebounds=s.rebounds + 1)
 
-    def restarted(s):
-        data, ground = term.on_restart(s.data, m, q, rows, s.ground)
-        return s.replace(data=data, ground=ground, restarts=s.restarts + 1, lambda_collision=2.0 * s.lambda_collision)
-
     def after_convergence(s):
-        hit, hit_early = check_trajectory(m, q, problem.mask, problem.dt, cfg.check_samples, cfg.check_fraction,
-                                          problem.movers)
+        hit, hit_early = check_trajectory(m, q, problem.mask, problem.dt, cfg.check_samples, cfg.check_fraction, problem.movers)
         restart = hit & ~hit_early & (s.restarts < cfg.max_restarts)
-        status = jnp.where(hit, jnp.where(restart, RUNNING, FAILED), SUCCESS)
+        s = s.replace(status=jnp.where(hit, jnp.where(restart, RUNNING, FAILED), SUCCESS).astype(jnp.int32))
+
+        def restarted(s):
+            data, ground = term.on_restart(s.data, m, q, rows, s.ground)
+            return s.replace(data=data, ground=ground, restarts=s.restarts + 1, lambda_collision=2.0 * s.lambda_collision)
+
         # New pairs only when restarting (a single plan then skips building them on success).
-        out = jax.lax.cond(restart, restarted, lambda s: s, s)
-        return out.replace(status=status.astype(jnp.int32))
+        return _when(restart, restarted, s)
 
-    st = jax.lax.cond(rebound, after_rebound, after_convergence, st)
-    return st.replace(status=jnp.where((st.status == RUNNING) & (st.rounds >= cfg.max_rounds), FAILED, st.status))
+    s = _when(rebound, after_rebound, s)
+    s = _when(~rebound, after_convergence, s)
+    s = s.replace(status=jnp.where((s.status == RUNNING) & (s.rounds >= cfg.max_rounds), FAILED, s.status))
+    s = _restart_lbfgs(s, q, opt)
+    done = s.status != RUNNING
+    needs_time = done & (feasibility_ratio(q, problem.mask, problem.dt, cfg.v_max, cfg.a_max) > 1.0 + cfg.feasibility_tolerance)
+    s = _when(needs_time, lambda s: _start_refine(cfg, opt, start_vel, start_acc, s), s)
+    return s.replace(phase=jnp.where(done, jnp.where(needs_time, _REFINE, _DONE), _ROUND).astype(jnp.int32))
 
 
-def _refine(cfg, term, problem, m, q, ground, start_vel, start_acc):
-    """Time re-allocation: stretch dt by the feasibility ratio, re-fit, polish with the fitness cost."""
-    ratio = feasibility_ratio(q, problem.mask, problem.dt, cfg.v_max, cfg.a_max)
-    stretch = jnp.maximum(ratio, 1.0)
+def _start_refine(cfg, opt, start_vel, start_acc, s: _Loop) -> _Loop:
+    """Time re-allocation: stretch dt by the feasibility ratio and re-fit; the refine phase then polishes
+    the curve with the fitness cost against the re-timed reference."""
+    q, problem = s.x, s.problem
+    stretch = jnp.maximum(feasibility_ratio(q, problem.mask, problem.dt, cfg.v_max, cfg.a_max), 1.0)
     q_new, mask, dt = retime_bspline(q, problem.mask, problem.dt, stretch, start_vel, start_acc)
-    t = jnp.arange(q.shape[0]) * dt
-    reference, _, _ = evaluate_bspline(q_new, mask, dt, t)
-    ground_z = jnp.where(ground, problem.z_ground, q_new[:, 2])
-    q_new = q_new.at[:, 2].set(ground_z)
+    reference, _, _ = evaluate_bspline(q_new, mask, dt, jnp.arange(q.shape[0]) * dt)
+    q_new = q_new.at[:, 2].set(jnp.where(s.ground, problem.z_ground, q_new[:, 2]))
     refined = problem.replace(base=q_new, mask=mask, dt=dt, reference=reference, free=problem.free & mask)
+    return _restart_lbfgs(s.replace(problem=refined), q_new, opt)
+
+
+def _iteration(cfg, term, m, opt, start_vel, start_acc, s: _Loop) -> _Loop:
+    """One L-BFGS iteration (optax, zoom line search) of the current phase; a minimisation ends at the
+    LBFGS-Lite criterion |g| < eps max(1, |x|), at its iteration cap, or (rounds only) at a rebound: a
+    point newly in collision once the curve is smooth enough."""
+    refine, active = s.phase == _REFINE, s.phase != _DONE
 
     def fun(x):
-        return _weighted(cost_terms(x, refined, ground, cfg, term, None, m, True), cfg, 0.0)
+        terms = cost_terms(x, s.problem, s.ground, cfg, term, s.data, m, refine)
+        # A finished plan (vmap runs it with the rest) sees a flat cost, so its line search ends at once.
+        return jnp.where(active, _weighted(terms, cfg, jnp.where(refine, 0.0, s.lambda_collision)), 0.0)
 
-    x, iters, _ = minimize_lbfgs(fun, q_new, lambda x, it: jnp.array(False), cfg.refine_iterations, cfg.refine_g_epsilon, cfg.lbfgs_memory, cfg.linesearch_steps)
-    return assemble(x, refined, ground), refined, iters
+    # optax.value_and_grad_from_state recomputes through a cond, which vmap turns into every iteration.
+    stored = (optax.tree.get(s.opt_state, "value"), optax.tree.get(s.opt_state, "grad"))
+    value, grad = _when(~jnp.isfinite(stored[0]), lambda _: jax.value_and_grad(fun)(s.x), stored)
+    value, grad = jnp.where(active, value, 0.0), jnp.where(active, grad, 0.0)
+    eps = jnp.where(refine, cfg.refine_g_epsilon, cfg.g_epsilon)
+    converged = jnp.sqrt(jnp.sum(grad**2)) < eps * jnp.maximum(1.0, jnp.sqrt(jnp.sum(s.x**2)))
+    updates, opt_state = opt.update(grad, s.opt_state, s.x, value=value, grad=grad, value_fn=fun)
+    x = optax.apply_updates(s.x, updates)
+    finite = jnp.all(jnp.isfinite(x))
+    x = jnp.where(converged | ~finite, s.x, x)
+
+    q = assemble(x, s.problem, s.ground)
+    smooth_enough = smoothness_cost(q, s.problem.mask) / jnp.maximum(num_valid(s.problem.mask) - 6, 1) < 0.1
+    rebound = ~refine & (s.it > 3) & smooth_enough & jnp.any(term.new_hits(s.data, m, q, s.problem.free))
+    it = s.it + 1
+    finished = converged | ~finite | rebound | (it >= jnp.where(refine, cfg.refine_iterations, cfg.max_iterations))
+    s = s.replace(x=x, opt_state=opt_state, it=it, iterations=s.iterations + 1)
+    s = _when(finished & ~refine, lambda s: _end_round(cfg, term, m, opt, start_vel, start_acc, s, rebound), s)
+    exhausted = (s.phase == _ROUND) & (s.iterations >= cfg.max_total_iterations)
+    s = s.replace(status=jnp.where(exhausted, FAILED, s.status).astype(jnp.int32))
+    end = (finished & refine) | exhausted | ((s.phase == _REFINE) & (s.iterations >= cfg.max_total_iterations))
+    return _when(end, lambda s: s.replace(x=assemble(s.x, s.problem, s.ground), phase=jnp.int32(_DONE)), s)
 
 
 def optimize(term: CollisionTerm, data, m: OccupancyMap, problem: Problem, ground, cfg: OptimizerConfig, start_vel, start_acc) -> OptResult:
-    """Run the rebound/restart loop, then time re-allocation when needed; the start state is kept.
+    """Run the rebound/restart rounds, then time re-allocation when needed; the start state is kept.
 
     problem.base holds the initial control points (N, 3); ground (N,) their initial frozen-z flags.
+    Rounds: rebound -> new pairs and resume; converged -> check the curve for collisions: a hit in the first
+    segment fails, another hit restarts with lc' doubled (at most ``max_restarts``), none succeeds; at most
+    ``max_rounds``. Then the refine phase if the feasibility ratio exceeds 1 + ``feasibility_tolerance``.
     """
-    st = _Outer(
-        x=assemble(problem.base, problem, ground),
+    opt = _lbfgs(cfg)
+    x0 = assemble(problem.base, problem, ground)
+    s = _Loop(
+        x=x0,
+        opt_state=opt.init(x0),
+        it=jnp.int32(0),
+        phase=jnp.int32(_ROUND),
+        problem=problem,
         ground=ground,
         data=data,
         lambda_collision=jnp.asarray(cfg.lambda_collision, jnp.float32),
@@ -439,35 +475,28 @@ def optimize(term: CollisionTerm, data, m: OccupancyMap, problem: Problem, groun
         iterations=jnp.int32(0),
         status=jnp.int32(RUNNING),
     )
-    st = jax.lax.while_loop(lambda s: s.status == RUNNING, lambda s: _rebound_round(cfg, term, problem, m, s), st)
-    q = st.x
-    needs_time = feasibility_ratio(q, problem.mask, problem.dt, cfg.v_max, cfg.a_max) > 1.0 + cfg.feasibility_tolerance
-
-    def retimed(_):
-        q_new, refined, iters = _refine(cfg, term, problem, m, q, st.ground, start_vel, start_acc)
-        return q_new, refined.mask, refined.dt, iters
-
-    q, mask, dt, refine_iters = jax.lax.cond(needs_time, retimed, lambda _: (q, problem.mask, problem.dt, jnp.int32(0)), None)
+    s = jax.lax.while_loop(lambda s: s.phase != _DONE, lambda s: _iteration(cfg, term, m, opt, start_vel, start_acc, s), s)
+    q, mask, dt = s.x, s.problem.mask, s.problem.dt
     final = problem.replace(base=q, mask=mask, dt=dt)
     hit, _ = check_trajectory(m, q, mask, dt, cfg.check_samples, cfg.check_fraction, problem.movers)
-    kappa, triple = ground_curvatures(q, mask, st.ground)
+    kappa, triple = ground_curvatures(q, mask, s.ground)
     tol = 1.0 + cfg.feasibility_tolerance
     feasible = feasibility_ratio(q, mask, dt, cfg.v_max, cfg.a_max) <= tol
     feasible &= jnp.all(~triple | (kappa <= cfg.kappa_max * tol))
     reached = jnp.sqrt(terminal_cost(q, mask, problem.goal)) <= cfg.goal_tolerance
-    terms = cost_terms(q, final, st.ground, cfg, term, st.data, m, False)
+    terms = cost_terms(q, final, s.ground, cfg, term, s.data, m, False)
     return OptResult(
         control_points=q,
         mask=mask,
         dt=dt,
-        ground=st.ground,
-        success=(st.status == SUCCESS) & ~hit & feasible & reached,
+        ground=s.ground,
+        success=(s.status == SUCCESS) & ~hit & feasible & reached,
         collision_free=~hit,
         feasible=feasible,
         reached=reached,
         terms=terms,
         cost=_weighted(terms, cfg, cfg.lambda_collision),
-        iterations=st.iterations + refine_iters,
-        rebounds=st.rebounds,
-        restarts=st.restarts,
+        iterations=s.iterations,
+        rebounds=s.rebounds,
+        restarts=s.restarts,
     )

@@ -100,6 +100,27 @@ def test_vmap_equals_loop(problems, batched, single):
             assert np.isfinite(np.asarray(batched.control_points[b])).all()
 
 
+def test_iteration_budget_bounds_a_plan_and_leaves_shorter_ones_alone(problems):
+    cap = 30
+    base = PlannerConfig()
+    capped_cfg = dataclasses.replace(base, solver=dataclasses.replace(base.solver, max_total_iterations=cap))
+    free, capped = (jax.jit(lambda occ, origin, res, start, goal, c=c: plan(occ, origin, res, start, ZERO, ZERO, goal, c))
+                    for c in (base, capped_cfg))
+    longer = 0
+    for b in range(len(problems.start)):
+        args = (problems.occupancy[b], problems.origin[b].astype(np.float32), np.float32(problems.resolution[b]),
+                problems.start[b].astype(np.float32), problems.goal[b].astype(np.float32))
+        r, rc = free(*args), capped(*args)
+        assert int(rc.iterations) <= cap and np.isfinite(np.asarray(rc.control_points)).all()
+        if int(r.iterations) <= cap:
+            assert int(rc.iterations) == int(r.iterations) and int(rc.status) == int(r.status)
+            np.testing.assert_allclose(rc.control_points, r.control_points, atol=1e-4)
+        else:
+            longer += 1
+            assert int(rc.iterations) == cap
+    assert 0 < longer < len(problems.start)
+
+
 def _wall_map(gap_start):
     occ = np.zeros((64, 64, 16), bool)
     occ[30:33, :, :5] = True  # a 0.5 m wall across the map, low enough to fly over
