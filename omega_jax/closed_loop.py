@@ -53,7 +53,10 @@ PLANNERS = {"agr": planner.plan, "esdf": planner_esdf.plan_esdf}
 LIDAR = raycast.Lidar(n_azimuth=180, n_elevation=16, elevation_deg=(-15.0, 15.0), max_range=10.0,
                       offset=sim_export.LIDAR_OFFSET)
 # 6.4 x 6.4 x 3.2 m around the robot at 0.1 m, floor at z = 0: high enough to fly over the 2 m walls.
-MAP = local_map.MapConfig(shape=(64, 64, 32), resolution=0.1, z_min=0.0, max_range=5.0)
+# Each network run replaces the last one's predicted voxels (AGRNav's node keeps every address it was sent): kept,
+# the occasional false blob of every run piles up and closes routes. OMEGA (shipped tiny OccMamba) in the first 16
+# static layouts: 4 successes with predictions kept, 8 replaced (AGR-Planner without perception: 10).
+MAP = local_map.MapConfig(shape=(64, 64, 32), resolution=0.1, z_min=0.0, max_range=5.0, replace_predictions=True)
 # Inflation: the hull sphere (0.25 m) plus 0.1 m for tracking error (about 0.1 m on the ground, design/sim.md 2.2):
 # with the hull alone, tracked paths grazed obstacles (clearance -0.01 m). 4 voxels of 0.1 m. The back end starts
 # from the kinodynamic search's path (Fast-Planner's initialisation) instead of EGO's obstacle-blind minimum-jerk

@@ -30,6 +30,7 @@ class MapConfig:
     free_step: float = 0.5  # free-space samples every free_step voxels along a ray
     max_range: float = 8.0  # longest ray traced (m)
     fill_columns: bool = False  # mark the whole column of a predicted voxel, as AGRNav's ROS node does
+    replace_predictions: bool = False  # each network run replaces the last one's marks (else they pile up until observed)
 
     @property
     def extent(self) -> np.ndarray:
@@ -122,7 +123,8 @@ def mark_predicted(cfg: MapConfig, m: LocalMap, predicted: jax.Array) -> LocalMa
     if cfg.fill_columns:
         predicted = jnp.broadcast_to(jnp.any(predicted, axis=2, keepdims=True), cfg.shape)
     mark = predicted & ~m.observed
-    return m.replace(logodds=jnp.where(mark, jnp.maximum(m.logodds, cfg.predicted), m.logodds))
+    logodds = jnp.where(m.observed, m.logodds, 0.0) if cfg.replace_predictions else m.logodds
+    return m.replace(logodds=jnp.where(mark, jnp.maximum(logodds, cfg.predicted), logodds))
 
 
 def occupied(m: LocalMap) -> jax.Array:

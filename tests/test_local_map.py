@@ -117,6 +117,23 @@ def test_predicted_voxels_fill_only_unobserved_space_until_observed(integrate):
     assert float(again.logodds.ravel()[flat]) == pytest.approx(CFG.miss)
 
 
+def test_replaced_predictions_forget_the_last_run_but_not_observations(integrate):
+    dirs, dist = _scan()
+    m = integrate(lm.empty_map(CFG, CENTRE), CENTRE, dirs, dist)
+    observed = np.asarray(m.observed)
+    first = jnp.zeros(CFG.shape, bool).at[:, :, :2].set(True)
+    second = jnp.zeros(CFG.shape, bool).at[:, :, 2:4].set(True)
+    expected_first, expected_second = (np.asarray(p) & ~observed for p in (first, second))
+    assert expected_first.any() and expected_second.any()
+    for replace in (False, True):
+        cfg = dataclasses.replace(CFG, replace_predictions=replace)
+        both = lm.mark_predicted(cfg, lm.mark_predicted(cfg, m, first), second)
+        occ = np.asarray(lm.occupied(both))
+        np.testing.assert_array_equal(np.asarray(both.logodds)[observed], np.asarray(m.logodds)[observed])
+        unobserved_marks = occ & ~observed
+        np.testing.assert_array_equal(unobserved_marks, expected_second | (expected_first if not replace else False))
+
+
 def test_prediction_columns_and_vmap():
     cols = dataclasses.replace(CFG, fill_columns=True)
     m = lm.empty_map(cols, CENTRE)
