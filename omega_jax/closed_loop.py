@@ -78,7 +78,8 @@ class LoopConfig:
     plan_batch: worlds per planner call inside the loop (1: one at a time; 0: all worlds in one vmap).
     ground_cut: returns below this height are the floor; self_clear: predicted voxels closer than this to the
     robot are dropped (the robot stands there, and a prediction on it would block every plan's start; 0.9 m
-    covers the 4-voxel inflation cube's diagonal).
+    covers the 4-voxel inflation cube's diagonal). obstacle_threshold: a voxel is a predicted obstacle when the
+    network's softmax mass on the obstacle classes reaches this (None: when its arg-max class is one).
     target_clearance: a local target (other than the goal itself) needs this much free space (m) around it.
     escape_radius: a robot inside the inflated map plans from the nearest free point up to this far (m), at rest;
     0 = never (the planner then reports START_IN_OBSTACLE, and the robot stays until the map changes).
@@ -112,6 +113,7 @@ class LoopConfig:
     safety_samples: int = 12
     ground_cut: float = 0.05
     self_clear: float = 0.9
+    obstacle_threshold: float | None = None
     target_clearance: float = 0.2
     escape_radius: float = 0.8
     track_movers: bool = True
@@ -515,7 +517,7 @@ def _perceive(cfg: LoopConfig, net: perception.Perception, net_state, ws: WorldS
     pos = ws.sim.data.qpos[:, :3]
     yaw = jax.vmap(_yaw)(ws.sim.data)
     inputs = jax.vmap(lambda p, h, c, x, y: perception.network_inputs(net.config, p, h, c, x, y, wheel))(*cloud, pos, yaw)
-    obstacle, finite = perception.predict_obstacles(net, net_state, *inputs)
+    obstacle, finite = perception.predict_obstacles(net, net_state, *inputs, threshold=cfg.obstacle_threshold)
     pred = jax.vmap(lambda m, o, x, y: perception.to_local_map(net.config, cfg.map, m, o, x, y, wheel))(
         ws.map, obstacle, pos, yaw)
     centres = jax.vmap(functools.partial(local_map.voxel_centres, cfg.map))(ws.map)

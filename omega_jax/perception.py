@@ -128,10 +128,15 @@ def to_local_map(config, map_cfg: local_map.MapConfig, m: local_map.LocalMap, ob
 
 
 def predict_obstacles(perception: Perception, state, points: jax.Array, point_mask: jax.Array,
-                      occupancy: jax.Array) -> tuple[jax.Array, jax.Array]:
+                      occupancy: jax.Array, threshold: float | None = None) -> tuple[jax.Array, jax.Array]:
     """Obstacle voxels (B, X, Y, Z) bool of a batch, and whether each world's logits were finite (B,) (a world with
-    non-finite logits predicts nothing)."""
+    non-finite logits predicts nothing). A voxel is an obstacle when its arg-max class is one, or, with
+    ``threshold``, when the softmax mass of the obstacle classes is at least ``threshold``."""
     logits = perception.logits(state, points, point_mask, occupancy)
     finite = jnp.all(jnp.isfinite(logits), axis=(1, 2, 3, 4))
-    obstacle = jnp.asarray(obstacle_classes(logits.shape[-1]))[jnp.argmax(logits, axis=-1)]
+    classes = jnp.asarray(obstacle_classes(logits.shape[-1]))
+    if threshold is None:
+        obstacle = classes[jnp.argmax(logits, axis=-1)]
+    else:
+        obstacle = jnp.sum(jnp.where(classes, jax.nn.softmax(logits, axis=-1), 0.0), axis=-1) >= threshold
     return obstacle & finite[:, None, None, None], finite

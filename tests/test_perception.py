@@ -25,3 +25,12 @@ def test_every_network_predicts_obstacles_from_a_scan(name):
     expected = perception.obstacle_classes(logits.shape[-1])[np.asarray(jnp.argmax(logits, -1))]
     np.testing.assert_array_equal(np.asarray(obstacle), expected)
     assert int(batch[1].sum()) > 100  # most points lie in the grid
+    # With a threshold: the softmax mass of the obstacle classes, computed here in float64.
+    z = np.asarray(logits, np.float64)
+    prob = np.exp(z - z.max(-1, keepdims=True))
+    mass = (prob * perception.obstacle_classes(z.shape[-1])).sum(-1) / prob.sum(-1)
+    threshold = float(np.median(mass))
+    sure, _ = jax.jit(lambda s, *b: perception.predict_obstacles(net, s, *b, threshold=threshold))(net.state, *batch)
+    near = np.abs(mass - threshold) < 1e-5
+    assert near.mean() < 0.1 and 0.3 < (mass >= threshold).mean() < 0.7
+    np.testing.assert_array_equal(np.asarray(sure)[~near], (mass >= threshold)[~near])
