@@ -31,6 +31,7 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     (["--perception", "resnet"], "--perception"),
     (["--checkpoint", "/nonexistent/ckpt"], "--checkpoint"),
     (["--perception", "none", "--methods", "omega"], "need a network"),
+    (["--obstacle-threshold", "1.5"], "--obstacle-threshold"),
 ])
 def test_cli_rejects_bad_options(argv, message):
     with pytest.raises(SystemExit, match=message):
