@@ -308,8 +308,9 @@ def feasibility_ratio(q: jax.Array, mask: jax.Array, dt: jax.Array, v_max: float
 # The rebound rounds, restarts and the refine stage are phases of a single ``lax.while_loop`` whose body
 # is one L-BFGS iteration of whichever minimisation a plan is in. Nested loops (a loop of rounds around
 # an L-BFGS loop) give the same result for one plan, but under ``vmap`` each round would run until the
-# slowest plan of the batch ends *that round*: the batch paid the sum over rounds of the maxima (9x the
-# work of the plans one by one on the benchmark problems). Here it pays the maximum of the totals.
+# slowest plan of the batch ends *that round*: the batch paid the sum over rounds of the maxima. Here it
+# pays the maximum of the totals. (That and the finished plans' line searches, see ``_iteration``, made a
+# batch of 64 benchmark problems do 9x the work of the same plans one by one.)
 
 _ROUND, _REFINE, _DONE = 0, 1, 2
 
@@ -444,10 +445,10 @@ def _iteration(cfg, term, m, opt, start_vel, start_acc, s: _Loop) -> _Loop:
     finished = converged | ~finite | rebound | (it >= jnp.where(refine, cfg.refine_iterations, cfg.max_iterations))
     s = s.replace(x=x, opt_state=opt_state, it=it, iterations=s.iterations + 1)
     s = _when(finished & ~refine, lambda s: _end_round(cfg, term, m, opt, start_vel, start_acc, s, rebound), s)
-    exhausted = (s.phase == _ROUND) & (s.iterations >= cfg.max_total_iterations)
-    s = s.replace(status=jnp.where(exhausted, FAILED, s.status).astype(jnp.int32))
-    end = (finished & refine) | exhausted | ((s.phase == _REFINE) & (s.iterations >= cfg.max_total_iterations))
-    return _when(end, lambda s: s.replace(x=assemble(s.x, s.problem, s.ground), phase=jnp.int32(_DONE)), s)
+    # Out of budget: a round ends unconverged; a refine phase ends with its verdict already given.
+    over = (s.phase != _DONE) & (s.iterations >= cfg.max_total_iterations)
+    s = s.replace(status=jnp.where(over & (s.status == RUNNING), FAILED, s.status).astype(jnp.int32))
+    return _when((finished & refine) | over, lambda s: s.replace(x=assemble(s.x, s.problem, s.ground), phase=jnp.int32(_DONE)), s)
 
 
 def optimize(term: CollisionTerm, data, m: OccupancyMap, problem: Problem, ground, cfg: OptimizerConfig, start_vel, start_acc) -> OptResult:
