@@ -442,7 +442,9 @@ def _iteration(cfg, term, m, opt, start_vel, start_acc, s: _Loop) -> _Loop:
     smooth_enough = smoothness_cost(q, s.problem.mask) / jnp.maximum(num_valid(s.problem.mask) - 6, 1) < 0.1
     rebound = ~refine & (s.it > 3) & smooth_enough & jnp.any(term.new_hits(s.data, m, q, s.problem.free))
     it = s.it + 1
-    finished = converged | ~finite | rebound | (it >= jnp.where(refine, cfg.refine_iterations, cfg.max_iterations))
+    # A finished plan's flat cost reads as converged: without ``active`` its lane would ask for a round's end every
+    # iteration, and under vmap that makes every plan pay for it (vmap discards a finished lane's results anyway).
+    finished = active & (converged | ~finite | rebound | (it >= jnp.where(refine, cfg.refine_iterations, cfg.max_iterations)))
     s = s.replace(x=x, opt_state=opt_state, it=it, iterations=s.iterations + 1)
     s = _when(finished & ~refine, lambda s: _end_round(cfg, term, m, opt, start_vel, start_acc, s, rebound), s)
     # Out of budget: a round ends unconverged; a refine phase ends with its verdict already given.
