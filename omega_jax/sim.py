@@ -101,6 +101,14 @@ def robot_pose(data: mjx.Data) -> tuple[jax.Array, jax.Array, jax.Array, jax.Arr
     return data.qpos[:3], control.quat_to_rot(quat), data.qvel[:3], data.qvel[3:6]
 
 
+def _with_head(vec: jax.Array, head: jax.Array) -> jax.Array:
+    """``vec`` with its first len(head) entries replaced (the free joint's part of qpos / qvel).
+
+    Not ``vec.at[:n].set(head)``: where n is the whole length (the robot alone has qpos (7,), qvel (6,)) that is
+    an update of the whole array, which under vmap and shard_map crashes the XLA CPU compiler (jax 0.11.2)."""
+    return jnp.concatenate([head, vec[head.shape[0]:]])
+
+
 def _yaw_qpos(pos, yaw):
     zero = jnp.zeros_like(yaw)
     return jnp.concatenate([pos, jnp.stack([jnp.cos(yaw / 2), zero, zero, jnp.sin(yaw / 2)])])
@@ -130,7 +138,7 @@ def reset(sim: Sim, layout: Layout) -> SimState:
     """A world at rest on its wheels at the layout's start, facing the goal, at t = 0."""
     rel = layout.goal - layout.start
     data = sim.data0.replace(
-        qpos=sim.data0.qpos.at[:7].set(_yaw_qpos(layout.start, jnp.arctan2(rel[1], rel[0]))),
+        qpos=_with_head(sim.data0.qpos, _yaw_qpos(layout.start, jnp.arctan2(rel[1], rel[0]))),
         mocap_pos=worlds.mover_state(sim.cfg.world, layout, jnp.asarray(0.0))[0],
     )
     data = mjx.kinematics(world_model(sim, layout), data)
@@ -159,8 +167,8 @@ def _kinematic_step(sim: Sim, model: mjx.Model, data: mjx.Data, ref: Reference):
     thrusts = jnp.full(4, jnp.linalg.norm(force) / 4)
     pos = ref.pos + cfg.dt * ref.vel + 0.5 * cfg.dt**2 * ref.acc
     data = data.replace(
-        qpos=data.qpos.at[:7].set(_yaw_qpos(pos, yaw)),
-        qvel=data.qvel.at[:6].set(jnp.concatenate([ref.vel + cfg.dt * ref.acc, jnp.zeros(3)])),
+        qpos=_with_head(data.qpos, _yaw_qpos(pos, yaw)),
+        qvel=_with_head(data.qvel, jnp.concatenate([ref.vel + cfg.dt * ref.acc, jnp.zeros(3)])),
         ctrl=thrusts,
     )
     return mjx.kinematics(model, data), thrusts
