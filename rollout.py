@@ -21,7 +21,7 @@ import jax
 import numpy as np
 import tyro
 
-from omega_jax import closed_loop, compile_cache, models, perception, rollout_report, sim, worlds
+from omega_jax import closed_loop, compile_cache, models, parallel, perception, rollout_report, sim, worlds
 
 METHODS = {  # name -> (planner, uses perception)
     "omega": ("agr", True),
@@ -54,6 +54,7 @@ class Args:
     guide_fallback: bool = False  # track the kinodynamic search's path when the planner's back end fails
     obstacle_threshold: float | None = None  # predicted obstacle: softmax mass of obstacle classes >= this (default: arg-max)
     latency_problems: int = 8  # recorded planning problems timed per method (0: skip the timing)
+    devices: int | None = None  # split the worlds over this many devices (default: all visible)
     out: Path = Path("runs/rollout")
     plots: bool = True
     progress: bool = True
@@ -83,6 +84,10 @@ def check_args(args: Args) -> tuple[tuple[str, ...], str | None]:
         raise SystemExit(f"--trials must be >= 1, got {args.trials}")
     if args.obstacle_threshold is not None and not 0.0 < args.obstacle_threshold <= 1.0:
         raise SystemExit(f"--obstacle-threshold must be in (0, 1], got {args.obstacle_threshold}")
+    try:
+        parallel.make_mesh(args.devices)
+    except ValueError as err:
+        raise SystemExit(str(err)) from err
     uses_net = any(METHODS[m][1] for m in names)
     return tuple(names), (args.perception if uses_net else None)
 
@@ -132,10 +137,12 @@ def run_kind(args: Args, kind: str, methods: tuple[str, ...], net) -> tuple[list
     trials = args.trials or PROTOCOLS[args.protocol][0]
     seeds = [args.seed * 1_000_000 + KIND_SEED[kind] + i for i in range(trials)]
     records, traces, timing = [], {}, {"wall_s": 0.0, "world_sim_s": 0.0, "steady_wall_s": 0.0, "steady_world_sim_s": 0.0}
+    mesh = parallel.make_mesh(args.devices)
     for planner_kind in dict.fromkeys(METHODS[m][0] for m in methods):
         mine = [m for m in methods if METHODS[m][0] == planner_kind]
         cfg = loop_config(args, kind, planner_kind)
-        loop = closed_loop.ClosedLoop(cfg, net if any(METHODS[m][1] for m in mine) else None)
+        loop = closed_loop.ClosedLoop(cfg, net if any(METHODS[m][1] for m in mine) else None,
+                                      mesh if mesh.size > 1 else None)
         layouts = _layouts(loop.sim, seeds)
         for method in mine:
             label = method_label(method, net.name if net else None)
@@ -214,8 +221,9 @@ def main(argv: list[str] | None = None) -> dict:
     total = time.perf_counter() - start
     rows = rollout_report.summarize(records)
     meta = {"command": " ".join(sys.argv), "args": {k: str(v) for k, v in vars(args).items()},
-            "device": str(jax.devices()[0]), "backend": jax.default_backend(), "machine": platform.processor() or
-            platform.machine(), "jax": jax.__version__, "perception_weights": net.source if net else None,
+            "device": str(jax.devices()[0]), "devices": parallel.make_mesh(args.devices).size,
+            "backend": jax.default_backend(), "machine": platform.processor() or platform.machine(),
+            "jax": jax.__version__, "perception_weights": net.source if net else None,
             "total_wall_s": total, **timing,
             "world_sim_s_per_wall_s": timing["world_sim_s"] / max(timing["wall_s"], 1e-9),
             "steady_world_sim_s_per_wall_s": timing["steady_world_sim_s"] / max(timing["steady_wall_s"], 1e-9)}

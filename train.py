@@ -6,6 +6,7 @@
     python train.py --run-dir runs/x --eval-only      # score the best checkpoint on the valid split
     python train.py --run-dir runs/x --predict        # write and validate test-split submission files
     python train.py --run-dir runs/x --export m.jax   # serialized inference function (jax.export)
+    python train.py --devices 4                       # data-parallel over 4 of the visible devices
 
 ``--recipe`` picks the defaults (tiny-synthetic, paper; ``--preset`` is the network's width preset); every other
 option overrides them. The package does the work (omega_jax.trainer); this file only reads the command line.
@@ -22,7 +23,7 @@ from typing import Annotated
 
 import tyro
 
-from omega_jax import checkpoint, compile_cache, trainer, training
+from omega_jax import checkpoint, compile_cache, parallel, trainer, training
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +44,10 @@ class Args:
     checkpoint: Path | None = None
     """checkpoint for --eval-only / --predict / --export (default: the best of --run-dir)"""
     split: str | None = None
+    devices: int | None = None
+    """training: data-parallel over this many devices (default: all visible; the batch size must divide by it)"""
+    distributed: bool = False
+    """several hosts: start jax.distributed (one process per host, coordinator found from the environment)"""
     predictions: Path | None = None
     """folder for --predict (default RUN_DIR/predictions)"""
 
@@ -59,12 +64,21 @@ def main(argv: list[str] | None = None) -> dict:
     args = tyro.cli(Args, args=rest, default=Args(config=training.RECIPES[recipe]()),
                     description=f"{Args.__doc__}\n\nRecipe: {recipe}.")  # fmt: skip
     config = args.config
+    if args.distributed:
+        parallel.initialize()
     compile_cache.enable()
     modes = [m for m in ("resume", "eval_only", "predict") if getattr(args, m)] + (["export"] if args.export else [])
     if len(modes) > 1:
         raise SystemExit(f"train.py: choose one of --resume, --eval-only, --predict, --export (got {', '.join(modes)})")
     if not modes or modes == ["resume"]:
-        summary = trainer.fit(config, resume=args.resume)
+        try:
+            mesh = parallel.make_mesh(args.devices)
+        except ValueError as err:
+            raise SystemExit(f"train.py: {err}") from err
+        if config.batch_size % mesh.size:
+            raise SystemExit(f"train.py: --batch-size {config.batch_size} does not split over {mesh.size} devices "
+                             f"(choose --devices)")  # fmt: skip
+        summary = trainer.fit(config, resume=args.resume, devices=mesh.size)
         print(json.dumps({k: summary[k] for k in ("step", "epoch", "best_iou")}))
         return summary
     path = checkpoint.latest_step_dir(args.checkpoint or config.run_dir)

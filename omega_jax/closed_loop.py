@@ -41,9 +41,10 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import PartitionSpec
 
 from omega_jax import bspline_optimizer, control, kinodynamic_astar, local_map, occupancy_map, perception, planner
-from omega_jax import planner_esdf, raycast, sim, sim_export, worlds
+from omega_jax import parallel, planner_esdf, raycast, sim, sim_export, worlds
 
 OUTCOMES = ("running", "success", "collision", "timeout", "numerical")
 RUNNING, SUCCESS, COLLISION, TIMEOUT, NUMERICAL = range(len(OUTCOMES))
@@ -587,18 +588,38 @@ def _tick(cfg: LoopConfig, s: sim.Sim, net, net_state, use_net, ws: WorldState, 
 
 class ClosedLoop:
     """The compiled loop of a :class:`LoopConfig` and an optional network (``perception.Perception``; ``None``
-    builds a loop without perception, which compiles faster)."""
+    builds a loop without perception, which compiles faster).
 
-    def __init__(self, config: LoopConfig, net: perception.Perception | None = None):
+    mesh: split the worlds over these devices (:func:`omega_jax.parallel.make_mesh`); each device runs the
+    per-world program on its worlds (``jax.shard_map``; worlds never read each other), so results are the
+    one-device run's up to float32 rounding.
+    """
+
+    def __init__(self, config: LoopConfig, net: perception.Perception | None = None,
+                 mesh: jax.sharding.Mesh | None = None):
         self.config = config
         self.net = net
+        self.mesh = mesh
         self.sim = sim.make_sim(config.sim)
-        self._init = jax.jit(jax.vmap(lambda layout: init_world(config, self.sim, layout)))
-        self._chunk = jax.jit(self._run_chunk)
+        chunk = self._run_chunk
+        # What the chunk reads besides the worlds: the shared model and the network's weights. The initial worlds
+        # are committed where the chunk's outputs will be, so the second chunk reuses the first one's program.
+        self._shared = ((self.sim.model, self.sim.data0), None if net is None else net.state)
+        worlds_sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        if mesh is not None:
+            self._shared = parallel.replicate(self._shared, mesh)
+            worlds_sharding, worlds_axis, whole = parallel.leading(mesh), PartitionSpec(parallel.AXIS), PartitionSpec()
+            # Traces have leading axes (ticks, W).
+            chunk = parallel.shard_map(chunk, mesh, in_specs=(whole, worlds_axis, whole, whole, whole),
+                                       out_specs=(worlds_axis, PartitionSpec(None, parallel.AXIS)))
+        self._init = jax.jit(jax.vmap(lambda layout: init_world(config, self.sim, layout)),
+                             out_shardings=worlds_sharding)
+        self._chunk = jax.jit(chunk)
 
-    def _run_chunk(self, ws: WorldState, k0: jax.Array, net_state, use_net: jax.Array):
+    def _run_chunk(self, sim_arrays, ws: WorldState, k0: jax.Array, net_state, use_net: jax.Array):
         cfg = self.config
-        body = functools.partial(_tick, cfg, self.sim, self.net, net_state, use_net)
+        s = dataclasses.replace(self.sim, model=sim_arrays[0], data0=sim_arrays[1])
+        body = functools.partial(_tick, cfg, s, self.net, net_state, use_net)
         return jax.lax.scan(body, ws, k0 + jnp.arange(cfg.chunk_ticks, dtype=jnp.int32))
 
     def init(self, layouts: worlds.Layout) -> WorldState:
@@ -609,8 +630,8 @@ class ClosedLoop:
         """``chunk_ticks`` ticks from tick ``k0`` (jitted; the same program with and without perception)."""
         if use_perception and self.net is None:
             raise ValueError("use_perception=True needs a ClosedLoop built with a network")
-        net_state = None if self.net is None else self.net.state
-        return self._chunk(ws, jnp.asarray(k0, jnp.int32), net_state, jnp.asarray(use_perception))
+        sim_arrays, net_state = self._shared
+        return self._chunk(sim_arrays, ws, jnp.asarray(k0, jnp.int32), net_state, jnp.asarray(use_perception))
 
     def run(self, layouts: worlds.Layout, use_perception: bool = False, progress=None) -> tuple[WorldState, Trace]:
         """All worlds until every one has an outcome (at most the time limit), chunk by chunk.
@@ -620,6 +641,9 @@ class ClosedLoop:
         the final states and the trace of every tick (numpy, leading axes ticks, W).
         """
         cfg = self.config
+        num_worlds = layouts.start.shape[0]
+        if self.mesh is not None:  # repeat the last world so the worlds split over the devices
+            layouts = parallel.pad_leading(layouts, self.mesh.size)
         ws = self.init(layouts)
         traces = []
         for k0 in range(0, cfg.num_ticks, cfg.chunk_ticks):
@@ -630,7 +654,8 @@ class ClosedLoop:
                 progress(cfg.chunk_ticks * cfg.tick_dt, time.perf_counter() - start)
             if not np.any(np.asarray(ws.outcome) == RUNNING):
                 break
-        return ws, jax.tree.map(lambda *xs: np.concatenate(xs), *traces)
+        ws = jax.tree.map(lambda a: a[:num_worlds], ws)
+        return ws, jax.tree.map(lambda *xs: np.concatenate(xs)[:, :num_worlds], *traces)
 
 
 def trial_metrics(ws: WorldState) -> dict[str, np.ndarray]:

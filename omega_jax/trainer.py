@@ -18,7 +18,7 @@ import tensorboardX
 from flax import nnx
 from tqdm import tqdm
 
-from omega_jax import checkpoint, data, kitti, metrics, models, synth, training
+from omega_jax import checkpoint, data, kitti, metrics, models, parallel, synth, training
 from omega_jax.evaluate import format_report
 from omega_jax.training import TrainConfig, TrainState
 
@@ -201,12 +201,18 @@ def _check_finite(state: TrainState, config: TrainConfig) -> None:
         )
 
 
-def fit(config: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
+def fit(config: TrainConfig, resume: bool = False, progress: bool = True, devices: int | None = None) -> dict:
     """Trains as ``config`` says; returns {"step", "epoch", "best_iou", "valid": last validation scores}.
 
     resume: continue from ``run_dir/checkpoints/last`` (same config required), exactly: the same batches, RNG
-    and optimizer state as an uninterrupted run. Raises NonFiniteLoss when a step is not finite.
+    and optimizer state as an uninterrupted run. devices: data-parallel over the first N devices (None: all
+    visible; the batch size must divide by N); the run's results do not depend on it, so a run may resume on
+    another count. Raises NonFiniteLoss when a step is not finite.
     """
+    mesh = parallel.make_mesh(devices)
+    if config.batch_size % mesh.size:
+        raise ValueError(f"batch_size {config.batch_size} does not split over {mesh.size} devices; pass a batch "
+                         f"size that divides by it, or --devices")  # fmt: skip
     session = open_session(config)
     train_frames = session.frames("train")
     per_epoch = training.steps_per_epoch(len(train_frames), config.batch_size)
@@ -221,18 +227,18 @@ def fit(config: TrainConfig, resume: bool = False, progress: bool = True) -> dic
         state = _resume(ckpts, state, batches, config)
     elif ckpts.last.latest_step() is not None:
         raise FileExistsError(f"{config.run_dir}: holds checkpoints; pass --resume to continue, or another --run-dir")
-    # Restored arrays come back committed to a device and fresh ones do not; committing both gives the step the
-    # same input shardings, hence the same program (and compilation-cache entry) in a fresh and a resumed run.
-    state = jax.device_put(state, jax.devices()[0])
+    # Fresh and restored states alike go to the mesh, so a fresh and a resumed run compile the same program (and
+    # share its compilation-cache entry).
+    state = parallel.replicate(state, mesh)
     log = RunLog(config.run_dir, int(state.step) if resume else None)
-    train_step, eval_step = training.make_train_step(session.model, tx), training.make_eval_step(session.model)
+    train_step, eval_step = training.make_train_step(session.model, tx, mesh), training.make_eval_step(session.model)
     summary = {"best_iou": _best_iou(ckpts), "valid": {}}
     step = int(state.step)
     bar = tqdm(total=n_steps, initial=step, desc="train", unit="step", disable=not progress)
     tick, tick_step = time.perf_counter(), step
     try:
         while step < n_steps:
-            state, out = train_step(state, training.model_batch(next(batches)))
+            state, out = train_step(state, parallel.shard_leading(training.model_batch(next(batches)), mesh))
             step += 1
             epoch_end = step % per_epoch == 0
             if step % config.log_every == 0 or epoch_end or step == n_steps:

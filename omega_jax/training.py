@@ -25,7 +25,7 @@ import numpy as np
 import optax
 from flax import nnx
 
-from omega_jax import data, kitti, metrics, models
+from omega_jax import data, kitti, metrics, models, parallel
 
 __all__ = [
     "OptimConfig",
@@ -199,10 +199,13 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.asarray([jnp.isfinite(x).all() for x in jax.tree.leaves(tree)]))
 
 
-def make_train_step(model: Model, tx: optax.GradientTransformation) -> Callable[[TrainState, dict], tuple]:
+def make_train_step(model: Model, tx: optax.GradientTransformation,
+                    mesh: jax.sharding.Mesh | None = None) -> Callable[[TrainState, dict], tuple]:
     """A jitted ``step(state, batch) -> (state, metrics)`` (the state is donated).
 
-    metrics: float32 scalars loss (the total objective), each loss term, grad_norm and lr-free update_norm.
+    metrics: float32 scalars loss (the total objective), each loss term and grad_norm. With a ``mesh``
+    (:func:`omega_jax.parallel.make_mesh`) the step is data-parallel: the batch is split over the devices, the
+    state and metrics are replicated, and XLA adds the gradient all-reduce; the result is the one-device step's.
     """
     spec, net_config, graph = model.spec, model.config, model.train_graph
 
@@ -213,7 +216,12 @@ def make_train_step(model: Model, tx: optax.GradientTransformation) -> Callable[
         total, terms = spec.loss(net_config, out, batch)
         return total, (terms, nnx.split(module, nnx.Param, ...)[2])
 
-    @functools.partial(jax.jit, donate_argnums=0)
+    shardings = {}
+    if mesh is not None:
+        rep = parallel.replicated(mesh)
+        shardings = dict(in_shardings=(rep, parallel.leading(mesh)), out_shardings=(rep, rep))
+
+    @functools.partial(jax.jit, donate_argnums=0, **shardings)
     def step(state: TrainState, batch: dict):
         key, dropout_key = jax.random.split(jax.random.wrap_key_data(state.key))
         (loss, (terms, rest)), grads = jax.value_and_grad(loss_fn, has_aux=True)(

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import train
-from omega_jax import checkpoint, data, kitti, metrics, synth, trainer, training
+from omega_jax import checkpoint, data, kitti, metrics, trainer, training
 
 REPO = Path(__file__).resolve().parents[1]
 # A 32 x 32 x 16 crop in front of the sensor: the road, the curbs and the nearest objects, small enough for CPU.
@@ -24,11 +24,8 @@ CROP = data.DataConfig(crop_offset=(0, 112, 0), crop_shape=(32, 32, 16), max_poi
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("synthetic")
-    lidar = dataclasses.replace(synth.LidarConfig(), azimuths=512)
-    synth.write_dataset(root, synth.SynthConfig(sequences=2, frames=8, test_sequences=1, voxel_stride=1, lidar=lidar))
-    return root
+def dataset(synthetic_dataset):
+    return synthetic_dataset
 
 
 def _config(dataset, run_dir, **overrides):

@@ -1,0 +1,118 @@
+"""Scaling over devices: data-parallel training samples/s and world-parallel rollout steps/s per device count.
+
+    python bench/scaling_bench.py                                  # every power of two up to the visible devices
+    python bench/scaling_bench.py --devices 1 2 4 8 --json out.json
+    XLA_FLAGS=--xla_force_host_platform_device_count=4 python bench/scaling_bench.py --preset tiny --grid 32 32 16 \
+        --points 8000 --worlds-per-device 2 --chunks 1 --repeats 2   # CPU smoke run (simulated devices)
+
+Weak scaling: the per-device work is fixed (``--batch-per-device`` samples of the synthetic inputs of
+``perception_bench.py``; ``--worlds-per-device`` closed-loop worlds of AGR-Planner without perception), so ideal
+scaling keeps the step time flat. Efficiency at N devices = throughput(N) / (N x throughput(1)). Training times the
+jitted train step (``training.make_train_step`` with the mesh); rollouts time ``ClosedLoop.chunk`` calls after a
+compiling one (``sensor_steps`` physics steps per tick per world).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Literal
+
+import jax
+import numpy as np
+import tyro
+
+import perception_bench
+from omega_jax import closed_loop, models, parallel, sim, training, worlds
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    devices: tuple[int, ...] | None = None  # default: 1, 2, 4, ... up to the visible devices
+    model: str = "occmamba"
+    preset: Literal["paper", "tiny"] = "paper"
+    grid: tuple[int, int, int] = (256, 256, 32)
+    points: int = 100_000
+    batch_per_device: int = 1
+    worlds_per_device: int = 64
+    world: str = "static"
+    plan_batch: int = 0  # rollouts: worlds per planner call (0 = all of a device's worlds in one vmap)
+    chunks: int = 3  # timed rollout chunks (20 ticks each) after the compiling one
+    repeats: int = 5
+    max_seconds: float = 60.0
+    phases: tuple[Literal["train", "rollout"], ...] = ("train", "rollout")
+    seed: int = 0
+    json: Path | None = None
+
+
+def train_row(args: Args, n: int) -> dict:
+    mesh = parallel.make_mesh(n)
+    spec = models.get_spec(args.model)
+    model, params, rest = training.build_model(spec, models.make_config(args.model, args.preset, grid_shape=args.grid),
+                                               args.seed)  # fmt: skip
+    tx = training.make_optimizer(training.OptimConfig(), steps_per_epoch=1)
+    state = parallel.replicate(training.init_state(params, rest, tx, args.seed), mesh)
+    host = jax.device_get(perception_bench.synthetic_batch(model.config, args.points, n * args.batch_per_device,
+                                                           np.random.default_rng(args.seed), labels=True))
+    batch = parallel.shard_leading(host, mesh)
+    step = training.make_train_step(model, tx, mesh)
+
+    def call():
+        nonlocal state
+        state, metrics = step(state, batch)
+        jax.block_until_ready((state, metrics))
+
+    seconds, count = perception_bench.median_seconds(call, args.repeats, args.max_seconds)
+    return {"devices": n, "step_ms": seconds * 1e3, "samples_per_s": n * args.batch_per_device / seconds,
+            "repeats": count}
+
+
+def rollout_row(args: Args, n: int) -> dict:
+    mesh = parallel.make_mesh(n)
+    cfg = closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config(args.world)), plan_batch=args.plan_batch,
+                                 time_limit=1e6)  # fmt: skip
+    loop = closed_loop.ClosedLoop(cfg, mesh=mesh if n > 1 else None)
+    layouts = sim.sample_layouts(loop.sim, jax.random.key(args.seed), n * args.worlds_per_device)
+    ws = loop.init(layouts)
+    start = time.perf_counter()
+    ws, _ = jax.block_until_ready(loop.chunk(ws, 0))
+    compile_s = time.perf_counter() - start
+    times = []
+    for c in range(1, args.chunks + 1):
+        start = time.perf_counter()
+        ws, _ = jax.block_until_ready(loop.chunk(ws, c * cfg.chunk_ticks))
+        times.append(time.perf_counter() - start)
+    seconds = float(np.median(times))
+    steps = n * args.worlds_per_device * cfg.chunk_ticks * cfg.sensor_steps
+    return {"devices": n, "chunk_s": seconds, "first_chunk_s": compile_s, "world_steps_per_s": steps / seconds,
+            "worlds": n * args.worlds_per_device, "chunks": len(times)}
+
+
+def with_efficiency(rows: list[dict], key: str) -> list[dict]:
+    base = next((r[key] for r in rows if r["devices"] == 1), None)
+    return [r | {"efficiency": r[key] / (r["devices"] * base) if base else None} for r in rows]
+
+
+def main(args: Args) -> dict:
+    counts = args.devices or tuple(2**i for i in range(jax.device_count().bit_length()) if 2**i <= jax.device_count())
+    out = {"device": perception_bench.device_name(), "device_count": jax.device_count(), "jax": jax.__version__,
+           "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "args": {k: str(v) for k, v in
+           vars(args).items()}}  # fmt: skip
+    if "train" in args.phases:
+        out["train"] = with_efficiency([train_row(args, n) for n in counts], "samples_per_s")
+    if "rollout" in args.phases:
+        out["rollout"] = with_efficiency([rollout_row(args, n) for n in counts], "world_steps_per_s")
+    print(f"{out['device']} x {out['device_count']}, jax {out['jax']}, {out['date']}")
+    for phase, key in (("train", "samples_per_s"), ("rollout", "world_steps_per_s")):
+        for r in out.get(phase, []):
+            eff = "-" if r["efficiency"] is None else f"{100 * r['efficiency']:.0f} %"
+            print(f"{phase:8s} {r['devices']:2d} devices: {r[key]:10.1f} {key}, efficiency {eff}")
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2))
+    return out
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
