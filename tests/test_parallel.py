@@ -18,8 +18,14 @@ REPO = Path(__file__).resolve().parents[1]
 DEVICES = 8
 
 
+# 8 simulated devices share the CPU's cores, so a device may reach a collective minutes after the others: XLA's
+# default of 40 s before it aborts the process is too short on a busy 2-core machine.
+XLA_FLAGS = (f"--xla_force_host_platform_device_count={DEVICES} --xla_cpu_collective_timeout_seconds=1800 "
+             "--xla_cpu_collective_call_terminate_timeout_seconds=1800")
+
+
 def _run(*args: str) -> None:
-    env = os.environ | {"XLA_FLAGS": f"--xla_force_host_platform_device_count={DEVICES}", "JAX_PLATFORMS": "cpu",
+    env = os.environ | {"XLA_FLAGS": XLA_FLAGS, "JAX_PLATFORMS": "cpu",
                         "JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir or ""}  # fmt: skip
     proc = subprocess.run([sys.executable, "tests/multi_device.py", *args], cwd=REPO, env=env, capture_output=True,
                           text=True)  # fmt: skip
