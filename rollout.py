@@ -132,12 +132,11 @@ def _progress(args: Args, total: float, label: str):
     return update, chunks, bar
 
 
-def run_kind(args: Args, kind: str, methods: tuple[str, ...], net) -> tuple[list[dict], dict, dict]:
-    """Every method on the same layouts of one world kind: trial records, traces and timing."""
+def run_kind(args: Args, kind: str, methods: tuple[str, ...], net, mesh) -> tuple[list[dict], dict, dict]:
+    """Every method on the same layouts of one world kind (split over ``mesh``): trial records, traces and timing."""
     trials = args.trials or PROTOCOLS[args.protocol][0]
     seeds = [args.seed * 1_000_000 + KIND_SEED[kind] + i for i in range(trials)]
     records, traces, timing = [], {}, {"wall_s": 0.0, "world_sim_s": 0.0, "steady_wall_s": 0.0, "steady_world_sim_s": 0.0}
-    mesh = parallel.make_mesh(args.devices)
     for planner_kind in dict.fromkeys(METHODS[m][0] for m in methods):
         mine = [m for m in methods if METHODS[m][0] == planner_kind]
         cfg = loop_config(args, kind, planner_kind)
@@ -210,18 +209,19 @@ def main(argv: list[str] | None = None) -> dict:
             raise SystemExit(f"perception: {err}") from err
         print(f"perception: {net.name} on a {net.config.grid_shape} grid of {net.config.voxel_size} m from "
               f"{net.config.origin} (LiDAR frame), weights: {net.source}")
+    mesh = parallel.make_mesh(args.devices)
     start = time.perf_counter()
     records, traces = [], {}
     timing = {"wall_s": 0.0, "world_sim_s": 0.0, "steady_wall_s": 0.0, "steady_world_sim_s": 0.0}
     for kind in args.worlds:
-        recs, trs, tim = run_kind(args, kind, methods, net)
+        recs, trs, tim = run_kind(args, kind, methods, net, mesh)
         records += recs
         traces.update(trs)
         timing = {k: timing[k] + tim[k] for k in timing}
     total = time.perf_counter() - start
     rows = rollout_report.summarize(records)
     meta = {"command": " ".join(sys.argv), "args": {k: str(v) for k, v in vars(args).items()},
-            "device": str(jax.devices()[0]), "devices": parallel.make_mesh(args.devices).size,
+            "device": str(jax.devices()[0]), "devices": mesh.size,
             "backend": jax.default_backend(), "machine": platform.processor() or platform.machine(),
             "jax": jax.__version__, "perception_weights": net.source if net else None,
             "total_wall_s": total, **timing,
