@@ -72,13 +72,10 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"train.py: choose one of --resume, --eval-only, --predict, --export (got {', '.join(modes)})")
     if not modes or modes == ["resume"]:
         try:
-            mesh = parallel.make_mesh(args.devices)
+            devices = trainer.training_mesh(config, args.devices).size
         except ValueError as err:
             raise SystemExit(f"train.py: {err}") from err
-        if config.batch_size % mesh.size:
-            raise SystemExit(f"train.py: --batch-size {config.batch_size} does not split over {mesh.size} devices "
-                             f"(choose --devices)")  # fmt: skip
-        summary = trainer.fit(config, resume=args.resume, devices=mesh.size)
+        summary = trainer.fit(config, resume=args.resume, devices=devices)
         print(json.dumps({k: summary[k] for k in ("step", "epoch", "best_iou")}))
         return summary
     path = checkpoint.latest_step_dir(args.checkpoint or config.run_dir)

@@ -22,8 +22,8 @@ from omega_jax import checkpoint, data, kitti, metrics, models, parallel, synth,
 from omega_jax.evaluate import format_report
 from omega_jax.training import TrainConfig, TrainState
 
-__all__ = ["NonFiniteLoss", "RunLog", "dataset_root", "Session", "open_session", "checkpoint_config", "fit", "evaluate",
-           "report", "predict_split", "export_predict", "load_exported"]  # fmt: skip
+__all__ = ["NonFiniteLoss", "RunLog", "dataset_root", "Session", "open_session", "checkpoint_config", "training_mesh",
+           "fit", "evaluate", "report", "predict_split", "export_predict", "load_exported"]  # fmt: skip
 
 
 class NonFiniteLoss(RuntimeError):
@@ -201,6 +201,15 @@ def _check_finite(state: TrainState, config: TrainConfig) -> None:
         )
 
 
+def training_mesh(config: TrainConfig, devices: int | None = None) -> jax.sharding.Mesh:
+    """The mesh of the first ``devices`` devices (None: all); ValueError naming --devices or --batch-size when the
+    count is not available or does not divide the batch."""
+    mesh = parallel.make_mesh(devices)
+    if config.batch_size % mesh.size:
+        raise ValueError(f"--batch-size {config.batch_size} does not split over {mesh.size} devices (choose --devices)")
+    return mesh
+
+
 def fit(config: TrainConfig, resume: bool = False, progress: bool = True, devices: int | None = None) -> dict:
     """Trains as ``config`` says; returns {"step", "epoch", "best_iou", "valid": last validation scores}.
 
@@ -209,10 +218,7 @@ def fit(config: TrainConfig, resume: bool = False, progress: bool = True, device
     visible; the batch size must divide by N); the run's results do not depend on it, so a run may resume on
     another count. Raises NonFiniteLoss when a step is not finite.
     """
-    mesh = parallel.make_mesh(devices)
-    if config.batch_size % mesh.size:
-        raise ValueError(f"batch_size {config.batch_size} does not split over {mesh.size} devices; pass a batch "
-                         f"size that divides by it, or --devices")  # fmt: skip
+    mesh = training_mesh(config, devices)
     session = open_session(config)
     train_frames = session.frames("train")
     per_epoch = training.steps_per_epoch(len(train_frames), config.batch_size)
