@@ -32,6 +32,8 @@ class Args:
     chunk: int = 64
     """batch size used to sweep the problem set; 0 sweeps with the single-plan function (faster on a CPU)"""
     repeats: int = 5
+    latency_problems: int = 64
+    """problems timed one by one for the single-plan latency (median and 90th percentile over them)"""
     seed: int = 0
     topo_segments: int = 0
     """flipped segments for the topological alternatives (2^S candidates; the planner default is 0)"""
@@ -48,6 +50,12 @@ def _median_time(fn, *args, repeats):
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - t0)
     return float(np.median(times))
+
+
+def _latency(fn, problems, n, repeats, key):
+    """Median and 90th percentile (ms) over the first n problems of each one's median call time."""
+    lat = 1e3 * np.array([_median_time(fn, *_batch(problems, i), repeats=repeats) for i in range(n)])
+    return {f"{key}_ms": float(np.median(lat)), f"{key}_p90_ms": float(np.percentile(lat, 90))}
 
 
 def _batch(problems, idx):
@@ -87,8 +95,7 @@ def main(args: Args):
     status = _sweep(single, batched, sweep_set, args.chunk)
     out["success_rate"] = float(np.mean(status == 0))
     out["status_counts"] = np.bincount(status, minlength=6).tolist()
-    lat = [_median_time(single, *_batch(problems, i), repeats=args.repeats) for i in range(min(8, args.num_problems))]
-    out["single_ms"] = 1e3 * float(np.median(lat))
+    out.update(_latency(single, problems, min(args.latency_problems, args.num_problems), args.repeats, "single"))
     out["throughput"] = {}
     for b in args.batch_sizes:
         t = _median_time(batched, *_batch(problems, np.arange(b)), repeats=args.repeats)
@@ -98,8 +105,7 @@ def main(args: Args):
         single_esdf = jax.jit(base)
         status_esdf = _sweep(single_esdf, jax.jit(jax.vmap(base)), sweep_set, args.chunk)
         out["esdf_success_rate"] = float(np.mean(status_esdf == 0))
-        lat_esdf = [_median_time(single_esdf, *_batch(problems, i), repeats=args.repeats) for i in range(min(8, args.num_problems))]
-        out["esdf_single_ms"] = 1e3 * float(np.median(lat_esdf))
+        out.update(_latency(single_esdf, problems, min(args.latency_problems, args.num_problems), args.repeats, "esdf_single"))
         edt = jax.jit(lambda occ: esdf(make_map(occ, jnp.zeros(3), 0.1, cfg.robot_radius, cfg.max_inflation_voxels)))
         out["esdf_transform_ms"] = 1e3 * _median_time(edt, jnp.asarray(problems.occupancy[0]), repeats=args.repeats)
         out["time_reduction_vs_esdf"] = 1.0 - out["single_ms"] / out["esdf_single_ms"]

@@ -285,7 +285,12 @@ def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, 
     def run(candidate_data):
         return optimize(term, candidate_data, m, problem, ground, cfg.optimizer, start_vel, start_acc)
 
-    results = jax.vmap(run)(data)
+    # One candidate (the default) runs unbatched: under vmap, even of size 1, every while loop's predicate is
+    # batched, so each iteration selects all loop-carried arrays and each cond runs both branches (2.3x the time).
+    if valid.shape[0] == 1:
+        results = jax.tree.map(lambda a: a[None], run(jax.tree.map(lambda a: a[0], data)))
+    else:
+        results = jax.vmap(run)(data)
     air_times = jax.vmap(lambda r: _air_time(m, r.control_points, r.mask, r.dt, cfg.ground_judge, cfg.optimizer.check_samples))(results)
     score = jnp.where(results.success & valid, results.cost + cfg.w_air_rank * air_times, jnp.inf)
     best = jnp.argmin(score)
