@@ -80,6 +80,19 @@ def test_successful_plans_are_safe_and_within_limits(problems, batched):
 
 
 def test_vmap_equals_loop(problems, batched, single):
+    _assert_batch_matches_loop(problems, batched, single)
+
+
+def test_vmap_equals_loop_one_candidate(problems):
+    # The default single candidate runs unbatched inside ``plan``; under an outer vmap it is batched again.
+    cfg = PlannerConfig()
+    fn = lambda occ, origin, res, start, goal: plan(occ, origin, res, start, ZERO, ZERO, goal, cfg)  # noqa: E731
+    batched = jax.jit(jax.vmap(fn))(problems.occupancy, problems.origin.astype(np.float32), problems.resolution.astype(np.float32),
+                                    problems.start.astype(np.float32), problems.goal.astype(np.float32))
+    _assert_batch_matches_loop(problems, batched, jax.jit(fn))
+
+
+def _assert_batch_matches_loop(problems, batched, single):
     for b in range(len(problems.start)):
         r = single(problems.occupancy[b], problems.origin[b].astype(np.float32), np.float32(problems.resolution[b]),
                    problems.start[b].astype(np.float32), problems.goal[b].astype(np.float32))
