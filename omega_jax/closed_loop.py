@@ -573,11 +573,7 @@ def _tick(cfg: LoopConfig, s: sim.Sim, net, net_state, use_net, ws: WorldState, 
         light, mo = args
         return _replan_world(cfg, light, mo, periodic)
 
-    light = ws.replace(sim=None)
-    if cfg.plan_batch == 0:
-        light = jax.vmap(replan)((light, motion))
-    else:
-        light = jax.lax.map(replan, (light, motion), batch_size=None if cfg.plan_batch == 1 else cfg.plan_batch)
+    light = _map_worlds(cfg, replan, (ws.replace(sim=None), motion))
     ws = light.replace(sim=ws.sim)
     ws = jax.vmap(lambda w: _physics(cfg, s, w))(ws)
     last = k + 1 >= cfg.num_ticks  # by the tick counter: the float32 clock drifts over thousands of steps
@@ -679,10 +675,19 @@ def trial_metrics(ws: WorldState) -> dict[str, np.ndarray]:
     return out
 
 
+def _map_worlds(cfg: LoopConfig, fn, xs):
+    """``fn`` over the leading (world) axis of ``xs`` as the loop runs its planner: one vmap (``plan_batch`` 0) or
+    ``lax.map`` with ``plan_batch`` worlds at a time. 1 means no batching at all: a batch of one would still be a
+    vmap, and under vmap every ``while_loop`` predicate is batched (2-3x the planner's time on a CPU)."""
+    if cfg.plan_batch == 0:
+        return jax.vmap(fn)(xs)
+    return jax.lax.map(fn, xs, batch_size=None if cfg.plan_batch == 1 else cfg.plan_batch)
+
+
 @functools.lru_cache(maxsize=None)
 def _planner_runner(cfg: LoopConfig):
     plan = functools.partial(_plan, cfg)
-    return jax.jit(jax.vmap(plan) if cfg.plan_batch == 0 else lambda p: jax.lax.map(plan, p, batch_size=cfg.plan_batch))
+    return jax.jit(lambda p: _map_worlds(cfg, plan, p))
 
 
 def planning_latency(cfg: LoopConfig, problems: PlanProblem, repeats: int = 3) -> float:
