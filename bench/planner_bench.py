@@ -37,6 +37,8 @@ class Args:
     seed: int = 0
     topo_segments: int = 0
     """flipped segments for the topological alternatives (2^S candidates; the planner default is 0)"""
+    retry: bool = True
+    """AGR-Planner's second attempt for failed plans (``PlannerConfig.retry_other_init``)"""
     esdf: bool = True
     output: str = ""
     """optional JSON file for the figures"""
@@ -84,7 +86,7 @@ def _sweep(single, batched, problems, chunk):
 
 
 def main(args: Args):
-    cfg = PlannerConfig(topo_segments=args.topo_segments)
+    cfg = PlannerConfig(topo_segments=args.topo_segments, retry_other_init=args.retry)
     problems = random_problems(args.seed, max(args.num_problems, max(args.batch_sizes)))
     sweep_set = dataclasses.replace(problems, **{f.name: getattr(problems, f.name)[: args.num_problems] for f in dataclasses.fields(problems)})
     out = {"device": str(jax.devices()[0]), "jax": jax.__version__, "machine": platform.processor() or platform.machine(), "config": repr(cfg)}

@@ -54,6 +54,7 @@ __all__ = [
     "optimize",
     "smoothness_cost",
     "terminal_cost",
+    "when",
 ]
 
 RUNNING, SUCCESS, FAILED = 0, 1, 2
@@ -89,7 +90,8 @@ class OptimizerConfig:
     max_rounds: int = 6
     max_restarts: int = 3
     max_total_iterations: int = 300
-    """L-BFGS iterations of a plan, all rounds and the refine stage together; a plan that uses them up ends
+    """L-BFGS iterations of one optimisation, all rounds and the refine stage together (a plan retried from its
+    other initial curve, ``PlannerConfig.retry_other_init``, gets a second budget); a plan that uses them up ends
     unconverged. On the benchmark problems 1 % of plans need more, 9 of 10 of them to fail; under ``vmap``
     the batch runs as long as its longest plan, so the cap bounds a batch's time (491 iterations uncapped)."""
     feasibility_tolerance: float = 0.05
@@ -315,7 +317,7 @@ def feasibility_ratio(q: jax.Array, mask: jax.Array, dt: jax.Array, v_max: float
 _ROUND, _REFINE, _DONE = 0, 1, 2
 
 
-def _when(pred: jax.Array, fn, state):
+def when(pred: jax.Array, fn, state):
     """``fn(state)`` where ``pred``, else ``state``. Like ``lax.cond`` for one plan, but under ``vmap``
     ``fn`` runs only when some plan of the batch needs it (a batched ``cond`` runs both branches always)."""
     return jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros_like(c[0]), fn(c[1])), (pred, state))[1]
@@ -392,15 +394,15 @@ def _end_round(cfg, term, m, opt, start_vel, start_acc, s: _Loop, rebound: jax.A
             return s.replace(data=data, ground=ground, restarts=s.restarts + 1, lambda_collision=2.0 * s.lambda_collision)
 
         # New pairs only when restarting (a single plan then skips building them on success).
-        return _when(restart, restarted, s)
+        return when(restart, restarted, s)
 
-    s = _when(rebound, after_rebound, s)
-    s = _when(~rebound, after_convergence, s)
+    s = when(rebound, after_rebound, s)
+    s = when(~rebound, after_convergence, s)
     s = s.replace(status=jnp.where((s.status == RUNNING) & (s.rounds >= cfg.max_rounds), FAILED, s.status))
     s = _restart_lbfgs(s, q, opt)
     done = s.status != RUNNING
     needs_time = done & (feasibility_ratio(q, problem.mask, problem.dt, cfg.v_max, cfg.a_max) > 1.0 + cfg.feasibility_tolerance)
-    s = _when(needs_time, lambda s: _start_refine(cfg, opt, start_vel, start_acc, s), s)
+    s = when(needs_time, lambda s: _start_refine(cfg, opt, start_vel, start_acc, s), s)
     return s.replace(phase=jnp.where(done, jnp.where(needs_time, _REFINE, _DONE), _ROUND).astype(jnp.int32))
 
 
@@ -429,7 +431,7 @@ def _iteration(cfg, term, m, opt, start_vel, start_acc, s: _Loop) -> _Loop:
 
     # optax.value_and_grad_from_state recomputes through a cond, which vmap turns into every iteration.
     stored = (optax.tree.get(s.opt_state, "value"), optax.tree.get(s.opt_state, "grad"))
-    value, grad = _when(~jnp.isfinite(stored[0]), lambda _: jax.value_and_grad(fun)(s.x), stored)
+    value, grad = when(~jnp.isfinite(stored[0]), lambda _: jax.value_and_grad(fun)(s.x), stored)
     value, grad = jnp.where(active, value, 0.0), jnp.where(active, grad, 0.0)
     eps = jnp.where(refine, cfg.refine_g_epsilon, cfg.g_epsilon)
     converged = jnp.sqrt(jnp.sum(grad**2)) < eps * jnp.maximum(1.0, jnp.sqrt(jnp.sum(s.x**2)))
@@ -446,11 +448,11 @@ def _iteration(cfg, term, m, opt, start_vel, start_acc, s: _Loop) -> _Loop:
     # iteration, and under vmap that makes every plan pay for it (vmap discards a finished lane's results anyway).
     finished = active & (converged | ~finite | rebound | (it >= jnp.where(refine, cfg.refine_iterations, cfg.max_iterations)))
     s = s.replace(x=x, opt_state=opt_state, it=it, iterations=s.iterations + 1)
-    s = _when(finished & ~refine, lambda s: _end_round(cfg, term, m, opt, start_vel, start_acc, s, rebound), s)
+    s = when(finished & ~refine, lambda s: _end_round(cfg, term, m, opt, start_vel, start_acc, s, rebound), s)
     # Out of budget: a round ends unconverged; a refine phase ends with its verdict already given.
     over = (s.phase != _DONE) & (s.iterations >= cfg.max_total_iterations)
     s = s.replace(status=jnp.where(over & (s.status == RUNNING), FAILED, s.status).astype(jnp.int32))
-    return _when((finished & refine) | over, lambda s: s.replace(x=assemble(s.x, s.problem, s.ground), phase=jnp.int32(_DONE)), s)
+    return when((finished & refine) | over, lambda s: s.replace(x=assemble(s.x, s.problem, s.ground), phase=jnp.int32(_DONE)), s)
 
 
 def optimize(term: CollisionTerm, data, m: OccupancyMap, problem: Problem, ground, cfg: OptimizerConfig, start_vel, start_acc) -> OptResult:

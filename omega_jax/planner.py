@@ -38,7 +38,7 @@ from omega_jax.anchor_pairs import (
     segment_labels,
 )
 from omega_jax.bspline import evaluate_bspline, fit_bspline
-from omega_jax.bspline_optimizer import CostTerms, OptimizerConfig, Problem, optimize
+from omega_jax.bspline_optimizer import CostTerms, OptimizerConfig, OptResult, Problem, optimize, when
 from omega_jax.kinodynamic_astar import REACHED, KinoAstarConfig, KinoPath, kinodynamic_astar
 from omega_jax.occupancy_map import OccupancyMap, floor_height, height_above_floor, is_occupied, make_map, voxel_index
 
@@ -92,6 +92,11 @@ class PlannerConfig:
     w_air_rank: float = 1.0
     air_margin: int = 3
     init_from_guide: bool = False
+    retry_other_init: bool = True
+    """a failed plan is optimised once more from the other initial curve: the kinodynamic search's path after
+    the minimum-jerk curve, or the reverse with ``init_from_guide`` (on the benchmark problems 93.3 -> 97.3 %
+    success; only failing plans pay for it, but under vmap a batch with one failing plan runs up to twice the
+    iterations)"""
     free_end: bool = False
     astar: KinoAstarConfig = KinoAstarConfig()
     solver: OptimizerConfig = OptimizerConfig()
@@ -110,7 +115,7 @@ class PlanResult:
     """control_points (N, 3) m, mask (N,), dt s, success, status (see module doc), cost (weighted) and
     terms (CostTerms, unweighted), air (N,) airborne control points, duration s, air_time s (curve
     time spent airborne), collision_free / feasible / reached (the final checks), search (KinoPath of
-    the guide), iterations, rebounds, restarts."""
+    the guide), iterations (L-BFGS, both attempts when retried), rebounds, restarts (of the returned attempt)."""
 
     control_points: jax.Array
     mask: jax.Array
@@ -255,6 +260,39 @@ def _air_time(m, q, mask, dt, ground_judge, samples):
     return jnp.mean(height_above_floor(m, pos) > ground_judge) * t[-1]
 
 
+@flax.struct.dataclass
+class _Attempt:
+    """One optimisation of a plan: the best candidate's result, its air time (s), and ok (it succeeded)."""
+
+    result: OptResult
+    air_time: jax.Array
+    ok: jax.Array
+
+
+def _optimize_candidates(term, m, q0, mask, dt, goal, path, start_vel, start_acc, cfg: PlannerConfig, movers) -> _Attempt:
+    """Optimise the initial curve ``q0`` (N, 3) and its alternatives; keep the cheapest successful one."""
+    ground0 = (height_above_floor(m, q0) <= cfg.ground_judge) & mask
+    index = jnp.arange(cfg.num_ctrl)
+    # EGO-Planner keeps the last three points (the goal at rest) fixed; EGO-Swarm frees them.
+    rows = (index >= 3) & (index <= jnp.sum(mask) - (1 if cfg.free_end else 4))
+    data, valid, ground = term.initial(m, assemble_ground(q0, ground0, m), rows, ground0, path.samples)
+    problem = Problem(base=q0, free=rows, mask=mask, dt=dt, goal=goal, z_ground=floor_height(m), reference=q0, movers=movers)
+
+    def run(candidate_data):
+        return optimize(term, candidate_data, m, problem, ground, cfg.optimizer, start_vel, start_acc)
+
+    # One candidate (the default) runs unbatched: under vmap, even of size 1, every while loop's predicate is
+    # batched, so each iteration selects all loop-carried arrays and each cond runs both branches (2.3x the time).
+    if valid.shape[0] == 1:
+        results = jax.tree.map(lambda a: a[None], run(jax.tree.map(lambda a: a[0], data)))
+    else:
+        results = jax.vmap(run)(data)
+    air_times = jax.vmap(lambda r: _air_time(m, r.control_points, r.mask, r.dt, cfg.ground_judge, cfg.optimizer.check_samples))(results)
+    score = jnp.where(results.success & valid, results.cost + cfg.w_air_rank * air_times, jnp.inf)
+    best = jnp.argmin(score)
+    return _Attempt(result=jax.tree.map(lambda a: a[best], results), air_time=air_times[best], ok=results.success[best] & valid[best])
+
+
 def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, goal, config: PlannerConfig,
                         movers: jax.Array | None = None) -> PlanResult:
     """The planning pipeline on an inflated map with any collision term (see ``plan``)."""
@@ -270,35 +308,33 @@ def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, 
     start_acc = jnp.where(ok0, start_acc, 0.0)
 
     path = kinodynamic_astar(m, start_pos, start_vel, goal, cfg.search)
-    if cfg.init_from_guide:
-        q0, mask, dt = initial_from_guide(path, start_vel, start_acc, cfg)
-    else:
-        q0, mask, dt = initial_min_jerk(start_pos, start_vel, start_acc, goal, cfg)
-    ground0 = (height_above_floor(m, q0) <= cfg.ground_judge) & mask
-    index = jnp.arange(cfg.num_ctrl)
-    # EGO-Planner keeps the last three points (the goal at rest) fixed; EGO-Swarm frees them.
-    rows = (index >= 3) & (index <= jnp.sum(mask) - (1 if cfg.free_end else 4))
-    data, valid, ground = term.initial(m, assemble_ground(q0, ground0, m), rows, ground0, path.samples)
-    problem = Problem(base=q0, free=rows, mask=mask, dt=dt, goal=goal, z_ground=floor_height(m), reference=q0,
-                      movers=None if movers is None else jnp.asarray(movers, jnp.float32))
+    movers = None if movers is None else jnp.asarray(movers, jnp.float32)
 
-    def run(candidate_data):
-        return optimize(term, candidate_data, m, problem, ground, cfg.optimizer, start_vel, start_acc)
+    def attempt(q0, mask, dt):
+        return _optimize_candidates(term, m, q0, mask, dt, goal, path, start_vel, start_acc, cfg, movers)
 
-    # One candidate (the default) runs unbatched: under vmap, even of size 1, every while loop's predicate is
-    # batched, so each iteration selects all loop-carried arrays and each cond runs both branches (2.3x the time).
-    if valid.shape[0] == 1:
-        results = jax.tree.map(lambda a: a[None], run(jax.tree.map(lambda a: a[0], data)))
-    else:
-        results = jax.vmap(run)(data)
-    air_times = jax.vmap(lambda r: _air_time(m, r.control_points, r.mask, r.dt, cfg.ground_judge, cfg.optimizer.check_samples))(results)
-    score = jnp.where(results.success & valid, results.cost + cfg.w_air_rank * air_times, jnp.inf)
-    best = jnp.argmin(score)
-    res = jax.tree.map(lambda a: a[best], results)
-    air_time = air_times[best]
+    def from_guide():
+        return initial_from_guide(path, start_vel, start_acc, cfg)
+
+    def min_jerk():
+        return initial_min_jerk(start_pos, start_vel, start_acc, goal, cfg)
+
+    init, other = (from_guide, min_jerk) if cfg.init_from_guide else (min_jerk, from_guide)
+    chosen = attempt(*init())
+    if cfg.retry_other_init:
+        # EGO-Planner's FSM retries a failed plan from another initial curve.
+        retry = ok0 & (path.status == REACHED) & ~chosen.ok
+
+        def second(a: _Attempt) -> _Attempt:
+            b = attempt(*other())
+            b = jax.tree.map(lambda x, y: jnp.where(b.ok, x, y), b, a)
+            return b.replace(result=b.result.replace(iterations=a.result.iterations + b.result.iterations))
+
+        chosen = when(retry, second, chosen)
+    res, air_time, ok = chosen.result, chosen.air_time, chosen.ok
 
     status = jnp.where(
-        ~ok0, status0, jnp.where(path.status != REACHED, NO_PATH, jnp.where(res.success & valid[best], OK, NOT_CONVERGED))
+        ~ok0, status0, jnp.where(path.status != REACHED, NO_PATH, jnp.where(ok, OK, NOT_CONVERGED))
     ).astype(jnp.int32)
     q = jnp.where(ok0, res.control_points, start_pos)
     air = (height_above_floor(m, q) > cfg.ground_judge) & res.mask

@@ -8,7 +8,6 @@ from jax.test_util import check_grads
 from omega_jax.anchor_pairs import PairSet
 from omega_jax.bspline_optimizer import (
     OptimizerConfig,
-    _when,
     Problem,
     cost_terms,
     curvature_cost,
@@ -18,6 +17,7 @@ from omega_jax.bspline_optimizer import (
     fitness_cost,
     smoothness_cost,
     terminal_cost,
+    when,
 )
 from omega_jax.occupancy_map import OccupancyMap
 from omega_jax.planner import PairCollision, PairData
@@ -134,11 +134,11 @@ def test_when_is_a_cond_that_vmap_skips_when_no_lane_needs_it():
         return 2 * x + 1
 
     x = jnp.arange(4.0)
-    batched = jax.jit(jax.vmap(lambda p, v: _when(p, double, v)))
+    batched = jax.jit(jax.vmap(lambda p, v: when(p, double, v)))
     np.testing.assert_array_equal(batched(jnp.array([True, False, True, False]), x), [1.0, 1.0, 5.0, 3.0])
     assert calls
     calls.clear()
     np.testing.assert_array_equal(batched(jnp.zeros(4, bool), x), x)
     jax.effects_barrier()
     assert not calls
-    assert float(_when(True, double, 3.0)) == 7.0 and float(_when(False, double, 3.0)) == 3.0
+    assert float(when(True, double, 3.0)) == 7.0 and float(when(False, double, 3.0)) == 3.0

@@ -9,7 +9,7 @@ import pytest
 
 from omega_jax.bspline import evaluate_bspline
 from omega_jax.occupancy_map import make_map
-from omega_jax.planner import GOAL_IN_OBSTACLE, OFF_MAP, OK, START_IN_OBSTACLE, PlannerConfig, plan
+from omega_jax.planner import GOAL_IN_OBSTACLE, NOT_CONVERGED, OFF_MAP, OK, START_IN_OBSTACLE, PlannerConfig, plan
 from omega_jax.planner_esdf import esdf, plan_esdf
 from omega_jax.planner_scenarios import random_problems
 
@@ -17,13 +17,28 @@ CFG = PlannerConfig(topo_segments=1)
 ZERO = jnp.zeros(3)
 
 
-def _plan_fn(planner):
-    return lambda occ, origin, res, start, goal: planner(occ, origin, res, start, ZERO, ZERO, goal, CFG)
+def _plan_fn(planner, cfg=CFG):
+    return lambda occ, origin, res, start, goal: planner(occ, origin, res, start, ZERO, ZERO, goal, cfg)
 
 
 @pytest.fixture(scope="module")
 def single():
     return jax.jit(_plan_fn(plan))
+
+
+@pytest.fixture(scope="module")
+def default_single():
+    return jax.jit(_plan_fn(plan, PlannerConfig()))
+
+
+@pytest.fixture(scope="module")
+def no_retry():
+    return jax.jit(_plan_fn(plan, PlannerConfig(retry_other_init=False)))
+
+
+def _args(problems, b):
+    return (problems.occupancy[b], problems.origin[b].astype(np.float32), np.float32(problems.resolution[b]),
+            problems.start[b].astype(np.float32), problems.goal[b].astype(np.float32))
 
 
 @pytest.fixture(scope="module")
@@ -83,13 +98,30 @@ def test_vmap_equals_loop(problems, batched, single):
     _assert_batch_matches_loop(problems, batched, single)
 
 
-def test_vmap_equals_loop_one_candidate(problems):
+def test_vmap_equals_loop_one_candidate(problems, default_single):
     # The default single candidate runs unbatched inside ``plan``; under an outer vmap it is batched again.
-    cfg = PlannerConfig()
-    fn = lambda occ, origin, res, start, goal: plan(occ, origin, res, start, ZERO, ZERO, goal, cfg)  # noqa: E731
-    batched = jax.jit(jax.vmap(fn))(problems.occupancy, problems.origin.astype(np.float32), problems.resolution.astype(np.float32),
-                                    problems.start.astype(np.float32), problems.goal.astype(np.float32))
-    _assert_batch_matches_loop(problems, batched, jax.jit(fn))
+    batched = jax.jit(jax.vmap(_plan_fn(plan, PlannerConfig())))(
+        problems.occupancy, problems.origin.astype(np.float32), problems.resolution.astype(np.float32),
+        problems.start.astype(np.float32), problems.goal.astype(np.float32))
+    _assert_batch_matches_loop(problems, batched, default_single)
+
+
+def test_failed_plan_is_retried_from_the_guide_path(default_single, no_retry):
+    # Benchmark problem 29: the min-jerk initial curve ends in collision after every restart.
+    problems = random_problems(seed=0, count=30)
+    args = _args(problems, 29)
+    from_guide = jax.jit(_plan_fn(plan, PlannerConfig(init_from_guide=True)))(*args)
+    first, retried = no_retry(*args), default_single(*args)
+    assert int(first.status) == NOT_CONVERGED and int(from_guide.status) == OK and int(retried.status) == OK
+    # The retry is exactly the guide-initialised plan, and it counts both attempts' iterations.
+    np.testing.assert_array_equal(retried.control_points, from_guide.control_points)
+    assert int(retried.iterations) == int(first.iterations) + int(from_guide.iterations)
+    pos, _, _ = _sample_every_cm(retried)
+    assert not _inflated_occupied(problems.occupancy[29], pos).any()
+    # A plan that succeeds at once is not retried.
+    ok_args = _args(problems, 0)
+    assert int(no_retry(*ok_args).status) == OK
+    np.testing.assert_array_equal(default_single(*ok_args).control_points, no_retry(*ok_args).control_points)
 
 
 def _assert_batch_matches_loop(problems, batched, single):
@@ -113,17 +145,15 @@ def _assert_batch_matches_loop(problems, batched, single):
             assert np.isfinite(np.asarray(batched.control_points[b])).all()
 
 
-def test_iteration_budget_bounds_a_plan_and_leaves_shorter_ones_alone(problems):
+def test_iteration_budget_bounds_a_plan_and_leaves_shorter_ones_alone(problems, no_retry):
+    # The budget bounds one optimisation; a retried plan gets a second one (see the retry test).
     cap = 30
-    base = PlannerConfig()
-    capped_cfg = dataclasses.replace(base, solver=dataclasses.replace(base.solver, max_total_iterations=cap))
-    free, capped = (jax.jit(lambda occ, origin, res, start, goal, c=c: plan(occ, origin, res, start, ZERO, ZERO, goal, c))
-                    for c in (base, capped_cfg))
+    base = PlannerConfig(retry_other_init=False)
+    capped = jax.jit(_plan_fn(plan, dataclasses.replace(base, solver=dataclasses.replace(base.solver, max_total_iterations=cap))))
     longer = 0
     for b in range(len(problems.start)):
-        args = (problems.occupancy[b], problems.origin[b].astype(np.float32), np.float32(problems.resolution[b]),
-                problems.start[b].astype(np.float32), problems.goal[b].astype(np.float32))
-        r, rc = free(*args), capped(*args)
+        args = _args(problems, b)
+        r, rc = no_retry(*args), capped(*args)
         assert int(rc.iterations) <= cap and np.isfinite(np.asarray(rc.control_points)).all()
         if int(r.iterations) <= cap:
             assert int(rc.iterations) == int(r.iterations) and int(rc.status) == int(r.status)
