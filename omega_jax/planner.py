@@ -9,7 +9,8 @@ Pipeline of ``plan`` (one pure, jit- and vmap-able function):
   3. back end: topological alternatives (flip v on up to ``topo_segments`` segments, 2^S candidates;
      off by default, see ``PlannerConfig``) optimised in parallel by ``vmap``
      (``bspline_optimizer.optimize``: L-BFGS with rebound, restarts and time re-allocation); the
-     cheapest successful candidate (cost + ``w_air_rank`` x air time) is kept;
+     cheapest successful candidate (cost + ``w_air_rank`` x air time) is kept; if none succeeds, the
+     back end runs once more from the search's path as the initial curve (``retry_other_init``);
   4. result: the curve, a status code, per-term costs and the ground/air mode of each control point.
 
 Status codes (``PlanResult.status``): 0 OK; 1 START_IN_OBSTACLE; 2 GOAL_IN_OBSTACLE; 3 NO_PATH (the
@@ -95,8 +96,8 @@ class PlannerConfig:
     retry_other_init: bool = True
     """a failed plan is optimised once more from the other initial curve: the kinodynamic search's path after
     the minimum-jerk curve, or the reverse with ``init_from_guide`` (on the benchmark problems 93.3 -> 97.3 %
-    success; only failing plans pay for it, but under vmap a batch with one failing plan runs up to twice the
-    iterations)"""
+    success, for about 7 % more time on the plans that succeed at once, CPU; under vmap a batch with one
+    failing plan runs up to twice the iterations)"""
     free_end: bool = False
     astar: KinoAstarConfig = KinoAstarConfig()
     solver: OptimizerConfig = OptimizerConfig()
