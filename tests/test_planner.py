@@ -36,7 +36,8 @@ def no_retry():
     return jax.jit(_plan_fn(plan, PlannerConfig(retry_other_init=False)))
 
 
-def _args(problems, b):
+def _args(problems, b=slice(None)):
+    """Planner arguments of problem b (all of them by default, for vmap)."""
     return (problems.occupancy[b], problems.origin[b].astype(np.float32), np.float32(problems.resolution[b]),
             problems.start[b].astype(np.float32), problems.goal[b].astype(np.float32))
 
@@ -49,7 +50,7 @@ def problems():
 @pytest.fixture(scope="module")
 def batched(problems):
     fn = jax.jit(jax.vmap(_plan_fn(plan)))
-    return fn(problems.occupancy, problems.origin.astype(np.float32), problems.resolution.astype(np.float32), problems.start.astype(np.float32), problems.goal.astype(np.float32))
+    return fn(*_args(problems))
 
 
 def _sample_every_cm(r):
@@ -100,9 +101,7 @@ def test_vmap_equals_loop(problems, batched, single):
 
 def test_vmap_equals_loop_one_candidate(problems, default_single):
     # The default single candidate runs unbatched inside ``plan``; under an outer vmap it is batched again.
-    batched = jax.jit(jax.vmap(_plan_fn(plan, PlannerConfig())))(
-        problems.occupancy, problems.origin.astype(np.float32), problems.resolution.astype(np.float32),
-        problems.start.astype(np.float32), problems.goal.astype(np.float32))
+    batched = jax.jit(jax.vmap(_plan_fn(plan, PlannerConfig())))(*_args(problems))
     _assert_batch_matches_loop(problems, batched, default_single)
 
 
@@ -126,8 +125,7 @@ def test_failed_plan_is_retried_from_the_guide_path(default_single, no_retry):
 
 def _assert_batch_matches_loop(problems, batched, single):
     for b in range(len(problems.start)):
-        r = single(problems.occupancy[b], problems.origin[b].astype(np.float32), np.float32(problems.resolution[b]),
-                   problems.start[b].astype(np.float32), problems.goal[b].astype(np.float32))
+        r = single(*_args(problems, b))
         assert int(r.status) == int(batched.status[b])
         np.testing.assert_array_equal(r.mask, batched.mask[b])
         # The search is bit-identical. Batched XLA kernels round differently in the last bit, and the
