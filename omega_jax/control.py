@@ -31,6 +31,7 @@ class ControlConfig:
     kv: float = 4.0
     kr: float = 2.0
     kw: float = 0.25
+    kw_yaw: float = 0.4  # yaw-rate damping: with kw's 0.25 a ground turn overshot and the robot left its path
     ground_kp: float = 4.0
     ground_kv: float = 3.0
     max_tilt: float = 0.5  # rad: the ground thrust leans at most this far from vertical
@@ -39,6 +40,7 @@ class ControlConfig:
     heading_gain: float = 1.5  # 1/s: lateral position error that turns the desired heading
     heading_speed: float = 0.05  # m/s: below this the robot keeps its current yaw
     max_yaw_error: float = 0.6  # rad: the yaw commanded to the attitude loop is at most this far from the current one
+    align_angle: float = 1.0  # rad: on the ground, a push that speeds the robot up fades to 0 at this heading error
 
 
 @flax.struct.dataclass
@@ -128,6 +130,8 @@ def desired_force(
     weight, at most ``max_lift`` of it, so the robot never leaves the ground in ground mode); the heading follows
     the reference velocity, turned toward the lateral position error, forwards or backwards, whichever is nearer
     the current heading: the wheels roll both ways, so a target behind is reached by reversing, not by a U-turn.
+    A push that would speed the robot up fades (cosine) to zero as the heading error reaches ``align_angle``, and
+    the lift rises toward ``max_lift`` meanwhile for the rotors' yaw torque: the robot turns before it drives.
     Below ``heading_speed`` (a hold, a hover) the robot keeps its yaw.
     """
     m = robot.mass
@@ -140,10 +144,18 @@ def desired_force(
     behind = jnp.abs(_wrap(along - current)) > np.pi / 2
     along = jnp.where(behind, along + np.pi, along)
     yaw_ground = jnp.where(fast, along, current)
+    # The wheels roll only along the heading: pushing while the heading is far from the way to go drives the
+    # robot sideways off its path (from rest, a 90-degree turn at 2 m/s strayed 0.47 m; 0.02 m now). So it turns
+    # first; braking is never held back.
+    off = np.cos(cfg.align_angle)
+    align = jnp.clip((jnp.cos(yaw_ground - current) - off) / (1.0 - off), 0.0, 1.0)
     yaw_air = jnp.where(jnp.linalg.norm(ref.vel[:2]) > cfg.heading_speed, ref.yaw, current)
     max_push = cfg.max_lift * m * GRAVITY * np.tan(cfg.max_tilt)
     push = jnp.clip((-cfg.ground_kp * e_p - cfg.ground_kv * e_v + m * ref.acc) @ heading, -max_push, max_push)
-    lift = jnp.maximum(jnp.abs(push) / np.tan(cfg.max_tilt), cfg.min_lift * m * GRAVITY)
+    push = jnp.where(push * (vel @ heading) >= 0, push * align, push)
+    # Yaw torque comes from the rotors' drag, so it grows with their thrust: a turn gets up to max_lift of it.
+    turn_lift = cfg.min_lift + (cfg.max_lift - cfg.min_lift) * (1.0 - align)
+    lift = jnp.maximum(jnp.abs(push) / np.tan(cfg.max_tilt), turn_lift * m * GRAVITY)
     f_ground = push * heading + lift * _E3
     return jnp.where(ref.ground, f_ground, f_air), jnp.where(ref.ground, yaw_ground, yaw_air)
 
@@ -170,7 +182,8 @@ def rotor_thrusts(
     rot_d = _desired_rot(b3, yaw)
     e_r = 0.5 * _vee(rot_d.T @ rot - rot.T @ rot_d)
     inertia = jnp.asarray(robot.inertia)
-    torque = -cfg.kr * e_r - cfg.kw * omega_body + jnp.cross(omega_body, inertia * omega_body)
+    damping = jnp.array([cfg.kw, cfg.kw, cfg.kw_yaw])
+    torque = -cfg.kr * e_r - damping * omega_body + jnp.cross(omega_body, inertia * omega_body)
     return mix(robot, jnp.concatenate([(force @ rot[:, 2])[None], torque]))
 
 

@@ -77,12 +77,48 @@ def test_ground_force_leans_along_heading_and_never_lifts_off():
     assert force[2] <= CFG.max_lift * ROBOT.mass * GRAVITY + 1e-4
     assert np.arctan2(force[0], force[2]) <= CFG.max_tilt + 1e-5
     assert float(yaw) == pytest.approx(0.0, abs=1e-6)
-    # A target to the left turns the desired heading left; the push follows the wheels' heading only.
+    # A target to the left turns the desired heading left; the push follows the wheels' heading only, and the
+    # thrust rises to max_lift for the rotors' yaw torque.
     ref_left = ref.replace(pos=jnp.array([0.0, 3.0, 0.1]), vel=jnp.zeros(3))
     force, yaw = control.desired_force(CFG, ROBOT, ref_left, jnp.array([0.0, 0, 0.1]), jnp.zeros(3), heading)
     assert float(yaw) == pytest.approx(np.pi / 2, abs=1e-5)
     np.testing.assert_allclose(np.asarray(force)[:2], 0.0, atol=1e-5)
-    np.testing.assert_allclose(float(force[2]), CFG.min_lift * ROBOT.mass * GRAVITY, rtol=1e-5)
+    np.testing.assert_allclose(float(force[2]), CFG.max_lift * ROBOT.mass * GRAVITY, rtol=1e-5)
+
+
+def _ground_push(angle, vel):
+    """The ground force's component along the heading (+x) for a target 2 m away at ``angle`` (rad) from it,
+    the robot moving at ``vel`` (3,), and the force's lift."""
+    pos = jnp.array([0.0, 0, 0.1])
+    ref = control.Reference(pos + 2.0 * jnp.array([np.cos(angle), np.sin(angle), 0.0]), jnp.zeros(3), jnp.zeros(3),
+                            jnp.asarray(0.0), jnp.asarray(True))
+    force, _ = control.desired_force(CFG, ROBOT, ref, pos, jnp.asarray(vel, jnp.float32), jnp.array([1.0, 0, 0]))
+    return float(force[0]), float(force[2])
+
+
+def test_ground_push_waits_for_the_heading_and_braking_does_not():
+    """Speeding up along the heading fades with the heading error (cosine, to zero at ``align_angle``) and the
+    lift rises toward max_lift meanwhile; a push that brakes the robot's rolling is never held back."""
+    mg = ROBOT.mass * GRAVITY
+    full, lift = _ground_push(0.0, np.zeros(3))
+    max_push = CFG.max_lift * mg * np.tan(CFG.max_tilt)
+    assert full == pytest.approx(max_push, rel=1e-5)  # 8 N of position error: saturated
+    np.testing.assert_allclose(lift, full / np.tan(CFG.max_tilt), rtol=1e-5)
+    off = np.cos(CFG.align_angle)
+    for angle in (0.3, 0.6, 0.9):
+        push, lift = _ground_push(angle, np.zeros(3))
+        align = (np.cos(angle) - off) / (1 - off)
+        raw = min(CFG.ground_kp * 2.0 * np.cos(angle), max_push)
+        assert push == pytest.approx(raw * align, rel=1e-4), angle
+        assert lift >= (CFG.min_lift + (CFG.max_lift - CFG.min_lift) * (1 - align)) * mg - 1e-4
+    assert _ground_push(CFG.align_angle + 0.1, np.zeros(3))[0] == pytest.approx(0.0, abs=1e-6)
+    # Target 80 degrees off the heading, ahead: rolling forward at 0.1 m/s the push would speed the robot up, so
+    # there is none; at 1 m/s it brakes (the velocity error wins), and so it does with the target behind.
+    assert _ground_push(np.radians(80), [0.1, 0, 0])[0] == pytest.approx(0.0, abs=1e-5)
+    brake, _ = _ground_push(np.radians(80), [1.0, 0, 0])
+    assert brake == pytest.approx(CFG.ground_kp * 2.0 * np.cos(np.radians(80)) - CFG.ground_kv * 1.0, rel=1e-4)
+    brake, _ = _ground_push(np.radians(100), [1.0, 0, 0])
+    assert brake == pytest.approx(-CFG.ground_kp * 2.0 * np.cos(np.radians(80)) - CFG.ground_kv * 1.0, rel=1e-4)
 
 
 def test_ground_target_behind_is_reached_in_reverse_and_rest_keeps_yaw():

@@ -14,7 +14,7 @@ from omega_jax.robot import GRAVITY
 DT_KNOT = 1.2
 STEPS = 2400  # 12 s at 5 ms: 8 spline segments (9.6 s) and 2.4 s of holding the end point
 CFG = sim.SimConfig(world=worlds.world_config("toy"))
-HOVER, GROUND, HYBRID, BRAKE = 0, 1, 2, 3
+HOVER, GROUND, HYBRID, BRAKE, TURN = 0, 1, 2, 3, 4
 BRAKE_SPEED = 1.2  # m/s: the BRAKE world starts rolling forward at this speed and is told to stop where it is
 
 
@@ -25,29 +25,33 @@ def _spline(points):
     return control.spline_through(points, DT_KNOT, ~air)
 
 
-def _tasks(starts):
-    """Hover at 1 m, an S-curve on the ground, drive / take off / fly / land / drive, and hold still, from each
-    start."""
+def _tasks(starts, headings):
+    """Hover at 1 m, an S-curve on the ground, drive / take off / fly / land / drive, hold still, and drive at
+    right angles to the initial heading (3, unit, per world), from each start."""
     h, g, y = np.array([0, 0, 0.9]), np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
     hover = [starts[0] + [0, 0, 0.9]] * 7
     ground = [starts[1] + k * g + s * 0.4 * y for k, s in zip(range(7), [0, 1, -1, 1, 0, 0, 0])]
     hybrid = [starts[2] + k * 0.85 * g + f * h for k, f in zip(range(7), [0, 0, 1, 1, 1, 0, 0])]
     hold = [starts[3]] * 7
-    splines = [_spline(np.array(p, np.float32)) for p in (hover, ground, hybrid, hold)]
+    left = np.array([-headings[TURN][1], headings[TURN][0], 0.0])
+    turn = [starts[TURN] + min(k, 4) * 1.5 * left for k in range(7)]
+    splines = [_spline(np.array(p, np.float32)) for p in (hover, ground, hybrid, hold, turn)]
     return jax.tree.map(lambda *xs: jnp.stack(xs), *splines)
 
 
 @pytest.fixture(scope="module")
 def world():
     s = sim.make_sim(CFG)
-    layouts = sim.sample_layouts(s, jax.random.key(0), 4)
+    layouts = sim.sample_layouts(s, jax.random.key(0), 5)
     states = jax.vmap(lambda lay: sim.reset(s, lay))(layouts)
-    # The hover world starts in the air, at its reference; the brake world rolls toward its goal (its heading).
-    heading = np.array(layouts.goal[BRAKE] - layouts.start[BRAKE])
-    heading[2] = 0.0
-    qvel = states.data.qvel.at[BRAKE, :3].set(BRAKE_SPEED * heading / np.linalg.norm(heading))
+    # Every world starts facing its goal. The hover world starts in the air, at its reference; the brake world
+    # rolls along its heading.
+    headings = np.array(layouts.goal - layouts.start)
+    headings[:, 2] = 0.0
+    headings /= np.linalg.norm(headings, axis=1, keepdims=True)
+    qvel = states.data.qvel.at[BRAKE, :3].set(BRAKE_SPEED * headings[BRAKE])
     states = states.replace(data=states.data.replace(qpos=states.data.qpos.at[HOVER, 2].add(0.9), qvel=qvel))
-    splines = _tasks(np.asarray(layouts.start))
+    splines = _tasks(np.asarray(layouts.start), headings)
     run = jax.jit(jax.vmap(lambda st, sp: sim.rollout(s, st, sp, STEPS)))
     final, trace = run(states, splines)
     return s, layouts, states, splines, run, final, jax.tree.map(np.asarray, trace)
@@ -87,6 +91,19 @@ def test_ground_stop_brakes_and_returns_without_turning_around(world):
     yaw = lambda q: np.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))  # noqa: E731
     turn = np.mod(yaw(np.asarray(final.data.qpos[BRAKE, 3:7])) - yaw(np.asarray(states.data.qpos[BRAKE, 3:7])) + np.pi, 2 * np.pi) - np.pi
     assert abs(turn) < 0.2, turn
+
+
+def test_ground_turn_from_rest_keeps_to_the_path(world):
+    """From rest, a path at right angles to the heading: the wheels roll only along the heading, so the robot
+    turns on the spot before it pushes (pushing while it turned, it left the path sideways by 0.26 m)."""
+    _, layouts, _, splines, _, _, trace = world
+    left = np.array(splines.ctrl[TURN, -1] - layouts.start[TURN])
+    left /= np.linalg.norm(left)
+    rel = trace.pos[TURN, :, :2] - np.asarray(layouts.start[TURN, :2])
+    sideways = rel @ np.array([left[1], -left[0]])
+    assert np.abs(sideways).max() < 0.08, np.abs(sideways).max()
+    assert np.all(rel @ left[:2] > -0.05)  # never backs away from the path's direction either
+    assert _err(trace, TURN)[-1] < 0.1
 
 
 def test_take_off_flight_and_landing(world):
@@ -150,7 +167,7 @@ def test_per_world_layouts_differ_in_the_batched_model(world):
     ring_body = s.tables.ring_bodies[0]
     rings = np.asarray(states.data.xpos)[:, ring_body]
     np.testing.assert_allclose(rings, layouts.ring_pos[:, 0], atol=1e-5)
-    again = sim.sample_layouts(s, jax.random.key(0), 4)
+    again = sim.sample_layouts(s, jax.random.key(0), layouts.start.shape[0])
     assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), layouts, again))  # deterministic per seed
 
 
@@ -158,9 +175,9 @@ def test_nan_in_one_world_is_flagged_and_does_not_spread(world):
     _, _, states, splines, run, final, trace = world
     poisoned = states.replace(data=states.data.replace(qvel=states.data.qvel.at[HYBRID, 0].set(jnp.nan)))
     final_p, trace_p = run(poisoned, splines)
-    assert list(np.asarray(final_p.nan)) == [False, False, True, False]
+    assert list(np.asarray(final_p.nan)) == [w == HYBRID for w in range(5)]
     assert not np.asarray(final.nan).any()
-    for w in (HOVER, GROUND, BRAKE):
+    for w in (HOVER, GROUND, BRAKE, TURN):
         np.testing.assert_array_equal(np.asarray(trace_p.pos[w]), trace.pos[w])
     assert np.all(np.isfinite(np.asarray(final_p.data.qpos)))  # the bad world is frozen at finite state
     np.testing.assert_array_equal(np.asarray(final_p.data.qpos[HYBRID]), np.asarray(poisoned.data.qpos[HYBRID]))
