@@ -30,7 +30,7 @@ METHODS = {  # name -> (planner, uses perception)
     "esdf": ("esdf", False),
 }
 PROTOCOLS = {  # name -> (worlds per kind, methods, time limit s)
-    "default": (2, ("omega", "agr"), 30.0),
+    "default": (2, ("omega", "agr"), 40.0),
     "paper": (100, tuple(METHODS), 40.0),
 }
 KIND_SEED = {"static": 0, "dynamic": 100_000, "toy": 200_000}

@@ -106,7 +106,9 @@ class LoopConfig:
     planner_kind: str = "agr"
     sensor_steps: int = 20
     perception_every: int = 5
-    replan_every: int = 10
+    # Every 0.5 s. EGO-Swarm replans every 1 s toward a local target 7.5 m ahead; ours is 2.5 m ahead (the local
+    # map's reach), and each plan ends there at rest, so a robot that replanned every 1 s spent much of it braking.
+    replan_every: int = 5
     horizon: float = 2.5
     goal_radius: float = 0.5
     time_limit: float = 40.0
