@@ -175,7 +175,7 @@ def test_nan_in_one_world_is_flagged_and_does_not_spread(world):
     _, _, states, splines, run, final, trace = world
     poisoned = states.replace(data=states.data.replace(qvel=states.data.qvel.at[HYBRID, 0].set(jnp.nan)))
     final_p, trace_p = run(poisoned, splines)
-    assert list(np.asarray(final_p.nan)) == [w == HYBRID for w in range(5)]
+    assert list(np.asarray(final_p.nan)) == [w == HYBRID for w in range(final_p.nan.shape[0])]
     assert not np.asarray(final.nan).any()
     for w in (HOVER, GROUND, BRAKE, TURN):
         np.testing.assert_array_equal(np.asarray(trace_p.pos[w]), trace.pos[w])
