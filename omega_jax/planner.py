@@ -10,7 +10,8 @@ Pipeline of ``plan`` (one pure, jit- and vmap-able function):
      off by default, see ``PlannerConfig``) optimised in parallel by ``vmap``
      (``bspline_optimizer.optimize``: L-BFGS with rebound, restarts and time re-allocation); the
      cheapest successful candidate (cost + ``w_air_rank`` x air time) is kept; if none succeeds, the
-     back end runs once more from the search's path as the initial curve (``retry_other_init``);
+     back end runs once more from the other initial curve (``retry_other_init``: the search's path, or
+     the minimum-jerk curve when ``init_from_guide`` started from the path);
   4. result: the curve, a status code, per-term costs and the ground/air mode of each control point.
 
 Status codes (``PlanResult.status``): 0 OK; 1 START_IN_OBSTACLE; 2 GOAL_IN_OBSTACLE; 3 NO_PATH (the
