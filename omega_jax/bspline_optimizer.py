@@ -33,6 +33,7 @@ import optax
 
 from omega_jax.bspline import derivative_control_points, evaluate_bspline, num_valid, retime_bspline
 from omega_jax.occupancy_map import OccupancyMap, floor_height, is_occupied
+from omega_jax.movers import dynamic_hits, mover_gaps
 
 __all__ = [
     "CollisionTerm",
@@ -45,8 +46,6 @@ __all__ = [
     "cost_terms",
     "curvature_cost",
     "dynamic_cost",
-    "dynamic_hits",
-    "mover_gaps",
     "feasibility_cost",
     "feasibility_ratio",
     "fitness_cost",
@@ -226,13 +225,6 @@ def fitness_cost(q: jax.Array, mask: jax.Array, reference: jax.Array) -> jax.Arr
     return jnp.sum(jnp.where(rows, along**2 / 25.0 + lateral, 0.0))
 
 
-def mover_gaps(movers: jax.Array, xy: jax.Array, t: jax.Array) -> jax.Array:
-    """(K, M) distance (m) beyond each mover's collision radius of points xy (K, 2) at times t (K,) s."""
-    at = movers[None, :, :2] + t[:, None, None] * movers[None, :, 2:4]
-    d2 = jnp.sum((xy[:, None] - at) ** 2, -1)
-    return jnp.sqrt(d2 + _EPS) - movers[None, :, 4]
-
-
 def dynamic_cost(q: jax.Array, rows: jax.Array, dt: jax.Array, movers: jax.Array, margin: float) -> jax.Array:
     """Sum over control points i of ``rows`` and movers of max(0, margin - gap)^3 (m^3), where gap is the
     xy distance beyond the collision radius between q_i and the mover's predicted position at q_i's knot
@@ -240,13 +232,6 @@ def dynamic_cost(q: jax.Array, rows: jax.Array, dt: jax.Array, movers: jax.Array
     t = (jnp.arange(q.shape[0]) - 1.0) * dt
     gap = mover_gaps(movers, q[:, :2], t)
     return jnp.sum(jnp.where(rows[:, None], jnp.maximum(margin - gap, 0.0) ** 3, 0.0))
-
-
-def dynamic_hits(movers: jax.Array | None, pos: jax.Array, t: jax.Array) -> jax.Array:
-    """(K,) whether curve samples pos (K, 3) at times t (K,) s lie inside a mover's collision radius."""
-    if movers is None:
-        return jnp.zeros(t.shape, bool)
-    return jnp.any(mover_gaps(movers, pos[:, :2], t) < 0.0, axis=1)
 
 
 def cost_terms(x, problem: Problem, ground, cfg: OptimizerConfig, term: CollisionTerm, data, m: OccupancyMap, refine):

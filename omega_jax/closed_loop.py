@@ -8,13 +8,14 @@ axis W). Each tick (``sensor_steps`` physics steps, 0.1 s by default, the LiDAR'
 2. perceive, every ``perception_every`` ticks when enabled: the whole cloud in the network's grid
    (:mod:`omega_jax.perception`), predicted obstacles fused by ``local_map.mark_predicted``;
 3. replan, every ``replan_every`` ticks and whenever the next ``safety_time`` seconds of the current trajectory
-   cross the inflated map: AGR-Planner or the ESDF baseline from the robot's state to a local target
+   cross the inflated map (or its next ``mover_safety_time`` seconds a mover's prediction): AGR-Planner or the ESDF baseline from the robot's state to a local target
    ``horizon`` metres toward the goal (moved to a free spot when that is occupied); a robot inside the inflated
    map (it may graze the inflation while tracking) plans from the nearest free point instead; a failed plan
    keeps the old trajectory, or stops the robot if the old one is unsafe (where it is, or at the free point it
    planned from); movers the scan saw are tracked: they stay out of the local map (step 1), block the
-   planner's map along their next ``mover_horizon`` seconds of constant-velocity motion, and the planner's
-   back end and the safety check keep clear of their predicted positions in time;
+   planner's map along their next ``mover_horizon`` seconds of constant-velocity motion, and the planner (its
+   kinodynamic search and back end), the safety check and the choice of the local target keep clear of their
+   predicted positions in time;
 4. ``sensor_steps`` steps of control and physics (:func:`omega_jax.sim.step`) tracking the trajectory;
 5. scoring: success (within ``goal_radius`` of the goal), collision, numerical failure (non-finite physics) or
    timeout; a world with an outcome is frozen, so its energy, path length and air time stop there.
@@ -45,6 +46,7 @@ from jax.sharding import PartitionSpec
 
 from omega_jax import bspline_optimizer, control, kinodynamic_astar, local_map, occupancy_map, perception, planner
 from omega_jax import parallel, planner_esdf, raycast, sim, sim_export, worlds
+from omega_jax.movers import dynamic_hits, mover_gaps
 
 OUTCOMES = ("running", "success", "collision", "timeout", "numerical")
 RUNNING, SUCCESS, COLLISION, TIMEOUT, NUMERICAL = range(len(OUTCOMES))
@@ -66,7 +68,10 @@ MAP = local_map.MapConfig(shape=(64, 64, 32), resolution=0.1, z_min=0.0, max_ran
 # limit (kappa_max 100 1/m, a 1 cm radius): the robot yaws on the spot, and the standalone planner's 1 1/m made
 # the back end swing wide loops around the search path's corners into the walls (of 246 planner calls recorded
 # in 8 static worlds, 41 % did not converge, 25 % without the limit; the loop's successes went from 2 to 5 of 8).
+# The search ignores the movers (mover_time 0): tested in time, they raised the planner's successes on recorded
+# dynamic calls by 5 %, but not the loop's (13 and 14 of 32 dynamic trials against 17 and 14 without, BENCHMARKS.md).
 PLANNER = planner.PlannerConfig(robot_radius=0.35, max_inflation_voxels=4, init_from_guide=True, kappa_max=100.0,
+                                astar=kinodynamic_astar.KinoAstarConfig(mover_time=0.0),
                                 solver=bspline_optimizer.OptimizerConfig(check_fraction=2.0 / 3.0))
 
 
@@ -81,7 +86,11 @@ class LoopConfig:
     robot are dropped (the robot stands there, and a prediction on it would block every plan's start; 0.9 m
     covers the 4-voxel inflation cube's diagonal). obstacle_threshold: a voxel is a predicted obstacle when the
     network's softmax mass on the obstacle classes reaches this (None: when its arg-max class is one).
-    target_clearance: a local target (other than the goal itself) needs this much free space (m) around it.
+    target_clearance: a local target (other than the goal itself) needs this much free space (m) around it;
+    target_mover_time: and, with predicted movers, no mover within that much for this many seconds (0: movers
+    are not considered). safety_time / mover_safety_time: how far ahead (s) the current trajectory is checked
+    against the map / the predicted movers (2 s for movers: they close in at up to 1 m/s, and a longer map
+    check cost `static` successes, 26 of 32 against 31).
     escape_radius: a robot inside the inflated map plans from the nearest free point up to this far (m), at rest;
     0 = never (the planner then reports START_IN_OBSTACLE, and the robot stays until the map changes).
     track_movers: movers the LiDAR saw this tick are tracked (off: movers are only what the map holds). The
@@ -113,11 +122,13 @@ class LoopConfig:
     goal_radius: float = 0.5
     time_limit: float = 40.0
     safety_time: float = 1.0
+    mover_safety_time: float = 2.0
     safety_samples: int = 12
     ground_cut: float = 0.05
     self_clear: float = 0.9
     obstacle_threshold: float | None = None
     target_clearance: float = 0.2
+    target_mover_time: float = 3.0
     escape_radius: float = 0.8
     track_movers: bool = True
     mover_horizon: float = 0.0
@@ -134,12 +145,12 @@ class LoopConfig:
         for name in ("sensor_steps", "perception_every", "replan_every", "safety_samples", "chunk_ticks", "max_movers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("target_clearance", "escape_radius", "mover_horizon", "evade_time"):
+        for name in ("target_clearance", "target_mover_time", "escape_radius", "mover_horizon", "evade_time"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.plan_batch < 0:
             raise ValueError(f"plan_batch must be >= 0 (0 = all worlds at once), got {self.plan_batch}")
-        for name in ("horizon", "goal_radius", "time_limit", "safety_time"):
+        for name in ("horizon", "goal_radius", "time_limit", "safety_time", "mover_safety_time"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         reach = self.horizon + self.planner.robot_radius
@@ -282,11 +293,13 @@ def _inflated(cfg: LoopConfig, occupancy: jax.Array, origin: jax.Array) -> occup
 
 
 def local_target(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array, goal: jax.Array,
-                 skip: jax.Array) -> jax.Array:
+                 skip: jax.Array, movers: jax.Array | None = None) -> jax.Array:
     """(3,) the planner's goal: the goal when within ``horizon``, else the point ``horizon`` toward it on the
     ground; if that is occupied, a free candidate nearer, beside it or above it (ground first). ``skip`` (int)
     passes over that many free candidates (modulo their number): after failed plans the next attempt aims
-    elsewhere, as EGO-Planner's random waypoint after failures does."""
+    elsewhere, as EGO-Planner's random waypoint after failures does. With ``movers`` (``planner.plan``'s (M, 5)),
+    free also means no mover comes within ``target_clearance`` of the point in the next ``target_mover_time``
+    seconds (each plan ends at rest there), when any candidate is so free."""
     d = (goal - pos)[:2]
     dist = jnp.linalg.norm(d)
     ahead = d / jnp.maximum(dist, 1e-6)
@@ -307,6 +320,11 @@ def local_target(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array
     ring = cfg.target_clearance * jnp.array([[0.0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]])
     ok = ~jnp.any(occupancy_map.is_occupied(om, cand[:, None] + ring), axis=1)
     ok = ok.at[0].set(~occupancy_map.is_occupied(om, cand[0]) & (dist <= cfg.horizon))
+    if movers is not None and cfg.target_mover_time > 0:
+        ts = jnp.linspace(0.0, cfg.target_mover_time, 7)
+        gaps = jax.vmap(lambda t: mover_gaps(movers, cand[:, :2], jnp.full(cand.shape[0], t)))(ts)
+        clear = ok & (jnp.min(gaps, axis=(0, 2)) >= cfg.target_clearance)
+        ok = jnp.where(jnp.any(clear), clear, ok)
     rank = jnp.cumsum(ok) - 1  # index of each free candidate among the free ones
     pick = ok & (rank == skip % jnp.maximum(jnp.sum(ok), 1))
     return jnp.where(jnp.any(ok), cand[jnp.argmax(pick)], cand[1])
@@ -340,7 +358,7 @@ def evade_point(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array,
     every point is as good, and the nearest wins). Standing where a mover is about to pass gets the robot hit."""
     cand, r, _ = _around(pos, cfg.escape_radius * jnp.arange(5) / 4)
     ts = jnp.linspace(0.0, cfg.evade_time, 9)
-    gaps = jax.vmap(lambda t: bspline_optimizer.mover_gaps(movers, cand[:, :2], jnp.full(r.shape, t)))(ts)
+    gaps = jax.vmap(lambda t: mover_gaps(movers, cand[:, :2], jnp.full(r.shape, t)))(ts)
     least = jnp.minimum(jnp.min(gaps, axis=(0, 2)), 0.5)
     score = jnp.where(occupancy_map.is_occupied(om, cand) & (r > 0), -jnp.inf, least - 1e-3 * r)
     return cand[jnp.argmax(score)]
@@ -348,12 +366,21 @@ def evade_point(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array,
 
 def trajectory_unsafe(cfg: LoopConfig, om: occupancy_map.OccupancyMap, spline: control.Spline, t: jax.Array,
                       movers: jax.Array | None = None) -> jax.Array:
-    """Whether the next ``safety_time`` seconds of ``spline`` (at spline time t) cross the inflated map, or come
-    within the collision radius of a mover (``planner.plan``'s movers (M, 5) at spline time t) predicted then."""
-    ahead = jnp.linspace(0.0, cfg.safety_time, cfg.safety_samples)
-    pos = jax.vmap(lambda u: control.reference_at(spline, u).pos)(t + ahead)
-    pos = pos.at[:, 2].set(jnp.maximum(pos[:, 2], occupancy_map.floor_height(om)))
-    return jnp.any(occupancy_map.is_occupied(om, pos) | bspline_optimizer.dynamic_hits(movers, pos, ahead))
+    """Whether the next ``safety_time`` seconds of ``spline`` (at spline time t) cross the inflated map, or its
+    next ``mover_safety_time`` seconds come within the collision radius of a mover (``planner.plan``'s movers
+    (M, 5) at spline time t) predicted then."""
+
+    def ahead(horizon):
+        dt = jnp.linspace(0.0, horizon, cfg.safety_samples)
+        pos = jax.vmap(lambda u: control.reference_at(spline, u).pos)(t + dt)
+        return pos.at[:, 2].set(jnp.maximum(pos[:, 2], occupancy_map.floor_height(om))), dt
+
+    pos, _ = ahead(cfg.safety_time)
+    unsafe = jnp.any(occupancy_map.is_occupied(om, pos))
+    if movers is None:
+        return unsafe
+    pos, dt = ahead(cfg.mover_safety_time)
+    return unsafe | jnp.any(dynamic_hits(movers, pos, dt))
 
 
 def _plan(cfg: LoopConfig, problem: PlanProblem) -> planner.PlanResult:
@@ -445,7 +472,7 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
     start = escape_start(cfg, om, pos, motion.goal)
     escaped = jnp.any(start != pos)
     vel, acc = jnp.where(escaped, 0.0, vel), jnp.where(escaped, 0.0, acc)
-    problem = PlanProblem(occ, origin, start, vel, acc, local_target(cfg, om, start, motion.goal, ws.failure_streak),
+    problem = PlanProblem(occ, origin, start, vel, acc, local_target(cfg, om, start, motion.goal, ws.failure_streak, predicted),
                           predicted)
     plan = functools.partial(_plan, cfg)
     blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(plan, problem))

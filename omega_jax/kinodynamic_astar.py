@@ -17,6 +17,11 @@ of f over open nodes, lowest index on ties) and all children are expanded at onc
 one voxel the lowest f wins (lowest input index on ties); a winner creates a node, or re-parents an
 open node when its g is lower, and is dropped on a closed voxel. Near the goal a one-shot OBVP to
 the goal is tried (samples checked in the map); the search ends when it is collision-free.
+
+Moving obstacles (optional, :mod:`omega_jax.movers`): every node keeps its time (tau per primitive), and a
+primitive's or the shot's samples are also tested against the movers' predicted positions at their own
+times, ``mover_margin`` beyond the collision radius (Fast-Planner's dynamic mode, without its time
+index in the hash: a voxel reached once is closed for later arrivals, when a mover may have left it).
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from omega_jax.movers import dynamic_hits
 from omega_jax.occupancy_map import OccupancyMap, floor_height, is_occupied
 
 __all__ = [
@@ -71,6 +77,13 @@ class KinoAstarConfig:
     guide_samples: int = 64
     heuristic_grid: int = 32
     newton_steps: int = 3
+    mover_margin: float = 0.1
+    """the search keeps this far (m) beyond a mover's collision radius (the back end then pushes it further)"""
+    mover_time: float = 3.0
+    """movers are tested up to this time (s) after the start (0: the search ignores them). On 491 planner calls recorded in 16 dynamic worlds
+    of the closed loop, the planner succeeded 307 times with a mover-blind search, 305 / 309 / 323 with movers
+    tested for 0.8 / 1.5 / 3 s (a cost per second near a mover instead of a hard test: no better, and its
+    guide went through the movers)"""
 
 
 @flax.struct.dataclass
@@ -143,6 +156,7 @@ def _shot(p0, v0, p1, v1, t, s):
 class _Search:
     pos: jax.Array  # (M, 3)
     vel: jax.Array  # (M, 3)
+    time: jax.Array  # (M,) s since the start
     g: jax.Array  # (M,)
     f: jax.Array  # (M,)
     parent: jax.Array  # (M,) int32
@@ -173,21 +187,25 @@ def _airborne(m: OccupancyMap, cfg: KinoAstarConfig, p: jax.Array) -> jax.Array:
     return p[..., 2] - floor_height(m) > cfg.ground_judge
 
 
-def _try_shot(m, cfg, p, v, goal, ground):
-    """One-shot OBVP from (p, v) to (goal, 0): (collision-free, cost, duration, airborne)."""
+def _mover_hits(cfg: KinoAstarConfig, movers, pts: jax.Array, t: jax.Array) -> jax.Array:
+    return dynamic_hits(movers, pts, t, cfg.mover_margin) & (t <= cfg.mover_time)
+
+
+def _try_shot(m, cfg, p, v, t0, goal, ground, movers):
+    """One-shot OBVP from (p, v) at time t0 (s) to (goal, 0): (collision-free, cost, duration, airborne)."""
     zero = jnp.zeros(3, p.dtype)
     j, t = obvp_heuristic(goal - p, v, zero, cfg)
     s = jnp.arange(1, cfg.shot_samples + 1) * (t / cfg.shot_samples)
     pts = _shot(p, v, goal, zero, t, s)
     pts = pts.at[:, 2].set(jnp.maximum(pts[:, 2], ground))
-    free = ~jnp.any(is_occupied(m, pts))
+    free = ~jnp.any(is_occupied(m, pts) | _mover_hits(cfg, movers, pts, t0 + s))
     air = jnp.any(_airborne(m, cfg, pts))
     climb = jnp.maximum(goal[2] - p[2], 0.0)
     cost = j + cfg.w_air * t * air + cfg.w_climb * climb
     return free, cost, t, air
 
 
-def _expand(m: OccupancyMap, cfg: KinoAstarConfig, goal, st: _Search, cur):
+def _expand(m: OccupancyMap, cfg: KinoAstarConfig, goal, movers, st: _Search, cur):
     """Children of node ``cur``: positions, velocities, g, f, air flags and validity (I,...)."""
     inputs = jnp.asarray(input_set(cfg))
     ground = floor_height(m)
@@ -203,6 +221,8 @@ def _expand(m: OccupancyMap, cfg: KinoAstarConfig, goal, st: _Search, cur):
     child_v = child_v.at[:, 2].set(jnp.where(lands, 0.0, child_v[:, 2]))
     air = jnp.any(_airborne(m, cfg, pts), axis=0)
     valid = ~jnp.any(is_occupied(m, pts), axis=0)
+    times = jnp.broadcast_to((st.time[cur] + frac)[:, None], pts.shape[:2])
+    valid &= ~jnp.any(_mover_hits(cfg, movers, pts.reshape(-1, 3), times.reshape(-1)).reshape(pts.shape[:2]), axis=0)
     valid &= jnp.all(jnp.abs(child_v) <= cfg.v_max + 1e-4, axis=-1)
     valid &= ~(on_ground & (inputs[:, 2] < 0))
     valid &= _key(m, cfg, child_p) != _key(m, cfg, p)
@@ -239,6 +259,7 @@ def _insert_children(m, cfg, st: _Search, cur, children) -> _Search:
     return st.replace(
         pos=put(st.pos, child_p),
         vel=put(st.vel, child_v),
+        time=put(st.time, jnp.full(n_in, st.time[cur] + cfg.tau)),
         g=put(st.g, g),
         f=put(st.f, f),
         parent=put(st.parent, jnp.full(n_in, cur, jnp.int32)),
@@ -250,7 +271,7 @@ def _insert_children(m, cfg, st: _Search, cur, children) -> _Search:
     )
 
 
-def _search_step(m, cfg, goal, st: _Search) -> _Search:
+def _search_step(m, cfg, goal, movers, st: _Search) -> _Search:
     open_f = jnp.where(st.state == _OPEN, st.f, jnp.inf)
     cur = jnp.argmin(open_f).astype(jnp.int32)
     has_open = open_f[cur] < jnp.inf
@@ -258,10 +279,11 @@ def _search_step(m, cfg, goal, st: _Search) -> _Search:
     near = has_open & jnp.all(jnp.abs(p - goal) <= cfg.near_end, axis=-1)
     # The shot is only tried near the goal; a single (unbatched) search then skips its cost elsewhere.
     no_shot = (jnp.array(False), jnp.float32(0.0), jnp.float32(0.0), jnp.array(False))
-    free, shot_cost, shot_t, shot_air = jax.lax.cond(near, lambda: _try_shot(m, cfg, p, st.vel[cur], goal, floor_height(m)), lambda: no_shot)
+    free, shot_cost, shot_t, shot_air = jax.lax.cond(near, lambda: _try_shot(m, cfg, p, st.vel[cur], st.time[cur], goal, floor_height(m), movers),
+                                                   lambda: no_shot)
     reached = near & free
     closed = st.replace(state=st.state.at[cur].set(_CLOSED), expansions=st.expansions + 1)
-    expanded = _insert_children(m, cfg, closed, cur, _expand(m, cfg, goal, closed, cur))
+    expanded = _insert_children(m, cfg, closed, cur, _expand(m, cfg, goal, movers, closed, cur))
     done = st.replace(
         status=jnp.where(has_open, REACHED, NO_PATH), goal_node=cur, shot_time=shot_t, shot_cost=shot_cost, shot_air=shot_air
     )
@@ -277,6 +299,7 @@ def _initial_search(m, cfg, start_p, start_v, goal) -> _Search:
     return _Search(
         pos=zeros3.at[0].set(start_p),
         vel=zeros3.at[0].set(start_v),
+        time=jnp.zeros(cap, jnp.float32),
         g=jnp.zeros(cap, jnp.float32),
         f=jnp.full(cap, jnp.inf, jnp.float32).at[0].set(cfg.lambda_heu * cfg.tie_breaker * h0),
         parent=jnp.full(cap, -1, jnp.int32),
@@ -325,10 +348,12 @@ def _sample_path(m, cfg, st: _Search, goal):
     return samples, total, air_time, too_long
 
 
-def kinodynamic_astar(m: OccupancyMap, start_pos, start_vel, goal, cfg: KinoAstarConfig) -> KinoPath:
+def kinodynamic_astar(m: OccupancyMap, start_pos, start_vel, goal, cfg: KinoAstarConfig,
+                      movers: jax.Array | None = None) -> KinoPath:
     """Search from (start_pos (3,) m, start_vel (3,) m/s) to goal (3,) m at rest. jit/vmap-able.
 
-    A start within ground_judge of the floor is snapped onto it with v_z = 0.
+    A start within ground_judge of the floor is snapped onto it with v_z = 0. ``movers`` (M, 5) or None: moving
+    obstacles at the start time (:mod:`omega_jax.movers`), avoided in time.
     """
     ground = floor_height(m)
     start_on_ground = start_pos[2] - ground <= cfg.ground_judge
@@ -339,7 +364,7 @@ def kinodynamic_astar(m: OccupancyMap, start_pos, start_vel, goal, cfg: KinoAsta
     def cond(st):
         return (st.status == RUNNING) & (st.expansions < cfg.max_expansions)
 
-    st = jax.lax.while_loop(cond, lambda s: _search_step(m, cfg, goal, s), st0)
+    st = jax.lax.while_loop(cond, lambda s: _search_step(m, cfg, goal, movers, s), st0)
     samples, total, air_time, too_long = _sample_path(m, cfg, st, goal)
     ok = (st.status == REACHED) & ~too_long
     cost = st.g[st.goal_node] + st.shot_cost

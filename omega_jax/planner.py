@@ -309,8 +309,8 @@ def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, 
     start_vel = jnp.where(ok0, start_vel, 0.0)
     start_acc = jnp.where(ok0, start_acc, 0.0)
 
-    path = kinodynamic_astar(m, start_pos, start_vel, goal, cfg.search)
     movers = None if movers is None else jnp.asarray(movers, jnp.float32)
+    path = kinodynamic_astar(m, start_pos, start_vel, goal, cfg.search, movers)
 
     def attempt(q0, mask, dt):
         return _optimize_candidates(term, m, q0, mask, dt, goal, path, start_vel, start_acc, cfg, movers)
@@ -387,7 +387,7 @@ def plan(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal, c
     start_pos, start_vel, start_acc, goal (3,) in m, m/s, m/s^2. ``config`` is static under jit.
     movers (M, 5) or None: moving obstacles predicted at constant velocity (x, y m at the start time, vx, vy
     m/s, collision radius m: theirs plus the robot's); the back end keeps the curve clear of them in time
-    (``bspline_optimizer.dynamic_cost``) and its checks test them; the kinodynamic search does not see them.
+    (``bspline_optimizer.dynamic_cost``) and its checks test them; the kinodynamic search avoids them in time.
     """
     m = make_map(occupancy, origin, resolution, config.robot_radius, config.max_inflation_voxels)
     start_pos, start_vel, start_acc, goal = (jnp.asarray(a, jnp.float32) for a in (start_pos, start_vel, start_acc, goal))

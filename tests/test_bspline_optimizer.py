@@ -12,7 +12,6 @@ from omega_jax.bspline_optimizer import (
     cost_terms,
     curvature_cost,
     dynamic_cost,
-    dynamic_hits,
     feasibility_cost,
     fitness_cost,
     smoothness_cost,
@@ -90,19 +89,6 @@ def test_dynamic_cost_gradient_and_value():
                 expected += max(0.5 - gap, 0.0) ** 3
         assert expected > 0
         np.testing.assert_allclose(float(dynamic_cost(q, rows, dt, movers, 0.5)), expected, rtol=1e-6)
-
-
-def test_dynamic_hits_brute_force():
-    rng = np.random.default_rng(4)
-    pos = rng.uniform(-2, 2, size=(200, 3))
-    t = rng.uniform(0, 3, size=200)
-    movers = np.concatenate([rng.uniform(-2, 2, (4, 2)), rng.normal(scale=0.5, size=(4, 2)), np.full((4, 1), 0.7)], 1)
-    hits = np.asarray(dynamic_hits(jnp.asarray(movers, jnp.float32), jnp.asarray(pos, jnp.float32), jnp.asarray(t, jnp.float32)))
-    at = movers[None, :, :2] + t[:, None, None] * movers[None, :, 2:4]
-    expected = (np.linalg.norm(pos[:, None, :2] - at, axis=-1) < movers[None, :, 4]).any(1)
-    assert 10 < expected.sum() < 190
-    np.testing.assert_array_equal(hits, expected)
-    assert not np.asarray(dynamic_hits(None, jnp.asarray(pos), jnp.asarray(t))).any()
 
 
 def test_total_cost_finite_on_straight_and_degenerate_curves():

@@ -75,6 +75,8 @@ def test_config_errors():
         closed_loop.LoopConfig(target_clearance=-0.1)
     with pytest.raises(ValueError, match="escape_radius"):
         closed_loop.LoopConfig(escape_radius=-0.1)
+    with pytest.raises(ValueError, match="target_mover_time"):
+        closed_loop.LoopConfig(target_mover_time=-1.0)
 
 
 def test_local_target_keeps_its_clearance():
@@ -92,6 +94,26 @@ def test_local_target_keeps_its_clearance():
     np.testing.assert_allclose(np.asarray(target), [3.2 + 0.75 * cfg.horizon, 3.2, 0.1], atol=1e-5)
     ring = np.asarray(target) + cfg.target_clearance * np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]])
     assert not np.any(np.asarray(occupancy_map.is_occupied(om, jnp.asarray(ring, jnp.float32))))
+
+
+def test_local_target_keeps_clear_of_predicted_movers():
+    """A mover that crosses the straight-ahead target within target_mover_time moves the target to a candidate
+    it leaves clear (numpy check of the gaps over the window); without the movers, or with target_mover_time 0,
+    the target stays straight ahead."""
+    cfg = closed_loop.LoopConfig()
+    om = closed_loop._inflated(cfg, jnp.zeros(closed_loop.MAP.shape, bool), jnp.array([0.0, 0.0, 0.05]))
+    pos, goal = jnp.array([3.2, 3.2, 0.1]), jnp.array([13.2, 3.2, 0.1])
+    ahead = np.array([3.2 + cfg.horizon, 3.2, 0.1])
+    # 1 m beside the straight-ahead target, heading across it at 0.5 m/s; collision radius 0.65 m.
+    movers = np.array([[ahead[0], ahead[1] + 1.0, 0.0, -0.5, 0.65]], np.float32)
+    target = np.asarray(closed_loop.local_target(cfg, om, pos, goal, jnp.asarray(0), jnp.asarray(movers)))
+    assert np.linalg.norm(target - ahead) > 0.1
+    t = np.linspace(0.0, cfg.target_mover_time, 50)
+    at = movers[0, :2] + t[:, None] * movers[0, 2:4]
+    assert (np.linalg.norm(target[:2] - at, axis=1) - movers[0, 4]).min() >= cfg.target_clearance - 0.02
+    assert (np.linalg.norm(ahead[:2] - at, axis=1) - movers[0, 4]).min() < 0
+    for c, mv in ((cfg, None), (dataclasses.replace(cfg, target_mover_time=0.0), jnp.asarray(movers))):
+        np.testing.assert_allclose(np.asarray(closed_loop.local_target(c, om, pos, goal, jnp.asarray(0), mv)), ahead, atol=1e-5)
 
 
 def test_escape_start_leaves_the_inflation_by_the_nearest_way():
@@ -180,8 +202,8 @@ def test_seen_movers_needs_a_mover_return_on_it():
 
 
 def test_safety_check_sees_movers_in_time():
-    """A robot holding at the origin is unsafe when a seen mover's prediction reaches it within safety_time, not
-    when the same mover heads away or was not seen (planner_movers puts it out of reach)."""
+    """A robot holding at the origin is unsafe when a seen mover's prediction reaches it within mover_safety_time,
+    not when the same mover heads away or was not seen (planner_movers puts it out of reach)."""
     cfg = closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config("dynamic")))
     om = closed_loop._inflated(cfg, jnp.zeros(cfg.map.shape, bool), jnp.array([-3.2, -3.2, 0.05]))
     pos = jnp.array([0.0, 0.0, 0.1])
@@ -189,7 +211,7 @@ def test_safety_check_sees_movers_in_time():
     reach = cfg.sim.world.mover_radius + cfg.planner.robot_radius
     start = jnp.array([[reach + 0.5, 0.0]])  # 0.5 m beyond the collision radius
     for vel, seen, unsafe in (((-1.0, 0.0), True, True), ((1.0, 0.0), True, False), ((-1.0, 0.0), False, False),
-                              ((-0.3, 0.0), True, False)):  # the slow one closes only 0.3 m in safety_time
+                              ((-0.2, 0.0), True, False)):  # the slow one closes only 0.4 m in mover_safety_time
         movers = closed_loop.planner_movers(cfg, closed_loop.Movers(start, jnp.array([vel]), jnp.array([seen])), pos)
         np.testing.assert_allclose(np.asarray(movers[0, 4]), reach)
         assert bool(closed_loop.trajectory_unsafe(cfg, om, hold, jnp.asarray(0.0), movers)) == unsafe

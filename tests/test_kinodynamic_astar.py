@@ -1,5 +1,6 @@
 """Kinodynamic A*: the JAX search against a plain-Python heapq implementation of the same search."""
 
+import dataclasses
 import heapq
 
 import jax
@@ -27,8 +28,9 @@ def ref_obvp(dp, v0, v1, cfg):
     return costs[i], cands[i]
 
 
-def ref_search(occ, res, start, v_start, goal, cfg):
-    """The same search as omega_jax.kinodynamic_astar, written with a dict, lists and heapq (float64)."""
+def ref_search(occ, res, start, v_start, goal, cfg, movers=None):
+    """The same search as omega_jax.kinodynamic_astar, written with a dict, lists and heapq (float64); movers
+    (M, 5) are tested at each sample's time (node time + its offset) up to cfg.mover_time."""
     floor = 0.5 * res
     dims = np.array(occ.shape)
     hdims = -(-dims // cfg.hash_stride)
@@ -36,6 +38,12 @@ def ref_search(occ, res, start, v_start, goal, cfg):
     def occupied(p):
         idx = np.floor(p / res).astype(int)
         return bool(np.any(idx < 0) or np.any(idx >= dims) or occ[tuple(idx)])
+
+    def near_mover(p, t):
+        if movers is None or t > cfg.mover_time:
+            return False
+        at = movers[:, :2] + t * movers[:, 2:4]
+        return bool(np.any(np.linalg.norm(p[:2] - at, axis=1) - movers[:, 4] < cfg.mover_margin))
 
     def key(p):
         i = np.clip(np.floor(p / (res * cfg.hash_stride)).astype(int), 0, hdims - 1)
@@ -48,7 +56,7 @@ def ref_search(occ, res, start, v_start, goal, cfg):
     v_start = v_start.copy()
     if start[2] - floor <= cfg.ground_judge:
         start[2], v_start[2] = floor, 0.0
-    nodes = [dict(p=start, v=v_start, g=0.0, f=h(start, v_start), state="open")]
+    nodes = [dict(p=start, v=v_start, t=0.0, g=0.0, f=h(start, v_start), state="open")]
     table = {key(start): 0}
     heap = [(nodes[0]["f"], 0)]
     inputs = input_set(cfg).astype(np.float64)
@@ -68,7 +76,7 @@ def ref_search(occ, res, start, v_start, goal, cfg):
             ss = np.arange(1, cfg.shot_samples + 1) * t / cfg.shot_samples
             pts = a * ss[:, None] ** 3 + b * ss[:, None] ** 2 + n["v"] * ss[:, None] + n["p"]
             pts[:, 2] = np.maximum(pts[:, 2], floor)
-            if not any(occupied(q) for q in pts):
+            if not any(occupied(q) or near_mover(q, n["t"] + sq) for q, sq in zip(pts, ss)):
                 air = np.any(pts[:, 2] - floor > cfg.ground_judge)
                 return REACHED, n["g"] + j + cfg.w_air * t * air + cfg.w_climb * max(goal[2] - n["p"][2], 0.0)
         n["state"] = "closed"
@@ -81,7 +89,7 @@ def ref_search(occ, res, start, v_start, goal, cfg):
             p, v = pts[-1].copy(), n["v"] + u * cfg.tau
             if p[2] - floor <= cfg.ground_judge and not on_ground:
                 p[2], v[2] = floor, 0.0
-            if any(occupied(q) for q in pts) or np.any(np.abs(v) > cfg.v_max + 1e-4):
+            if any(occupied(q) or near_mover(q, n["t"] + fq) for q, fq in zip(pts, fracs)) or np.any(np.abs(v) > cfg.v_max + 1e-4):
                 continue
             if (on_ground and u[2] < 0) or key(p) == key(n["p"]):
                 continue
@@ -100,10 +108,10 @@ def ref_search(occ, res, start, v_start, goal, cfg):
             e = table.get(k)
             if e is None:
                 table[k] = len(nodes)
-                nodes.append(dict(p=p, v=v, g=g, f=f, state="open"))
+                nodes.append(dict(p=p, v=v, t=n["t"] + cfg.tau, g=g, f=f, state="open"))
                 heapq.heappush(heap, (f, table[k]))
             elif nodes[e]["state"] == "open" and g < nodes[e]["g"]:
-                nodes[e].update(p=p, v=v, g=g, f=f)
+                nodes[e].update(p=p, v=v, t=n["t"] + cfg.tau, g=g, f=f)
                 heapq.heappush(heap, (f, e))
     return NO_PATH, np.inf
 
@@ -173,3 +181,31 @@ def test_walled_off_goal_reports_no_path(search):
     assert int(out.status) == NO_PATH
     assert ref_search(occ_infl, 0.1, s, np.zeros(3), g, CFG)[0] == NO_PATH
     assert np.all(np.isfinite(np.asarray(out.samples)))
+
+
+def test_movers_match_reference_and_are_avoided_in_time():
+    """Movers crossing the way between start and goal: the search with them matches the reference search's
+    outcome and cost, and its path keeps mover_margin beyond every mover's radius at each sample's time (up to
+    mover_time); the mover-blind search's path comes within a mover's radius."""
+    occ = np.zeros(SHAPE, bool)
+    m, occ_infl = _inflated(occ)
+    s, g = np.array([0.55, 2.05, 0.05]), np.array([3.45, 2.05, 0.05])
+    # Three movers sweeping across y = 2.05 at 0.4-0.8 m/s, reaching the straight line as the robot does.
+    movers = np.array([[1.3, 0.9, 0.0, 0.8, 0.5], [2.0, 3.0, 0.0, -0.6, 0.5], [2.8, 1.0, 0.1, 0.4, 0.5]])
+    cfg = dataclasses.replace(CFG, mover_time=10.0)
+    run = jax.jit(lambda mv: kinodynamic_astar(m, jnp.asarray(s, jnp.float32), jnp.zeros(3), jnp.asarray(g, jnp.float32), cfg, mv))
+    blind = kinodynamic_astar(m, jnp.asarray(s, jnp.float32), jnp.zeros(3), jnp.asarray(g, jnp.float32), cfg)
+    out = run(jnp.asarray(movers, jnp.float32))
+    status, cost = ref_search(occ_infl, 0.1, s, np.zeros(3), g, cfg, movers)
+    assert int(out.status) == status == REACHED
+    assert float(out.cost) == pytest.approx(cost, rel=0.01)
+    assert float(out.cost) > float(blind.cost)
+
+    def least_gap(path):
+        t = np.linspace(0.0, 1.0, path.samples.shape[0]) * float(path.duration)
+        at = movers[None, :, :2] + t[:, None, None] * movers[None, :, 2:4]
+        return (np.linalg.norm(np.asarray(path.samples)[:, None, :2] - at, axis=-1) - movers[None, :, 4]).min()
+
+    assert least_gap(blind) < 0.0
+    # The guide samples lie between the checked ones; between checks a primitive bends by at most a few cm.
+    assert least_gap(out) > cfg.mover_margin - 0.05
