@@ -32,8 +32,8 @@ import jax.numpy as jnp
 import optax
 
 from omega_jax.bspline import derivative_control_points, evaluate_bspline, num_valid, retime_bspline
-from omega_jax.occupancy_map import OccupancyMap, floor_height, is_occupied
 from omega_jax.movers import dynamic_hits, mover_gaps
+from omega_jax.occupancy_map import OccupancyMap, floor_height, is_occupied
 
 __all__ = [
     "CollisionTerm",

@@ -8,14 +8,14 @@ axis W). Each tick (``sensor_steps`` physics steps, 0.1 s by default, the LiDAR'
 2. perceive, every ``perception_every`` ticks when enabled: the whole cloud in the network's grid
    (:mod:`omega_jax.perception`), predicted obstacles fused by ``local_map.mark_predicted``;
 3. replan, every ``replan_every`` ticks and whenever the next ``safety_time`` seconds of the current trajectory
-   cross the inflated map (or its next ``mover_safety_time`` seconds a mover's prediction): AGR-Planner or the ESDF baseline from the robot's state to a local target
-   ``horizon`` metres toward the goal (moved to a free spot when that is occupied); a robot inside the inflated
-   map (it may graze the inflation while tracking) plans from the nearest free point instead; a failed plan
-   keeps the old trajectory, or stops the robot if the old one is unsafe (where it is, or at the free point it
-   planned from); movers the scan saw are tracked: they stay out of the local map (step 1), block the
-   planner's map along their next ``mover_horizon`` seconds of constant-velocity motion, and the planner (its
-   kinodynamic search and back end), the safety check and the choice of the local target keep clear of their
-   predicted positions in time;
+   cross the inflated map (or its next ``mover_safety_time`` seconds a mover's prediction): AGR-Planner or the
+   ESDF baseline from the robot's state to a local target ``horizon`` metres toward the goal (moved to a free
+   spot when that is occupied); a robot inside the inflated map (it may graze the inflation while tracking)
+   plans from the nearest free point instead; a failed plan keeps the old trajectory, or stops the robot if the
+   old one is unsafe (where it is, or at the free point it planned from); movers the scan saw are tracked: they
+   stay out of the local map (step 1), block the planner's map along their next ``mover_horizon`` seconds of
+   constant-velocity motion, and the planner's back end, the safety check and the choice of the local target
+   keep clear of their predicted positions in time;
 4. ``sensor_steps`` steps of control and physics (:func:`omega_jax.sim.step`) tracking the trajectory;
 5. scoring: success (within ``goal_radius`` of the goal), collision, numerical failure (non-finite physics) or
    timeout; a world with an outcome is frozen, so its energy, path length and air time stop there.
@@ -472,8 +472,8 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
     start = escape_start(cfg, om, pos, motion.goal)
     escaped = jnp.any(start != pos)
     vel, acc = jnp.where(escaped, 0.0, vel), jnp.where(escaped, 0.0, acc)
-    problem = PlanProblem(occ, origin, start, vel, acc, local_target(cfg, om, start, motion.goal, ws.failure_streak, predicted),
-                          predicted)
+    target = local_target(cfg, om, start, motion.goal, ws.failure_streak, predicted)
+    problem = PlanProblem(occ, origin, start, vel, acc, target, predicted)
     plan = functools.partial(_plan, cfg)
     blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(plan, problem))
     res = jax.lax.cond(need, plan, lambda _: blank, problem)

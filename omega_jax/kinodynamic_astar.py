@@ -80,10 +80,10 @@ class KinoAstarConfig:
     mover_margin: float = 0.1
     """the search keeps this far (m) beyond a mover's collision radius (the back end then pushes it further)"""
     mover_time: float = 3.0
-    """movers are tested up to this time (s) after the start (0: the search ignores them). On 491 planner calls recorded in 16 dynamic worlds
-    of the closed loop, the planner succeeded 307 times with a mover-blind search, 305 / 309 / 323 with movers
-    tested for 0.8 / 1.5 / 3 s (a cost per second near a mover instead of a hard test: no better, and its
-    guide went through the movers)"""
+    """movers are tested up to this time (s) after the start (0: the search ignores them). On 491 planner calls
+    recorded in 16 dynamic worlds of the closed loop, the planner succeeded 307 times with a mover-blind search,
+    305 / 309 / 323 with movers tested for 0.8 / 1.5 / 3 s (a cost per second near a mover instead of a hard
+    test: no better, and its guide went through the movers)"""
 
 
 @flax.struct.dataclass
@@ -279,8 +279,10 @@ def _search_step(m, cfg, goal, movers, st: _Search) -> _Search:
     near = has_open & jnp.all(jnp.abs(p - goal) <= cfg.near_end, axis=-1)
     # The shot is only tried near the goal; a single (unbatched) search then skips its cost elsewhere.
     no_shot = (jnp.array(False), jnp.float32(0.0), jnp.float32(0.0), jnp.array(False))
-    free, shot_cost, shot_t, shot_air = jax.lax.cond(near, lambda: _try_shot(m, cfg, p, st.vel[cur], st.time[cur], goal, floor_height(m), movers),
-                                                   lambda: no_shot)
+    def shot():
+        return _try_shot(m, cfg, p, st.vel[cur], st.time[cur], goal, floor_height(m), movers)
+
+    free, shot_cost, shot_t, shot_air = jax.lax.cond(near, shot, lambda: no_shot)
     reached = near & free
     closed = st.replace(state=st.state.at[cur].set(_CLOSED), expansions=st.expansions + 1)
     expanded = _insert_children(m, cfg, closed, cur, _expand(m, cfg, goal, movers, closed, cur))
