@@ -46,7 +46,7 @@ from jax.sharding import PartitionSpec
 
 from omega_jax import bspline_optimizer, control, kinodynamic_astar, local_map, occupancy_map, perception, planner
 from omega_jax import parallel, planner_esdf, raycast, sim, sim_export, worlds
-from omega_jax.movers import dynamic_hits, mover_gaps
+from omega_jax.movers import dynamic_hits, least_gaps
 
 OUTCOMES = ("running", "success", "collision", "timeout", "numerical")
 RUNNING, SUCCESS, COLLISION, TIMEOUT, NUMERICAL = range(len(OUTCOMES))
@@ -321,9 +321,7 @@ def local_target(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array
     ok = ~jnp.any(occupancy_map.is_occupied(om, cand[:, None] + ring), axis=1)
     ok = ok.at[0].set(~occupancy_map.is_occupied(om, cand[0]) & (dist <= cfg.horizon))
     if movers is not None and cfg.target_mover_time > 0:
-        ts = jnp.linspace(0.0, cfg.target_mover_time, 7)
-        gaps = jax.vmap(lambda t: mover_gaps(movers, cand[:, :2], jnp.full(cand.shape[0], t)))(ts)
-        clear = ok & (jnp.min(gaps, axis=(0, 2)) >= cfg.target_clearance)
+        clear = ok & (least_gaps(movers, cand[:, :2], cfg.target_mover_time, 7) >= cfg.target_clearance)
         ok = jnp.where(jnp.any(clear), clear, ok)
     rank = jnp.cumsum(ok) - 1  # index of each free candidate among the free ones
     pick = ok & (rank == skip % jnp.maximum(jnp.sum(ok), 1))
@@ -357,9 +355,7 @@ def evade_point(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array,
     (``planner.plan``'s (M, 5)) over the next ``evade_time`` s is largest, gaps counted up to 0.5 m (beyond that
     every point is as good, and the nearest wins). Standing where a mover is about to pass gets the robot hit."""
     cand, r, _ = _around(pos, cfg.escape_radius * jnp.arange(5) / 4)
-    ts = jnp.linspace(0.0, cfg.evade_time, 9)
-    gaps = jax.vmap(lambda t: mover_gaps(movers, cand[:, :2], jnp.full(r.shape, t)))(ts)
-    least = jnp.minimum(jnp.min(gaps, axis=(0, 2)), 0.5)
+    least = jnp.minimum(least_gaps(movers, cand[:, :2], cfg.evade_time, 9), 0.5)
     score = jnp.where(occupancy_map.is_occupied(om, cand) & (r > 0), -jnp.inf, least - 1e-3 * r)
     return cand[jnp.argmax(score)]
 

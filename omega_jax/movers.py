@@ -9,7 +9,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["dynamic_hits", "mover_gaps"]
+__all__ = ["dynamic_hits", "least_gaps", "mover_gaps"]
 
 _EPS = 1e-9
 
@@ -27,3 +27,11 @@ def dynamic_hits(movers: jax.Array | None, pos: jax.Array, t: jax.Array, margin:
     if movers is None:
         return jnp.zeros(t.shape, bool)
     return jnp.any(mover_gaps(movers, pos[:, :2], t) < margin, axis=1)
+
+
+def least_gaps(movers: jax.Array, xy: jax.Array, horizon: float, samples: int) -> jax.Array:
+    """(K,) the least gap (m, as :func:`mover_gaps`) of fixed points xy (K, 2) to any mover over ``samples``
+    uniform times in [0, horizon] s."""
+    ts = jnp.linspace(0.0, horizon, samples)
+    gaps = jax.vmap(lambda t: mover_gaps(movers, xy, jnp.full(xy.shape[0], t)))(ts)
+    return jnp.min(gaps, axis=(0, 2))

@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 
-from omega_jax.movers import dynamic_hits, mover_gaps
+from omega_jax.movers import dynamic_hits, least_gaps, mover_gaps
 
 
 def _case(seed=4):
@@ -31,3 +31,13 @@ def test_dynamic_hits_brute_force_with_and_without_margin():
         np.testing.assert_array_equal(np.asarray(dynamic_hits(*args, margin)), expected)
     assert (gaps < 0.3).any(1).sum() > (gaps < 0.0).any(1).sum()
     assert not np.asarray(dynamic_hits(None, jnp.asarray(pos), jnp.asarray(t))).any()
+
+
+def test_least_gaps_brute_force():
+    pos, _, movers, _ = _case()
+    t = np.linspace(0.0, 2.0, 9)
+    at = movers[None, :, :2] + t[:, None, None] * movers[None, :, 2:4]
+    expected = (np.linalg.norm(pos[:, None, None, :2] - at[None], axis=-1) - movers[None, None, :, 4]).min(axis=(1, 2))
+    got = least_gaps(jnp.asarray(movers, jnp.float32), jnp.asarray(pos[:, :2], jnp.float32), 2.0, 9)
+    np.testing.assert_allclose(np.asarray(got), expected, atol=1e-5)
+    assert (expected < 0).any() and (expected > 0).any()
