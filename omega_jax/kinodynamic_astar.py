@@ -191,12 +191,11 @@ def _mover_hits(cfg: KinoAstarConfig, movers, pts: jax.Array, t: jax.Array) -> j
     return dynamic_hits(movers, pts, t, cfg.mover_margin) & (t <= cfg.mover_time)
 
 
-def _try_shot(m, cfg, p, v, t0, goal, ground, movers):
-    """One-shot OBVP from (p, v) at time t0 (s) to (goal, 0): (collision-free, cost, duration, airborne)."""
-    zero = jnp.zeros(3, p.dtype)
-    j, t = obvp_heuristic(goal - p, v, zero, cfg)
+def _try_shot(m, cfg, p, v, t0, goal, goal_vel, ground, movers):
+    """One-shot OBVP from (p, v) at time t0 (s) to (goal, goal_vel): (collision-free, cost, duration, airborne)."""
+    j, t = obvp_heuristic(goal - p, v, goal_vel, cfg)
     s = jnp.arange(1, cfg.shot_samples + 1) * (t / cfg.shot_samples)
-    pts = _shot(p, v, goal, zero, t, s)
+    pts = _shot(p, v, goal, goal_vel, t, s)
     pts = pts.at[:, 2].set(jnp.maximum(pts[:, 2], ground))
     free = ~jnp.any(is_occupied(m, pts) | _mover_hits(cfg, movers, pts, t0 + s))
     air = jnp.any(_airborne(m, cfg, pts))
@@ -205,7 +204,7 @@ def _try_shot(m, cfg, p, v, t0, goal, ground, movers):
     return free, cost, t, air
 
 
-def _expand(m: OccupancyMap, cfg: KinoAstarConfig, goal, movers, st: _Search, cur):
+def _expand(m: OccupancyMap, cfg: KinoAstarConfig, goal, goal_vel, movers, st: _Search, cur):
     """Children of node ``cur``: positions, velocities, g, f, air flags and validity (I,...)."""
     inputs = jnp.asarray(input_set(cfg))
     ground = floor_height(m)
@@ -229,7 +228,7 @@ def _expand(m: OccupancyMap, cfg: KinoAstarConfig, goal, movers, st: _Search, cu
     edge = (jnp.sum(inputs**2, -1) + cfg.w_time) * tau + cfg.w_air * tau * air
     edge += cfg.w_climb * jnp.maximum(child_p[:, 2] - p[2], 0.0)
     g = st.g[cur] + edge
-    h = jax.vmap(lambda pp, vv: obvp_heuristic(goal - pp, vv, jnp.zeros(3, pp.dtype), cfg)[0])(child_p, child_v)
+    h = jax.vmap(lambda pp, vv: obvp_heuristic(goal - pp, vv, goal_vel, cfg)[0])(child_p, child_v)
     f = g + cfg.lambda_heu * cfg.tie_breaker * h
     return child_p, child_v, g, f, air, valid
 
@@ -271,7 +270,7 @@ def _insert_children(m, cfg, st: _Search, cur, children) -> _Search:
     )
 
 
-def _search_step(m, cfg, goal, movers, st: _Search) -> _Search:
+def _search_step(m, cfg, goal, goal_vel, movers, st: _Search) -> _Search:
     open_f = jnp.where(st.state == _OPEN, st.f, jnp.inf)
     cur = jnp.argmin(open_f).astype(jnp.int32)
     has_open = open_f[cur] < jnp.inf
@@ -280,22 +279,22 @@ def _search_step(m, cfg, goal, movers, st: _Search) -> _Search:
     # The shot is only tried near the goal; a single (unbatched) search then skips its cost elsewhere.
     no_shot = (jnp.array(False), jnp.float32(0.0), jnp.float32(0.0), jnp.array(False))
     def shot():
-        return _try_shot(m, cfg, p, st.vel[cur], st.time[cur], goal, floor_height(m), movers)
+        return _try_shot(m, cfg, p, st.vel[cur], st.time[cur], goal, goal_vel, floor_height(m), movers)
 
     free, shot_cost, shot_t, shot_air = jax.lax.cond(near, shot, lambda: no_shot)
     reached = near & free
     closed = st.replace(state=st.state.at[cur].set(_CLOSED), expansions=st.expansions + 1)
-    expanded = _insert_children(m, cfg, closed, cur, _expand(m, cfg, goal, movers, closed, cur))
+    expanded = _insert_children(m, cfg, closed, cur, _expand(m, cfg, goal, goal_vel, movers, closed, cur))
     done = st.replace(
         status=jnp.where(has_open, REACHED, NO_PATH), goal_node=cur, shot_time=shot_t, shot_cost=shot_cost, shot_air=shot_air
     )
     return jax.tree.map(lambda a, b: jnp.where(reached | ~has_open, a, b), done, expanded)
 
 
-def _initial_search(m, cfg, start_p, start_v, goal) -> _Search:
+def _initial_search(m, cfg, start_p, start_v, goal, goal_vel) -> _Search:
     cap = cfg.capacity
     dims, _ = _hash_geometry(m, cfg)
-    h0, _ = obvp_heuristic(goal - start_p, start_v, jnp.zeros(3, start_p.dtype), cfg)
+    h0, _ = obvp_heuristic(goal - start_p, start_v, goal_vel, cfg)
     zeros3 = jnp.zeros((cap, 3), jnp.float32)
     table = jnp.full(int(np.prod(dims)), -1, jnp.int32).at[_key(m, cfg, start_p)].set(0)
     return _Search(
@@ -318,7 +317,7 @@ def _initial_search(m, cfg, start_p, start_v, goal) -> _Search:
     )
 
 
-def _sample_path(m, cfg, st: _Search, goal):
+def _sample_path(m, cfg, st: _Search, goal, goal_vel):
     """Node chain goal_node -> root as a trajectory sampled at ``guide_samples`` uniform times."""
     length = cfg.path_capacity
 
@@ -343,7 +342,8 @@ def _sample_path(m, cfg, st: _Search, goal):
     on_prim = on_prim.at[:, 2].set(jnp.maximum(on_prim[:, 2], floor_height(m)))
     on_prim = jnp.where((local >= cfg.tau - 1e-6)[:, None], p1, on_prim)
     last = st.goal_node
-    on_shot = _shot(st.pos[last], st.vel[last], goal, jnp.zeros(3), jnp.maximum(st.shot_time, 1e-3), jnp.clip(times - t_nodes, 0.0))
+    on_shot = _shot(st.pos[last], st.vel[last], goal, goal_vel, jnp.maximum(st.shot_time, 1e-3),
+                    jnp.clip(times - t_nodes, 0.0))
     samples = jnp.where((times < t_nodes)[:, None], on_prim, on_shot)
     air_nodes = jnp.sum(jnp.where(jnp.arange(length) < n_nodes - 1, st.air[chain], False)) * cfg.tau
     air_time = air_nodes + st.shot_air * st.shot_time
@@ -351,23 +351,25 @@ def _sample_path(m, cfg, st: _Search, goal):
 
 
 def kinodynamic_astar(m: OccupancyMap, start_pos, start_vel, goal, cfg: KinoAstarConfig,
-                      movers: jax.Array | None = None) -> KinoPath:
-    """Search from (start_pos (3,) m, start_vel (3,) m/s) to goal (3,) m at rest. jit/vmap-able.
+                      movers: jax.Array | None = None, goal_vel: jax.Array | None = None) -> KinoPath:
+    """Search from (start_pos (3,) m, start_vel (3,) m/s) to goal (3,) m, arriving at ``goal_vel`` (3,) m/s
+    (None: at rest; Fast-Planner's end_vel, which the shot and the heuristic aim at). jit/vmap-able.
 
     A start within ground_judge of the floor is snapped onto it with v_z = 0. ``movers`` (M, 5) or None: moving
     obstacles at the start time (:mod:`omega_jax.movers`), avoided in time.
     """
+    goal_vel = jnp.zeros(3, jnp.float32) if goal_vel is None else jnp.asarray(goal_vel, jnp.float32)
     ground = floor_height(m)
     start_on_ground = start_pos[2] - ground <= cfg.ground_judge
     start_pos = start_pos.at[2].set(jnp.where(start_on_ground, ground, start_pos[2]))
     start_vel = start_vel.at[2].set(jnp.where(start_on_ground, 0.0, start_vel[2]))
-    st0 = _initial_search(m, cfg, start_pos, start_vel, goal)
+    st0 = _initial_search(m, cfg, start_pos, start_vel, goal, goal_vel)
 
     def cond(st):
         return (st.status == RUNNING) & (st.expansions < cfg.max_expansions)
 
-    st = jax.lax.while_loop(cond, lambda s: _search_step(m, cfg, goal, movers, s), st0)
-    samples, total, air_time, too_long = _sample_path(m, cfg, st, goal)
+    st = jax.lax.while_loop(cond, lambda s: _search_step(m, cfg, goal, goal_vel, movers, s), st0)
+    samples, total, air_time, too_long = _sample_path(m, cfg, st, goal, goal_vel)
     ok = (st.status == REACHED) & ~too_long
     cost = st.g[st.goal_node] + st.shot_cost
     return KinoPath(

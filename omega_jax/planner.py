@@ -200,35 +200,37 @@ def _num_samples(length: jax.Array, cfg: PlannerConfig) -> jax.Array:
     return jnp.clip(jnp.ceil(length / cfg.ctrl_spacing).astype(jnp.int32) + 1, 7, cfg.num_ctrl - 2)
 
 
-def _fit(samples_fn, duration, length, start_vel, start_acc, cfg: PlannerConfig):
+def _fit(samples_fn, duration, length, start_vel, start_acc, goal_vel, cfg: PlannerConfig):
     n_s = _num_samples(length, cfg)
     dt = duration / (n_s - 1)
     times = jnp.minimum(jnp.arange(cfg.num_ctrl - 2) * dt, duration)
     zero = jnp.zeros(3)
-    return (*fit_bspline(samples_fn(times), n_s, dt, jnp.stack([start_vel, zero, start_acc, zero])), dt)
+    return (*fit_bspline(samples_fn(times), n_s, dt, jnp.stack([start_vel, goal_vel, start_acc, zero])), dt)
 
 
-def initial_min_jerk(start_pos, start_vel, start_acc, goal, cfg: PlannerConfig):
-    """EGO's initial curve, ignoring obstacles: a quintic from (p, v, a) to (goal, 0, 0) whose duration
-    respects v_max and a_max for a rest-to-rest move, sampled about every ``ctrl_spacing`` and fitted.
-    Returns (control_points (N, 3), mask (N,), dt)."""
+def initial_min_jerk(start_pos, start_vel, start_acc, goal, cfg: PlannerConfig, goal_vel=None):
+    """EGO's initial curve, ignoring obstacles: a quintic from (p, v, a) to (goal, goal_vel, 0) (goal_vel None:
+    at rest) whose duration respects v_max and a_max for a rest-to-rest move, sampled about every
+    ``ctrl_spacing`` and fitted. Returns (control_points (N, 3), mask (N,), dt)."""
+    v1 = jnp.zeros(3) if goal_vel is None else goal_vel
     delta = goal - start_pos
     dist = jnp.sqrt(jnp.sum(delta**2) + 1e-12)
     t = jnp.maximum(jnp.maximum(1.875 * dist / cfg.v_max, jnp.sqrt(5.774 * dist / cfg.a_max)), 0.5)
     v0, a0 = start_vel, start_acc
-    c3 = (20 * delta - 12 * v0 * t - 3 * a0 * t**2) / (2 * t**3)
-    c4 = (-30 * delta + 16 * v0 * t + 3 * a0 * t**2) / (2 * t**4)
-    c5 = (12 * delta - 6 * v0 * t - a0 * t**2) / (2 * t**5)
+    c3 = (20 * delta - (8 * v1 + 12 * v0) * t - 3 * a0 * t**2) / (2 * t**3)
+    c4 = (-30 * delta + (14 * v1 + 16 * v0) * t + 3 * a0 * t**2) / (2 * t**4)
+    c5 = (12 * delta - 6 * (v1 + v0) * t - a0 * t**2) / (2 * t**5)
 
     def samples(s):
         s = s[:, None]
         return start_pos + v0 * s + 0.5 * a0 * s**2 + c3 * s**3 + c4 * s**4 + c5 * s**5
 
-    return _fit(samples, t, dist, start_vel, start_acc, cfg)
+    return _fit(samples, t, dist, start_vel, start_acc, v1, cfg)
 
 
-def initial_from_guide(path: KinoPath, start_vel, start_acc, cfg: PlannerConfig):
-    """TABV/AGRNav's initial curve: the guide trajectory resampled in time and fitted (N, 3), mask, dt."""
+def initial_from_guide(path: KinoPath, start_vel, start_acc, cfg: PlannerConfig, goal_vel=None):
+    """TABV/AGRNav's initial curve: the guide trajectory (arriving at ``goal_vel``, None: at rest) resampled
+    in time and fitted (N, 3), mask, dt."""
     g = path.samples
     length = jnp.sum(jnp.sqrt(jnp.sum((g[1:] - g[:-1]) ** 2, -1) + 1e-12))
     duration = jnp.maximum(path.duration, 0.5)
@@ -237,7 +239,7 @@ def initial_from_guide(path: KinoPath, start_vel, start_acc, cfg: PlannerConfig)
     def samples(s):
         return jax.vmap(lambda col: jnp.interp(s, grid, col), in_axes=1, out_axes=1)(g)
 
-    return _fit(samples, duration, length, start_vel, start_acc, cfg)
+    return _fit(samples, duration, length, start_vel, start_acc, jnp.zeros(3) if goal_vel is None else goal_vel, cfg)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -296,7 +298,7 @@ def _optimize_candidates(term, m, q0, mask, dt, goal, path, start_vel, start_acc
 
 
 def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, goal, config: PlannerConfig,
-                        movers: jax.Array | None = None) -> PlanResult:
+                        movers: jax.Array | None = None, goal_vel: jax.Array | None = None) -> PlanResult:
     """The planning pipeline on an inflated map with any collision term (see ``plan``)."""
     cfg = config
     status0 = _precheck(m, start_pos, goal)
@@ -308,18 +310,19 @@ def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, 
     goal = jnp.where(ok0, goal, start_pos)
     start_vel = jnp.where(ok0, start_vel, 0.0)
     start_acc = jnp.where(ok0, start_acc, 0.0)
+    goal_vel = jnp.where(ok0, jnp.zeros(3) if goal_vel is None else jnp.asarray(goal_vel, jnp.float32), 0.0)
 
     movers = None if movers is None else jnp.asarray(movers, jnp.float32)
-    path = kinodynamic_astar(m, start_pos, start_vel, goal, cfg.search, movers)
+    path = kinodynamic_astar(m, start_pos, start_vel, goal, cfg.search, movers, goal_vel)
 
     def attempt(q0, mask, dt):
         return _optimize_candidates(term, m, q0, mask, dt, goal, path, start_vel, start_acc, cfg, movers)
 
     def from_guide():
-        return initial_from_guide(path, start_vel, start_acc, cfg)
+        return initial_from_guide(path, start_vel, start_acc, cfg, goal_vel)
 
     def min_jerk():
-        return initial_min_jerk(start_pos, start_vel, start_acc, goal, cfg)
+        return initial_min_jerk(start_pos, start_vel, start_acc, goal, cfg, goal_vel)
 
     init, other = (from_guide, min_jerk) if cfg.init_from_guide else (min_jerk, from_guide)
     chosen = attempt(*init())
@@ -380,7 +383,7 @@ def pair_term(config: PlannerConfig) -> PairCollision:
 
 
 def plan(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal, config: PlannerConfig = PlannerConfig(),
-         movers=None) -> PlanResult:
+         movers=None, goal_vel=None) -> PlanResult:
     """Plan from the start state to ``goal`` on a raw occupancy grid.
 
     occupancy (X, Y, Z) bool/uint8 (non-zero = occupied, not yet inflated); origin (3,) m; resolution () m;
@@ -388,7 +391,9 @@ def plan(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal, c
     movers (M, 5) or None: moving obstacles predicted at constant velocity (x, y m at the start time, vx, vy
     m/s, collision radius m: theirs plus the robot's); the back end keeps the curve clear of them in time
     (``bspline_optimizer.dynamic_cost``) and its checks test them; the kinodynamic search avoids them in time.
+    goal_vel (3,) m/s or None (at rest): the velocity at the goal (EGO-Swarm's local target velocity: a robot
+    replanning toward a receding target need not brake for each); the curve's end rows keep it.
     """
     m = make_map(occupancy, origin, resolution, config.robot_radius, config.max_inflation_voxels)
     start_pos, start_vel, start_acc, goal = (jnp.asarray(a, jnp.float32) for a in (start_pos, start_vel, start_acc, goal))
-    return plan_with_collision(pair_term(config), m, start_pos, start_vel, start_acc, goal, config, movers)
+    return plan_with_collision(pair_term(config), m, start_pos, start_vel, start_acc, goal, config, movers, goal_vel)

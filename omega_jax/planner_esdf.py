@@ -114,10 +114,10 @@ class EsdfCollision:
 
 
 def plan_esdf(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal, config: PlannerConfig = PlannerConfig(),
-              movers=None, d0: float = 0.4) -> PlanResult:
+              movers=None, goal_vel=None, d0: float = 0.4) -> PlanResult:
     """The ESDF baseline with ``planner.plan``'s signature; the distance transform is part of the call. As TABV's
     planner it starts from the guide path and makes one attempt (``init_from_guide``, no ``retry_other_init``)."""
     config = dataclasses.replace(config, init_from_guide=True, retry_other_init=False)
     m = make_map(occupancy, origin, resolution, config.robot_radius, config.max_inflation_voxels)
     start_pos, start_vel, start_acc, goal = (jnp.asarray(a, jnp.float32) for a in (start_pos, start_vel, start_acc, goal))
-    return plan_with_collision(EsdfCollision(d0=d0), m, start_pos, start_vel, start_acc, goal, config, movers)
+    return plan_with_collision(EsdfCollision(d0=d0), m, start_pos, start_vel, start_acc, goal, config, movers, goal_vel)

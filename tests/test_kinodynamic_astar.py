@@ -28,9 +28,10 @@ def ref_obvp(dp, v0, v1, cfg):
     return costs[i], cands[i]
 
 
-def ref_search(occ, res, start, v_start, goal, cfg, movers=None):
+def ref_search(occ, res, start, v_start, goal, cfg, movers=None, goal_vel=np.zeros(3)):
     """The same search as omega_jax.kinodynamic_astar, written with a dict, lists and heapq (float64); movers
-    (M, 5) are tested at each sample's time (node time + its offset) up to cfg.mover_time."""
+    (M, 5) are tested at each sample's time (node time + its offset) up to cfg.mover_time; the shot and the
+    heuristic end at goal_vel (3,)."""
     floor = 0.5 * res
     dims = np.array(occ.shape)
     hdims = -(-dims // cfg.hash_stride)
@@ -50,7 +51,7 @@ def ref_search(occ, res, start, v_start, goal, cfg, movers=None):
         return (i[0] * hdims[1] + i[1]) * hdims[2] + i[2]
 
     def h(p, v):
-        return cfg.lambda_heu * cfg.tie_breaker * ref_obvp(goal - p, v, np.zeros(3), cfg)[0]
+        return cfg.lambda_heu * cfg.tie_breaker * ref_obvp(goal - p, v, goal_vel, cfg)[0]
 
     start = start.copy()
     v_start = v_start.copy()
@@ -70,8 +71,8 @@ def ref_search(occ, res, start, v_start, goal, cfg, movers=None):
         _, cur = heapq.heappop(heap)
         n = nodes[cur]
         if np.all(np.abs(n["p"] - goal) <= cfg.near_end):
-            j, t = ref_obvp(goal - n["p"], n["v"], np.zeros(3), cfg)
-            dp, dv = goal - n["p"] - n["v"] * t, -n["v"]
+            j, t = ref_obvp(goal - n["p"], n["v"], goal_vel, cfg)
+            dp, dv = goal - n["p"] - n["v"] * t, goal_vel - n["v"]
             a, b = (-2.0 * dp + t * dv) / t**3, (3.0 * dp - t * dv) / t**2
             ss = np.arange(1, cfg.shot_samples + 1) * t / cfg.shot_samples
             pts = a * ss[:, None] ** 3 + b * ss[:, None] ** 2 + n["v"] * ss[:, None] + n["p"]
@@ -209,3 +210,25 @@ def test_movers_match_reference_and_are_avoided_in_time():
     assert least_gap(blind) < 0.0
     # The guide samples lie between the checked ones; between checks a primitive bends by at most a few cm.
     assert least_gap(out) > cfg.mover_margin - 0.05
+
+
+def test_goal_velocity_matches_reference_and_ends_moving():
+    """A goal to arrive at moving (a local target's velocity): the search matches the reference search's cost,
+    and its path ends at the goal with that velocity (a finite difference of the last samples)."""
+    rng = np.random.default_rng(5)
+    m, occ_infl = _inflated(random_map(rng))
+    s = _free_ground_point(rng, occ_infl, 2, 8)
+    g = _free_ground_point(rng, occ_infl, 30, 38)
+    v1 = np.array([1.0, 0.5, 0.0])
+    out = kinodynamic_astar(m, jnp.asarray(s, jnp.float32), jnp.zeros(3), jnp.asarray(g, jnp.float32), CFG,
+                            goal_vel=jnp.asarray(v1, jnp.float32))
+    status, cost = ref_search(occ_infl, 0.1, s, np.zeros(3), g, CFG, goal_vel=v1)
+    assert int(out.status) == status == REACHED
+    assert float(out.cost) == pytest.approx(cost, rel=0.01)
+    at_rest = kinodynamic_astar(m, jnp.asarray(s, jnp.float32), jnp.zeros(3), jnp.asarray(g, jnp.float32), CFG)
+    assert float(out.cost) != pytest.approx(float(at_rest.cost), rel=1e-3)
+    samples = np.asarray(out.samples, np.float64)
+    step = float(out.duration) / (samples.shape[0] - 1)
+    np.testing.assert_allclose(samples[-1], g, atol=1e-3)
+    # Second-order backward difference: exact for the shot's cubic to O(step^2).
+    np.testing.assert_allclose((3 * samples[-1] - 4 * samples[-2] + samples[-3]) / (2 * step), v1, atol=0.05)

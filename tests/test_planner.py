@@ -201,6 +201,27 @@ def test_plan_keeps_clear_of_a_crossing_mover():
         assert (gap.min() > 0) == clear, gap.min()
 
 
+@pytest.mark.parametrize("init_from_guide", [False, True])
+def test_goal_velocity_is_the_curve_end_velocity(init_from_guide):
+    """A goal to arrive at moving (the loop's local target): the plan succeeds, stays clear of the inflated map,
+    ends at the goal with that velocity; from the search's path (which aims at it) it takes less time than the
+    plan that ends at rest there (EGO's minimum-jerk curve keeps the rest-to-rest duration)."""
+    cfg = dataclasses.replace(CFG, init_from_guide=init_from_guide)
+    start, goal = np.array([0.5, 1.0, 0.05], np.float32), np.array([5.9, 1.0, 0.05], np.float32)
+    v1 = np.array([1.2, 0.3, 0.0], np.float32)
+    run = jax.jit(lambda gv: plan(_wall_map(14), ZERO, 0.1, start, ZERO, ZERO, goal, cfg, goal_vel=gv))
+    moving, at_rest = run(v1), run(np.zeros(3, np.float32))
+    assert bool(moving.success) and bool(at_rest.success)
+    pos, _, _ = _sample_every_cm(moving)
+    assert not np.any(_inflated_occupied(_wall_map(14), pos))
+    end = (int(moving.mask.sum()) - 3) * float(moving.dt)
+    p_end, v_end, _ = evaluate_bspline(moving.control_points, moving.mask, moving.dt, jnp.float32(end))
+    np.testing.assert_allclose(np.asarray(p_end), goal, atol=CFG.solver.goal_tolerance)
+    np.testing.assert_allclose(np.asarray(v_end), v1, atol=1e-3)
+    if init_from_guide:
+        assert float(moving.duration) < float(at_rest.duration)
+
+
 def test_failures_give_status_and_no_nan(single):
     occ = _wall_map(14)
     res = np.float32(0.1)
