@@ -15,7 +15,7 @@ axis W). Each tick (``sensor_steps`` physics steps, 0.1 s by default, the LiDAR'
    old one is unsafe (where it is, or at the free point it planned from); movers the scan saw are tracked: they
    stay out of the local map (step 1), block the planner's map along their next ``mover_horizon`` seconds of
    constant-velocity motion, and the planner's back end, the safety check and the choice of the local target
-   keep clear of their predicted positions in time;
+   keep clear of their predicted positions in time, ``mover_clearance`` beyond the collision radius;
 4. ``sensor_steps`` steps of control and physics (:func:`omega_jax.sim.step`) tracking the trajectory;
 5. scoring: success (within ``goal_radius`` of the goal), collision, numerical failure (non-finite physics) or
    timeout; a world with an outcome is frozen, so its energy, path length and air time stop there.
@@ -69,7 +69,8 @@ MAP = local_map.MapConfig(shape=(64, 64, 32), resolution=0.1, z_min=0.0, max_ran
 # the back end swing wide loops around the search path's corners into the walls (of 246 planner calls recorded
 # in 8 static worlds, 41 % did not converge, 25 % without the limit; the loop's successes went from 2 to 5 of 8).
 # The search ignores the movers (mover_time 0): tested in time, they raised the planner's successes on recorded
-# dynamic calls by 5 %, but not the loop's (13 and 14 of 32 dynamic trials against 17 and 14 without, BENCHMARKS.md).
+# dynamic calls by 5 %, but not the loop's (13 and 14 of 32 dynamic trials against 17 and 14 without; with the
+# 0.2 m mover clearance, 10 of 16 against 15; BENCHMARKS.md).
 PLANNER = planner.PlannerConfig(robot_radius=0.35, max_inflation_voxels=4, init_from_guide=True, kappa_max=100.0,
                                 astar=kinodynamic_astar.KinoAstarConfig(mover_time=0.0),
                                 solver=bspline_optimizer.OptimizerConfig(check_fraction=2.0 / 3.0))
@@ -88,20 +89,25 @@ class LoopConfig:
     network's softmax mass on the obstacle classes reaches this (None: when its arg-max class is one).
     target_clearance: a local target (other than the goal itself) needs this much free space (m) around it;
     target_mover_time: and, with predicted movers, no mover within that much for this many seconds (0: movers
-    are not considered). safety_time / mover_safety_time: how far ahead (s) the current trajectory is checked
-    against the map / the predicted movers (2 s for movers: they close in at up to 1 m/s, and a longer map
-    check cost `static` successes, 26 of 32 against 31).
+    are not considered). target_speed: the plan's speed (m/s) at a local target short of the goal
+    (:func:`target_velocity`; 0: every plan ends at rest, the default: the robot already reaches v_max between
+    0.5 s replans, and 1 or 2 m/s cost `static` successes, BENCHMARKS.md). safety_time / mover_safety_time: how
+    far ahead (s) the current trajectory is checked against the map / the predicted movers (2 s for movers: they
+    close in at up to 1 m/s, and a longer map check cost `static` successes, 26 of 32 against 31).
     escape_radius: a robot inside the inflated map plans from the nearest free point up to this far (m), at rest;
     0 = never (the planner then reports START_IN_OBSTACLE, and the robot stays until the map changes).
     track_movers: movers the LiDAR saw this tick are tracked (off: movers are only what the map holds). The
     simulator's mover states stand in for a tracker: a mover counts as seen when a return of the mover class
     lies on it, and is then known exactly (position, velocity), as a perfect track of it would be. Returns
     on movers then clear their rays without marking the map (no trails of stale voxels behind movers).
+    track_memory: a tracked mover out of sight stays tracked this many seconds (s), coasting at the velocity it
+    was last seen with (a tracker's prediction; 0: only the movers seen this tick).
     mover_horizon: each tracked mover blocks the planner's map (and the safety check) along the disc it sweeps
     in this many seconds at its current velocity (0: its disc now).
     predict_movers: the planner's back end and the safety check also test the tracked movers in time, at
     their constant-velocity predictions (``planner.plan``'s ``movers``): the ``max_movers`` seen ones nearest to
     the robot (each costs the back end a term per control point and the checks a test per sample).
+    mover_clearance: added to the planner's mover collision radius (theirs plus the planner's robot radius), m.
     evade_time: with predicted movers, a robot whose plan failed holds at the nearby free point that keeps
     farthest from them over this many seconds (:func:`evade_point`), not where it stands; 0 = where it stands.
     guide_fallback: when the back end fails but the kinodynamic search reached the target, track the search's
@@ -129,11 +135,14 @@ class LoopConfig:
     obstacle_threshold: float | None = None
     target_clearance: float = 0.2
     target_mover_time: float = 3.0
+    target_speed: float = 0.0
     escape_radius: float = 0.8
     track_movers: bool = True
+    track_memory: float = 0.0
     mover_horizon: float = 0.0
     predict_movers: bool = True
     max_movers: int = 8
+    mover_clearance: float = 0.2
     evade_time: float = 2.0
     guide_fallback: bool = False
     plan_batch: int = 1
@@ -145,7 +154,8 @@ class LoopConfig:
         for name in ("sensor_steps", "perception_every", "replan_every", "safety_samples", "chunk_ticks", "max_movers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("target_clearance", "target_mover_time", "escape_radius", "mover_horizon", "evade_time"):
+        for name in ("target_clearance", "target_mover_time", "target_speed", "track_memory", "mover_clearance",
+                     "escape_radius", "mover_horizon", "evade_time"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.plan_batch < 0:
@@ -171,7 +181,8 @@ class LoopConfig:
 @flax.struct.dataclass
 class PlanProblem:
     """A planner call's inputs: occupancy (X, Y, Z) bool (raw, not inflated), origin (3,) m, start_pos, start_vel,
-    start_acc, goal (3,) m, m/s, m/s^2; movers (M, 5) (``planner.plan``'s, at the call's time) or None."""
+    start_acc, goal, goal_vel (3,) m, m/s, m/s^2, m, m/s; movers (M, 5) (``planner.plan``'s, at the call's time)
+    or None."""
 
     occupancy: jax.Array
     origin: jax.Array
@@ -179,7 +190,27 @@ class PlanProblem:
     start_vel: jax.Array
     start_acc: jax.Array
     goal: jax.Array
+    goal_vel: jax.Array
     movers: jax.Array | None = None
+
+
+@flax.struct.dataclass
+class Movers:
+    """Movers of one world as a tracker reports them: xy (M, 2) m, vel (M, 2) m/s, seen (M,) bool."""
+
+    xy: jax.Array
+    vel: jax.Array
+    seen: jax.Array
+
+
+@flax.struct.dataclass
+class Tracks:
+    """The tracker's memory of one world's movers: xy (M, 2) m and vel (M, 2) m/s when each was last seen, at
+    t_seen (M,) s (-inf: never)."""
+
+    xy: jax.Array
+    vel: jax.Array
+    t_seen: jax.Array
 
 
 @flax.struct.dataclass
@@ -191,7 +222,7 @@ class WorldState:
     started from a free point beside a robot inside the inflated map), statuses (6,)
     planner calls per ``planner`` status code, nan_plans (non-finite planner output), unsafe (ticks whose
     trajectory crossed the map), stops (emergency stops), perceptions (network runs), nan_perceptions
-    (non-finite logits). problem: the last planner call's inputs."""
+    (non-finite logits). problem: the last planner call's inputs. tracks: the mover tracker's memory."""
 
     sim: sim.SimState
     map: local_map.LocalMap
@@ -213,6 +244,7 @@ class WorldState:
     perceptions: jax.Array
     nan_perceptions: jax.Array
     problem: PlanProblem
+    tracks: Tracks
 
 
 @flax.struct.dataclass
@@ -272,13 +304,14 @@ def init_world(cfg: LoopConfig, s: sim.Sim, layout: worlds.Layout) -> WorldState
     zero = jnp.asarray(0.0, jnp.float32)
     m = local_map.empty_map(cfg.map, start.at[2].set(0.0))
     movers = jnp.zeros((_num_planner_movers(cfg), 5)) if _predicts_movers(cfg) else None
-    problem = PlanProblem(jnp.zeros(cfg.map.shape, bool), m.origin, start, jnp.zeros(3), jnp.zeros(3), start, movers)
+    zeros = jnp.zeros(3)
+    problem = PlanProblem(jnp.zeros(cfg.map.shape, bool), m.origin, start, zeros, zeros, start, zeros, movers)
     i = _zeros_i()
     return WorldState(
         sim=state, map=m, spline=hold_spline(cfg, start, jnp.asarray(True)), plan_t0=zero, outcome=i, t_end=zero,
         path_length=zero, air_time=zero, replans=i, plan_failures=i, failure_streak=i, guide_plans=i, escapes=i,
         statuses=jnp.zeros(6, jnp.int32), nan_plans=i, unsafe=i, stops=i, perceptions=i, nan_perceptions=i,
-        problem=problem)
+        problem=problem, tracks=no_tracks(cfg.sim.world.n_movers))
 
 
 def planner_grid(cfg: LoopConfig, m: local_map.LocalMap) -> tuple[jax.Array, jax.Array]:
@@ -326,6 +359,23 @@ def local_target(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array
     rank = jnp.cumsum(ok) - 1  # index of each free candidate among the free ones
     pick = ok & (rank == skip % jnp.maximum(jnp.sum(ok), 1))
     return jnp.where(jnp.any(ok), cand[jnp.argmax(pick)], cand[1])
+
+
+def target_velocity(cfg: LoopConfig, om: occupancy_map.OccupancyMap, target: jax.Array, goal: jax.Array) -> jax.Array:
+    """(3,) m/s the plan's velocity at the local ``target`` (3,) m: ``target_speed`` toward ``goal`` (3,) m, level,
+    as EGO-Swarm's local target takes the global trajectory's velocity there; at rest (zeros) when the target
+    is the goal or within braking distance of it, is not on the ground, or when the way on toward the goal,
+    braking distance plus ``target_clearance``, is not free in the inflated map (a robot that reaches the
+    target with its plan's successors failing brakes beyond it)."""
+    d = (goal - target)[:2]
+    dist = jnp.linalg.norm(d)
+    ahead = jnp.concatenate([d / jnp.maximum(dist, 1e-6), jnp.zeros(1)])
+    brake = cfg.target_speed**2 / (2 * cfg.planner.a_max)
+    way = target + (brake + cfg.target_clearance) * jnp.linspace(0.25, 1.0, 4)[:, None] * ahead
+    grounded = target[2] <= occupancy_map.floor_height(om) + 1e-3
+    moving = (cfg.target_speed > 0) & (dist > brake + cfg.goal_radius) & grounded
+    moving &= ~jnp.any(occupancy_map.is_occupied(om, way))
+    return jnp.where(moving, cfg.target_speed, 0.0) * ahead
 
 
 def _around(pos: jax.Array, radii: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -382,16 +432,7 @@ def trajectory_unsafe(cfg: LoopConfig, om: occupancy_map.OccupancyMap, spline: c
 def _plan(cfg: LoopConfig, problem: PlanProblem) -> planner.PlanResult:
     p = problem
     return PLANNERS[cfg.planner_kind](p.occupancy, p.origin, cfg.map.resolution, p.start_pos, p.start_vel,
-                                      p.start_acc, p.goal, cfg.planner, p.movers)
-
-
-@flax.struct.dataclass
-class Movers:
-    """Movers of one world as a tracker reports them: xy (M, 2) m, vel (M, 2) m/s, seen (M,) bool."""
-
-    xy: jax.Array
-    vel: jax.Array
-    seen: jax.Array
+                                      p.start_acc, p.goal, cfg.planner, p.movers, p.goal_vel)
 
 
 def seen_movers(cfg: LoopConfig, xy: jax.Array, vel: jax.Array, points: jax.Array, hit: jax.Array,
@@ -403,12 +444,33 @@ def seen_movers(cfg: LoopConfig, xy: jax.Array, vel: jax.Array, points: jax.Arra
     return Movers(xy, vel, jnp.any(mover[None] & (d < cfg.sim.world.mover_radius + 0.1), axis=1))
 
 
+def no_tracks(num_movers: int) -> Tracks:
+    """A tracker that has seen none of ``num_movers`` movers."""
+    zeros = jnp.zeros((num_movers, 2), jnp.float32)
+    return Tracks(zeros, zeros, jnp.full(num_movers, -jnp.inf, jnp.float32))
+
+
+def update_tracks(tracks: Tracks, sighting: Movers, t: jax.Array) -> Tracks:
+    """The tracker's memory after the movers of ``sighting`` were seen at time t (s)."""
+    seen = sighting.seen
+    return Tracks(jnp.where(seen[:, None], sighting.xy, tracks.xy), jnp.where(seen[:, None], sighting.vel, tracks.vel),
+                  jnp.where(seen, t, tracks.t_seen))
+
+
+def tracked_movers(cfg: LoopConfig, tracks: Tracks, t: jax.Array) -> Movers:
+    """The movers as the tracker reports them at time t (s): those seen within ``track_memory`` s, each where it
+    was last seen moved on at the velocity it had then."""
+    age = t - tracks.t_seen
+    xy = tracks.xy + tracks.vel * jnp.minimum(age, cfg.track_memory)[:, None]
+    return Movers(xy, tracks.vel, age <= cfg.track_memory)
+
+
 def planner_movers(cfg: LoopConfig, movers: Movers, pos: jax.Array) -> jax.Array:
     """(K, 5) the planner's movers, K = min(``max_movers``, M): the seen ones nearest to ``pos`` (3,) with their
     collision radius (theirs plus the planner's robot radius); unseen ones far away, where they cost nothing."""
     xy = jnp.where(movers.seen[:, None], movers.xy, 1e4)
     nearest = jnp.argsort(jnp.sum((xy - pos[:2]) ** 2, -1))[: _num_planner_movers(cfg)]
-    radius = jnp.full(nearest.shape, cfg.sim.world.mover_radius + cfg.planner.robot_radius)
+    radius = jnp.full(nearest.shape, cfg.sim.world.mover_radius + cfg.planner.robot_radius + cfg.mover_clearance)
     return jnp.concatenate([xy[nearest], movers.vel[nearest], radius[:, None]], -1)
 
 
@@ -469,7 +531,8 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
     escaped = jnp.any(start != pos)
     vel, acc = jnp.where(escaped, 0.0, vel), jnp.where(escaped, 0.0, acc)
     target = local_target(cfg, om, start, motion.goal, ws.failure_streak, predicted)
-    problem = PlanProblem(occ, origin, start, vel, acc, target, predicted)
+    target_vel = target_velocity(cfg, om, target, motion.goal)
+    problem = PlanProblem(occ, origin, start, vel, acc, target, target_vel, predicted)
     plan = functools.partial(_plan, cfg)
     blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(plan, problem))
     res = jax.lax.cond(need, plan, lambda _: blank, problem)
@@ -591,7 +654,9 @@ def _tick(cfg: LoopConfig, s: sim.Sim, net, net_state, use_net, ws: WorldState, 
     movers = None
     if _tracks_movers(cfg):
         state = jax.vmap(lambda lay, t: worlds.mover_state(cfg.sim.world, lay, t))(ws.sim.layout, ws.sim.t)
-        movers = jax.vmap(lambda p, v, *c: seen_movers(cfg, p[:, :2], v[:, :2], *c))(*state, *cloud)
+        sighting = jax.vmap(lambda p, v, *c: seen_movers(cfg, p[:, :2], v[:, :2], *c))(*state, *cloud)
+        ws = ws.replace(tracks=jax.vmap(update_tracks)(ws.tracks, sighting, ws.sim.t))
+        movers = jax.vmap(functools.partial(tracked_movers, cfg))(ws.tracks, ws.sim.t)
     motion = _Motion(ws.sim.data.qpos, ws.sim.data.qvel, ws.sim.t, ws.sim.layout.goal, movers)
 
     def replan(args):

@@ -77,6 +77,9 @@ def test_config_errors():
         closed_loop.LoopConfig(escape_radius=-0.1)
     with pytest.raises(ValueError, match="target_mover_time"):
         closed_loop.LoopConfig(target_mover_time=-1.0)
+    for name in ("target_speed", "track_memory", "mover_clearance"):
+        with pytest.raises(ValueError, match=name):
+            closed_loop.LoopConfig(**{name: -0.1})
 
 
 def test_local_target_keeps_its_clearance():
@@ -201,6 +204,52 @@ def test_seen_movers_needs_a_mover_return_on_it():
     np.testing.assert_array_equal(np.asarray(got.seen), [True, False, False])
 
 
+def test_tracks_coast_out_of_sight_for_track_memory():
+    """A mover seen at t = 0 and then lost is reported where its last velocity takes it while younger than
+    track_memory, and dropped after; a new sighting replaces the track; a never-seen mover is not reported."""
+    cfg = closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config("dynamic")), track_memory=1.0)
+    xy, vel = np.array([[1.0, 2.0], [5.0, 5.0]], np.float32), np.array([[0.5, -0.25], [1.0, 0.0]], np.float32)
+    tracks = closed_loop.no_tracks(2)
+    tracks = closed_loop.update_tracks(tracks, closed_loop.Movers(xy, vel, jnp.array([True, False])), 0.0)
+    unseen = closed_loop.Movers(xy + 9.0, vel, jnp.array([False, False]))  # the truth, which the tracker does not see
+    for t, reported in ((0.0, True), (0.6, True), (1.0, True), (1.3, False)):
+        tracks_t = closed_loop.update_tracks(tracks, unseen, t)
+        got = closed_loop.tracked_movers(cfg, tracks_t, jnp.float32(t))
+        np.testing.assert_array_equal(np.asarray(got.seen), [reported, False])
+        if reported:
+            np.testing.assert_allclose(np.asarray(got.xy[0]), xy[0] + vel[0] * t, atol=1e-6)
+        assert np.all(np.isfinite(np.asarray(got.xy)))
+    again = closed_loop.update_tracks(tracks, closed_loop.Movers(xy - 1.0, -vel, jnp.array([True, False])), 2.0)
+    got = closed_loop.tracked_movers(cfg, again, jnp.float32(2.0))
+    np.testing.assert_allclose(np.asarray(got.xy[0]), xy[0] - 1.0)
+    assert bool(got.seen[0])
+    memoryless = closed_loop.tracked_movers(dataclasses.replace(cfg, track_memory=0.0), tracks, jnp.float32(0.1))
+    assert not np.any(np.asarray(memoryless.seen))
+
+
+def test_target_velocity_cruises_toward_the_goal_where_the_way_is_free():
+    """target_speed toward the goal, level, at a ground target with room ahead; at rest at the goal, near it,
+    in the air, before a wall just beyond the target, or with target_speed 0."""
+    cfg = closed_loop.LoopConfig(target_speed=1.2)
+    free = closed_loop._inflated(cfg, jnp.zeros(closed_loop.MAP.shape, bool), jnp.array([0.0, 0.0, 0.05]))
+    occ = np.zeros(closed_loop.MAP.shape, bool)
+    occ[62] = True  # x in [6.2, 6.3] m: inflated from about 5.9 m
+    walled = closed_loop._inflated(cfg, jnp.asarray(occ), jnp.array([0.0, 0.0, 0.05]))
+    floor = float(occupancy_map.floor_height(free))
+    target, goal = jnp.array([5.5, 3.2, floor]), jnp.array([13.5, 9.2, floor])
+    got = closed_loop.target_velocity(cfg, free, target, goal)
+    np.testing.assert_allclose(np.asarray(got), [0.96, 0.72, 0.0], atol=1e-5)
+    at_rest = [
+        (cfg, free, target, target),  # the target is the goal
+        (cfg, free, target, target + jnp.array([0.6, 0.0, 0.0])),  # within braking distance + goal radius
+        (cfg, free, target.at[2].add(1.2), goal),  # an aerial target
+        (cfg, walled, target, goal),  # the wall 0.4 m beyond the target
+        (dataclasses.replace(cfg, target_speed=0.0), free, target, goal),
+    ]
+    for c, om, tgt, g in at_rest:
+        np.testing.assert_array_equal(np.asarray(closed_loop.target_velocity(c, om, tgt, g)), np.zeros(3))
+
+
 def test_safety_check_sees_movers_in_time():
     """A robot holding at the origin is unsafe when a seen mover's prediction reaches it within mover_safety_time,
     not when the same mover heads away or was not seen (planner_movers puts it out of reach)."""
@@ -208,7 +257,7 @@ def test_safety_check_sees_movers_in_time():
     om = closed_loop._inflated(cfg, jnp.zeros(cfg.map.shape, bool), jnp.array([-3.2, -3.2, 0.05]))
     pos = jnp.array([0.0, 0.0, 0.1])
     hold = closed_loop.hold_spline(cfg, pos, jnp.asarray(True))
-    reach = cfg.sim.world.mover_radius + cfg.planner.robot_radius
+    reach = cfg.sim.world.mover_radius + cfg.planner.robot_radius + cfg.mover_clearance
     start = jnp.array([[reach + 0.5, 0.0]])  # 0.5 m beyond the collision radius
     for vel, seen, unsafe in (((-1.0, 0.0), True, True), ((1.0, 0.0), True, False), ((-1.0, 0.0), False, False),
                               ((-0.2, 0.0), True, False)):  # the slow one closes only 0.4 m in mover_safety_time
