@@ -367,13 +367,15 @@ def target_velocity(cfg: LoopConfig, om: occupancy_map.OccupancyMap, target: jax
     is the goal or within braking distance of it, is not on the ground, or when the way on toward the goal,
     braking distance plus ``target_clearance``, is not free in the inflated map (a robot that reaches the
     target with its plan's successors failing brakes beyond it)."""
+    if cfg.target_speed == 0:  # static config: the default loop computes nothing here
+        return jnp.zeros(3, target.dtype)
     d = (goal - target)[:2]
     dist = jnp.linalg.norm(d)
     ahead = jnp.concatenate([d / jnp.maximum(dist, 1e-6), jnp.zeros(1)])
     brake = cfg.target_speed**2 / (2 * cfg.planner.a_max)
     way = target + (brake + cfg.target_clearance) * jnp.linspace(0.25, 1.0, 4)[:, None] * ahead
     grounded = target[2] <= occupancy_map.floor_height(om) + 1e-3
-    moving = (cfg.target_speed > 0) & (dist > brake + cfg.goal_radius) & grounded
+    moving = (dist > brake + cfg.goal_radius) & grounded
     moving &= ~jnp.any(occupancy_map.is_occupied(om, way))
     return jnp.where(moving, cfg.target_speed, 0.0) * ahead
 
