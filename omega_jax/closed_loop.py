@@ -110,6 +110,13 @@ class LoopConfig:
     mover_clearance: added to the planner's mover collision radius (theirs plus the planner's robot radius), m.
     evade_time: with predicted movers, a robot whose plan failed holds at the nearby free point that keeps
     farthest from them over this many seconds (:func:`evade_point`), not where it stands; 0 = where it stands.
+    give_way: a mover that the robot is already within the collision radius of counts with a radius this much
+    (m) below its current distance (never below the mover's and the hull's radii together), so that plans
+    which move away from it are valid; 0: off (every plan from there fails its mover check).
+    movers_in_map: the tracked movers also block the planner's map (:func:`mover_sweep`) when they are
+    predicted in time; off, only the predictions represent them (a mover's disc in the map stands still
+    there for the planner and puts a robot beside it inside the inflated map). Without predictions the
+    movers are always in the map.
     guide_fallback: when the back end fails but the kinodynamic search reached the target, track the search's
     path instead (if it is clear of the inflated map); counted in ``guide_plans``. Off: the planner as published.
     """
@@ -144,6 +151,8 @@ class LoopConfig:
     max_movers: int = 8
     mover_clearance: float = 0.2
     evade_time: float = 2.0
+    give_way: float = 0.0
+    movers_in_map: bool = True
     guide_fallback: bool = False
     plan_batch: int = 1
     chunk_ticks: int = 20
@@ -471,8 +480,17 @@ def planner_movers(cfg: LoopConfig, movers: Movers, pos: jax.Array) -> jax.Array
     """(K, 5) the planner's movers, K = min(``max_movers``, M): the seen ones nearest to ``pos`` (3,) with their
     collision radius (theirs plus the planner's robot radius); unseen ones far away, where they cost nothing."""
     xy = jnp.where(movers.seen[:, None], movers.xy, 1e4)
-    nearest = jnp.argsort(jnp.sum((xy - pos[:2]) ** 2, -1))[: _num_planner_movers(cfg)]
+    dist2 = jnp.sum((xy - pos[:2]) ** 2, -1)
+    nearest = jnp.argsort(dist2)[: _num_planner_movers(cfg)]
     radius = jnp.full(nearest.shape, cfg.sim.world.mover_radius + cfg.planner.robot_radius + cfg.mover_clearance)
+    if cfg.give_way > 0:
+        # A robot already within a mover's radius could plan nothing (every curve starts with a hit): that
+        # mover's radius is cut to just below its distance, never below the hull's contact distance.
+        contact = cfg.sim.world.mover_radius + cfg.sim.robot.hull_radius
+        dist = jnp.sqrt(dist2[nearest])
+        away = (xy[nearest] - pos[:2]) / jnp.maximum(dist, 1e-6)[:, None]
+        closing = jnp.maximum(-jnp.sum(movers.vel[nearest] * away, -1), 0.0)
+        radius = jnp.minimum(radius, jnp.maximum(dist - 0.05 - closing * cfg.give_way, contact))
     return jnp.concatenate([xy[nearest], movers.vel[nearest], radius[:, None]], -1)
 
 
@@ -488,6 +506,20 @@ def mover_sweep(cfg: LoopConfig, origin: jax.Array, movers: Movers) -> jax.Array
     gap = rel - jnp.clip(u, 0.0, 1.0)[..., None] * seg[:, None, None]
     cols = jnp.any(movers.seen[:, None, None] & (jnp.sum(gap**2, -1) <= cfg.sim.world.mover_radius**2), axis=0)
     return jnp.broadcast_to(cols[..., None], cfg.map.shape)
+
+
+def planner_inputs(cfg: LoopConfig, m: local_map.LocalMap, movers: Movers | None,
+                   pos: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array | None]:
+    """What the planner gets of a world with local map ``m``, tracked ``movers`` (None: none tracked) and the
+    robot at ``pos`` (3,) m: raw occupancy (X, Y, Z) bool, its origin (3,) m and the predicted movers (K, 5)
+    (:func:`planner_movers`; None without predictions)."""
+    occ, origin = planner_grid(cfg, m)
+    predicted = None
+    if movers is not None:
+        predicted = planner_movers(cfg, movers, pos) if _predicts_movers(cfg) else None
+        if predicted is None or cfg.movers_in_map:
+            occ = occ | mover_sweep(cfg, origin, movers)
+    return occ, origin, predicted
 
 
 @flax.struct.dataclass
@@ -519,11 +551,7 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
     """Safety check and, when due, a planner call for one world whose physics is ``motion`` (``ws.sim`` is not
     read: mapped loops slice every leaf, and MJX data has empty ones). Returns the world with its spline,
     plan_t0, counters and problem updated."""
-    occ, origin = planner_grid(cfg, ws.map)
-    predicted = None
-    if motion.movers is not None:
-        occ = occ | mover_sweep(cfg, origin, motion.movers)
-        predicted = planner_movers(cfg, motion.movers, motion.qpos[:3]) if _predicts_movers(cfg) else None
+    occ, origin, predicted = planner_inputs(cfg, ws.map, motion.movers, motion.qpos[:3])
     om = _inflated(cfg, occ, origin)
     t = motion.t
     unsafe = trajectory_unsafe(cfg, om, ws.spline, t - ws.plan_t0, predicted)

@@ -193,6 +193,27 @@ def test_mover_sweep_is_the_swept_disc():
     assert got[..., 0].sum() > 0 and not got[..., 0][near_unseen].any()
 
 
+def test_movers_in_map_only_where_nothing_else_represents_them():
+    """A tracked mover blocks the planner's map unless it is predicted in time and movers_in_map is off; without
+    predictions it stays in the map whatever movers_in_map says."""
+    base = closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config("dynamic")))
+    m = local_map.empty_map(base.map, jnp.zeros(3))
+    movers = closed_loop.Movers(jnp.array([[1.0, 0.5]]), jnp.array([[0.5, 0.0]]), jnp.array([True]))
+    pos = jnp.zeros(3)
+    disc = np.asarray(closed_loop.mover_sweep(base, closed_loop.planner_grid(base, m)[1], movers))
+    assert disc.any()
+    for in_map, predict, blocked, predicted in ((True, True, True, True), (False, True, False, True),
+                                                (False, False, True, False)):
+        cfg = dataclasses.replace(base, movers_in_map=in_map, predict_movers=predict)
+        occ, _, pred = closed_loop.planner_inputs(cfg, m, movers, pos)
+        np.testing.assert_array_equal(np.asarray(occ), disc if blocked else np.zeros_like(disc))
+        assert (pred is not None) == predicted
+        if predicted:
+            np.testing.assert_allclose(np.asarray(pred[0, :4]), [1.0, 0.5, 0.5, 0.0])
+    occ, _, pred = closed_loop.planner_inputs(base, m, None, pos)
+    assert pred is None and not np.asarray(occ).any()
+
+
 def test_seen_movers_needs_a_mover_return_on_it():
     cfg = closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config("dynamic")))
     mover, wall = worlds.CLASS_NAMES.index("mover"), worlds.CLASS_NAMES.index("wall")
@@ -271,6 +292,27 @@ def test_safety_check_sees_movers_in_time():
     got = closed_loop.planner_movers(cfg, closed_loop.Movers(xy, jnp.zeros_like(xy), seen), pos)
     nearest = sorted(float(x) for x, s in zip(xy[:, 0], seen) if s)[: cfg.max_movers]
     assert got.shape == (cfg.max_movers, 5) and sorted(np.asarray(got[:, 0]).tolist()) == nearest
+
+
+def test_give_way_cuts_the_radius_of_a_mover_the_robot_is_within():
+    """With give_way, a mover nearer than its collision radius counts with a radius below its distance by 0.05 m
+    plus what it closes in give_way seconds, never below the contact distance; others keep the full radius."""
+    cfg = closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config("dynamic")), give_way=0.5)
+    full = cfg.sim.world.mover_radius + cfg.planner.robot_radius + cfg.mover_clearance
+    contact = cfg.sim.world.mover_radius + cfg.sim.robot.hull_radius
+    pos = jnp.array([0.0, 0.0, 0.1])
+    xy = np.array([[0.8, 0.0], [0.0, -0.75], [-0.6, 0.0], [3.0, 0.0]])
+    vel = np.array([[-0.2, 0.3], [0.0, -1.0], [1.0, 0.0], [-1.0, 0.0]])  # closing 0.2, receding, closing 1.0, far
+    got = closed_loop.planner_movers(cfg, closed_loop.Movers(jnp.asarray(xy), jnp.asarray(vel), jnp.ones(4, bool)), pos)
+    order = np.argsort(np.linalg.norm(xy, axis=1))
+    dist = np.linalg.norm(xy, axis=1)
+    closing = np.maximum(-np.sum(vel * xy / dist[:, None], axis=1), 0.0)
+    want = np.minimum(full, np.maximum(dist - 0.05 - closing * cfg.give_way, contact))
+    np.testing.assert_allclose(np.asarray(got[:4, 4]), want[order], rtol=1e-6)
+    np.testing.assert_allclose(want, [0.8 - 0.05 - 0.1, 0.7, contact, full], rtol=1e-6)
+    off = closed_loop.planner_movers(dataclasses.replace(cfg, give_way=0.0),
+                                     closed_loop.Movers(jnp.asarray(xy), jnp.asarray(vel), jnp.ones(4, bool)), pos)
+    np.testing.assert_allclose(np.asarray(off[:4, 4]), full)
 
 
 def test_evade_point_steps_out_of_a_movers_path():
