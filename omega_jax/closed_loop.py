@@ -110,9 +110,10 @@ class LoopConfig:
     mover_clearance: added to the planner's mover collision radius (theirs plus the planner's robot radius), m.
     evade_time: with predicted movers, a robot whose plan failed holds at the nearby free point that keeps
     farthest from them over this many seconds (:func:`evade_point`), not where it stands; 0 = where it stands.
-    give_way: a mover that the robot is already within the collision radius of counts with a radius this much
-    (m) below its current distance (never below the mover's and the hull's radii together), so that plans
-    which move away from it are valid; 0: off (every plan from there fails its mover check).
+    give_way: s. Each planner mover's collision radius is at most its current distance less 0.05 m and less
+    what it closes on the robot in this many seconds (never below the mover's and the hull's radii together),
+    so that from inside the radius, or beside a fast mover, plans which move away are valid; 0: off (every
+    plan from inside the radius fails its mover check at its first sample).
     movers_in_map: the tracked movers also block the planner's map (:func:`mover_sweep`) when they are
     predicted in time; off, only the predictions represent them (a mover's disc in the map stands still
     there for the planner and puts a robot beside it inside the inflated map). Without predictions the
@@ -484,8 +485,9 @@ def planner_movers(cfg: LoopConfig, movers: Movers, pos: jax.Array) -> jax.Array
     nearest = jnp.argsort(dist2)[: _num_planner_movers(cfg)]
     radius = jnp.full(nearest.shape, cfg.sim.world.mover_radius + cfg.planner.robot_radius + cfg.mover_clearance)
     if cfg.give_way > 0:
-        # A robot already within a mover's radius could plan nothing (every curve starts with a hit): that
-        # mover's radius is cut to just below its distance, never below the hull's contact distance.
+        # A robot within a mover's radius could plan nothing (every curve starts with a hit), and beside a fast
+        # one no robot from rest can keep its distance: the radius is cut below the distance by what the mover
+        # closes in give_way seconds, never below the hull's contact distance.
         contact = cfg.sim.world.mover_radius + cfg.sim.robot.hull_radius
         dist = jnp.sqrt(dist2[nearest])
         away = (xy[nearest] - pos[:2]) / jnp.maximum(dist, 1e-6)[:, None]

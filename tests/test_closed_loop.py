@@ -295,8 +295,8 @@ def test_safety_check_sees_movers_in_time():
 
 
 def test_give_way_cuts_the_radius_of_a_mover_the_robot_is_within():
-    """With give_way, a mover nearer than its collision radius counts with a radius below its distance by 0.05 m
-    plus what it closes in give_way seconds, never below the contact distance; others keep the full radius."""
+    """With give_way, a mover's radius is at most its distance less 0.05 m and less what it closes in give_way
+    seconds, never below the contact distance: cut for near or fast-closing movers, full for far ones."""
     cfg = closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config("dynamic")), give_way=0.5)
     full = cfg.sim.world.mover_radius + cfg.planner.robot_radius + cfg.mover_clearance
     contact = cfg.sim.world.mover_radius + cfg.sim.robot.hull_radius
