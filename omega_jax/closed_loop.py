@@ -118,6 +118,9 @@ class LoopConfig:
     predicted in time; off, only the predictions represent them (a mover's disc in the map stands still
     there for the planner and puts a robot beside it inside the inflated map). Without predictions the
     movers are always in the map.
+    unseen_drop: m. A local target (other than the goal) more than this far below the robot must lie in a voxel
+    the LiDAR has observed: flying above the walls, the robot sees nothing below its lowest beam (15 degrees
+    down), and a plan down into unseen space lands on whatever is there. inf = off.
     guide_fallback: when the back end fails but the kinodynamic search reached the target, track the search's
     path instead (if it is clear of the inflated map); counted in ``guide_plans``. Off: the planner as published.
     """
@@ -154,6 +157,7 @@ class LoopConfig:
     evade_time: float = 2.0
     give_way: float = 0.0
     movers_in_map: bool = True
+    unseen_drop: float = 0.6
     guide_fallback: bool = False
     plan_batch: int = 1
     chunk_ticks: int = 20
@@ -165,7 +169,7 @@ class LoopConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("target_clearance", "target_mover_time", "target_speed", "track_memory", "mover_clearance",
-                     "escape_radius", "mover_horizon", "evade_time"):
+                     "escape_radius", "mover_horizon", "evade_time", "unseen_drop"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.plan_batch < 0:
@@ -336,13 +340,15 @@ def _inflated(cfg: LoopConfig, occupancy: jax.Array, origin: jax.Array) -> occup
 
 
 def local_target(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array, goal: jax.Array,
-                 skip: jax.Array, movers: jax.Array | None = None) -> jax.Array:
+                 skip: jax.Array, movers: jax.Array | None = None, observed: jax.Array | None = None) -> jax.Array:
     """(3,) the planner's goal: the goal when within ``horizon``, else the point ``horizon`` toward it on the
     ground; if that is occupied, a free candidate nearer, beside it or above it (ground first). ``skip`` (int)
     passes over that many free candidates (modulo their number): after failed plans the next attempt aims
     elsewhere, as EGO-Planner's random waypoint after failures does. With ``movers`` (``planner.plan``'s (M, 5)),
     free also means no mover comes within ``target_clearance`` of the point in the next ``target_mover_time``
-    seconds (each plan ends at rest there), when any candidate is so free."""
+    seconds (each plan ends at rest there), when any candidate is so free. With ``observed`` (the map's
+    observed voxels, (X, Y, Z) bool on ``om``'s grid), a candidate other than the goal more than ``unseen_drop``
+    below ``pos`` is free only where observed."""
     d = (goal - pos)[:2]
     dist = jnp.linalg.norm(d)
     ahead = d / jnp.maximum(dist, 1e-6)
@@ -362,6 +368,8 @@ def local_target(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array
     # Free with a margin: a target on the edge of the inflated map leaves the back end no room to converge.
     ring = cfg.target_clearance * jnp.array([[0.0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]])
     ok = ~jnp.any(occupancy_map.is_occupied(om, cand[:, None] + ring), axis=1)
+    if observed is not None:
+        ok &= (cand[:, 2] >= pos[2] - cfg.unseen_drop) | voxel_observed(om, observed, cand)
     ok = ok.at[0].set(~occupancy_map.is_occupied(om, cand[0]) & (dist <= cfg.horizon))
     if movers is not None and cfg.target_mover_time > 0:
         clear = ok & (least_gaps(movers, cand[:, :2], cfg.target_mover_time, 7) >= cfg.target_clearance)
@@ -369,6 +377,14 @@ def local_target(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array
     rank = jnp.cumsum(ok) - 1  # index of each free candidate among the free ones
     pick = ok & (rank == skip % jnp.maximum(jnp.sum(ok), 1))
     return jnp.where(jnp.any(ok), cand[jnp.argmax(pick)], cand[1])
+
+
+def voxel_observed(om: occupancy_map.OccupancyMap, observed: jax.Array, p: jax.Array) -> jax.Array:
+    """Whether points p (..., 3) m lie in voxels of ``om``'s grid that ``observed`` (X, Y, Z) bool marks; False
+    outside the grid."""
+    idx, inside = occupancy_map.voxel_index(om, p)
+    idx = jnp.clip(idx, 0, jnp.array(observed.shape, jnp.int32) - 1)
+    return inside & observed[idx[..., 0], idx[..., 1], idx[..., 2]]
 
 
 def target_velocity(cfg: LoopConfig, om: occupancy_map.OccupancyMap, target: jax.Array, goal: jax.Array) -> jax.Array:
@@ -562,7 +578,8 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
     start = escape_start(cfg, om, pos, motion.goal)
     escaped = jnp.any(start != pos)
     vel, acc = jnp.where(escaped, 0.0, vel), jnp.where(escaped, 0.0, acc)
-    target = local_target(cfg, om, start, motion.goal, ws.failure_streak, predicted)
+    observed = ws.map.observed if cfg.unseen_drop < float("inf") else None
+    target = local_target(cfg, om, start, motion.goal, ws.failure_streak, predicted, observed)
     target_vel = target_velocity(cfg, om, target, motion.goal)
     problem = PlanProblem(occ, origin, start, vel, acc, target, target_vel, predicted)
     plan = functools.partial(_plan, cfg)

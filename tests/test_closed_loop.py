@@ -77,7 +77,7 @@ def test_config_errors():
         closed_loop.LoopConfig(escape_radius=-0.1)
     with pytest.raises(ValueError, match="target_mover_time"):
         closed_loop.LoopConfig(target_mover_time=-1.0)
-    for name in ("target_speed", "track_memory", "mover_clearance"):
+    for name in ("target_speed", "track_memory", "mover_clearance", "unseen_drop"):
         with pytest.raises(ValueError, match=name):
             closed_loop.LoopConfig(**{name: -0.1})
 
@@ -97,6 +97,30 @@ def test_local_target_keeps_its_clearance():
     np.testing.assert_allclose(np.asarray(target), [3.2 + 0.75 * cfg.horizon, 3.2, 0.1], atol=1e-5)
     ring = np.asarray(target) + cfg.target_clearance * np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]])
     assert not np.any(np.asarray(occupancy_map.is_occupied(om, jnp.asarray(ring, jnp.float32))))
+
+
+def test_local_target_lands_only_where_observed():
+    """A robot flying 2.5 m up with nothing below it observed aims at the level-flight candidate straight ahead
+    (2.4 m above the floor, within unseen_drop 0.6 m of its height), not at the ground; once the ground voxel
+    ahead is observed it aims there again. On the ground, with the option off, or at the goal within the
+    horizon, unobserved targets are taken as before."""
+    cfg = closed_loop.LoopConfig(unseen_drop=0.6)
+    om = closed_loop._inflated(cfg, jnp.zeros(closed_loop.MAP.shape, bool), jnp.array([0.0, 0.0, 0.05]))
+    floor = float(occupancy_map.floor_height(om))
+    unseen = jnp.zeros(closed_loop.MAP.shape, bool)
+    goal = jnp.array([13.2, 3.2, 0.1])
+    ground_ahead = np.array([3.2 + cfg.horizon, 3.2, floor])
+    target = lambda pos, obs, c=cfg, g=goal: np.asarray(  # noqa: E731
+        closed_loop.local_target(c, om, jnp.asarray(pos), g, jnp.asarray(0), None, obs))
+    flying = np.array([3.2, 3.2, floor + 2.5])
+    np.testing.assert_allclose(target(flying, unseen), [3.2 + cfg.horizon, 3.2, floor + 2.4], atol=1e-5)
+    idx = np.floor((ground_ahead - np.asarray(om.origin)) / cfg.map.resolution).astype(int)
+    seen = unseen.at[tuple(idx)].set(True)
+    np.testing.assert_allclose(target(flying, seen), ground_ahead, atol=1e-5)
+    np.testing.assert_allclose(target(np.array([3.2, 3.2, floor]), unseen), ground_ahead, atol=1e-5)
+    np.testing.assert_allclose(target(flying, None), ground_ahead, atol=1e-5)
+    near_goal = jnp.array([5.0, 3.2, floor])
+    np.testing.assert_allclose(target(flying, unseen, cfg, near_goal), near_goal, atol=1e-5)
 
 
 def test_local_target_keeps_clear_of_predicted_movers():
