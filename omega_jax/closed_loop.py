@@ -369,7 +369,7 @@ def local_target(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array
     ring = cfg.target_clearance * jnp.array([[0.0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]])
     ok = ~jnp.any(occupancy_map.is_occupied(om, cand[:, None] + ring), axis=1)
     if observed is not None:
-        ok &= (cand[:, 2] >= pos[2] - cfg.unseen_drop) | voxel_observed(om, observed, cand)
+        ok &= (cand[:, 2] >= pos[2] - cfg.unseen_drop) | occupancy_map.grid_value(om, observed, cand, False)
     ok = ok.at[0].set(~occupancy_map.is_occupied(om, cand[0]) & (dist <= cfg.horizon))
     if movers is not None and cfg.target_mover_time > 0:
         clear = ok & (least_gaps(movers, cand[:, :2], cfg.target_mover_time, 7) >= cfg.target_clearance)
@@ -377,14 +377,6 @@ def local_target(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array
     rank = jnp.cumsum(ok) - 1  # index of each free candidate among the free ones
     pick = ok & (rank == skip % jnp.maximum(jnp.sum(ok), 1))
     return jnp.where(jnp.any(ok), cand[jnp.argmax(pick)], cand[1])
-
-
-def voxel_observed(om: occupancy_map.OccupancyMap, observed: jax.Array, p: jax.Array) -> jax.Array:
-    """Whether points p (..., 3) m lie in voxels of ``om``'s grid that ``observed`` (X, Y, Z) bool marks; False
-    outside the grid."""
-    idx, inside = occupancy_map.voxel_index(om, p)
-    idx = jnp.clip(idx, 0, jnp.array(observed.shape, jnp.int32) - 1)
-    return inside & observed[idx[..., 0], idx[..., 1], idx[..., 2]]
 
 
 def target_velocity(cfg: LoopConfig, om: occupancy_map.OccupancyMap, target: jax.Array, goal: jax.Array) -> jax.Array:

@@ -73,12 +73,17 @@ def voxel_index(m: OccupancyMap, p: jax.Array) -> tuple[jax.Array, jax.Array]:
     return idx, inside
 
 
+def grid_value(m: OccupancyMap, grid: jax.Array, p: jax.Array, outside: bool) -> jax.Array:
+    """Values (...) of ``grid`` (X, Y, Z) bool, a grid of m's shape, at the voxels of points p (..., 3) m;
+    ``outside`` where a point lies outside the grid."""
+    idx, inside = voxel_index(m, p)
+    idx = jnp.clip(idx, 0, jnp.array(grid.shape, jnp.int32) - 1)
+    return jnp.where(inside, grid[idx[..., 0], idx[..., 1], idx[..., 2]], outside)
+
+
 def is_occupied(m: OccupancyMap, p: jax.Array) -> jax.Array:
     """Occupancy (...) bool of points p (..., 3) m; outside the grid counts as occupied."""
-    idx, inside = voxel_index(m, p)
-    dims = jnp.array(m.occupied.shape, jnp.int32)
-    idx = jnp.clip(idx, 0, dims - 1)
-    return jnp.where(inside, m.occupied[idx[..., 0], idx[..., 1], idx[..., 2]], True)
+    return grid_value(m, m.occupied, p, True)
 
 
 def floor_height(m: OccupancyMap) -> jax.Array:

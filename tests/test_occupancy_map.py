@@ -1,9 +1,9 @@
-"""Occupancy map: inflation against a brute-force dilation, out-of-map queries, ground height."""
+"""Occupancy map: inflation against a brute-force dilation, out-of-map queries, grid lookups, ground height."""
 
 import jax.numpy as jnp
 import numpy as np
 
-from omega_jax.occupancy_map import ground_height, is_occupied, make_map
+from omega_jax.occupancy_map import grid_value, ground_height, is_occupied, make_map
 
 
 def test_inflation_matches_brute_force_and_out_of_map_is_occupied():
@@ -19,6 +19,11 @@ def test_inflation_matches_brute_force_and_out_of_map_is_occupied():
     np.testing.assert_array_equal(np.asarray(is_occupied(m, jnp.asarray(centres, jnp.float32))), ref.reshape(-1))
     outside = jnp.array([[-0.01, 0.5, 0.3], [0.5, 1.01, 0.3], [0.5, 0.5, -0.01], [0.5, 0.5, 0.61]])
     assert np.all(np.asarray(is_occupied(m, outside)))
+    # Any grid of the map's shape, at the same voxels; the value outside is the caller's.
+    other = rng.uniform(size=occ.shape) < 0.5
+    got = grid_value(m, jnp.asarray(other), jnp.asarray(centres, jnp.float32), True)
+    np.testing.assert_array_equal(np.asarray(got), other.reshape(-1))
+    assert not np.any(np.asarray(grid_value(m, jnp.asarray(other), outside, False)))
 
 
 def test_ground_height():
