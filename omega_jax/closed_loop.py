@@ -570,8 +570,7 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
     start = escape_start(cfg, om, pos, motion.goal)
     escaped = jnp.any(start != pos)
     vel, acc = jnp.where(escaped, 0.0, vel), jnp.where(escaped, 0.0, acc)
-    observed = ws.map.observed if cfg.unseen_drop < float("inf") else None
-    target = local_target(cfg, om, start, motion.goal, ws.failure_streak, predicted, observed)
+    target = local_target(cfg, om, start, motion.goal, ws.failure_streak, predicted, ws.map.observed)
     target_vel = target_velocity(cfg, om, target, motion.goal)
     problem = PlanProblem(occ, origin, start, vel, acc, target, target_vel, predicted)
     plan = functools.partial(_plan, cfg)

@@ -119,6 +119,8 @@ def test_local_target_lands_only_where_observed():
     np.testing.assert_allclose(target(flying, seen), ground_ahead, atol=1e-5)
     np.testing.assert_allclose(target(np.array([3.2, 3.2, floor]), unseen), ground_ahead, atol=1e-5)
     np.testing.assert_allclose(target(flying, None), ground_ahead, atol=1e-5)
+    off = dataclasses.replace(cfg, unseen_drop=float("inf"))
+    np.testing.assert_allclose(target(flying, unseen, off), ground_ahead, atol=1e-5)
     near_goal = jnp.array([5.0, 3.2, floor])
     np.testing.assert_allclose(target(flying, unseen, cfg, near_goal), near_goal, atol=1e-5)
 
