@@ -119,8 +119,9 @@ class LoopConfig:
     there for the planner and puts a robot beside it inside the inflated map). Without predictions the
     movers are always in the map.
     unseen_drop: m. A local target (other than the goal) more than this far below the robot must lie in a voxel
-    the LiDAR has observed: flying above the walls, the robot sees nothing below its lowest beam (15 degrees
-    down), and a plan down into unseen space lands on whatever is there. inf = off.
+    the LiDAR has observed or, with perception, inside a network run's grid (``local_map.known``): flying above
+    the walls, the robot sees nothing below its lowest beam (15 degrees down), and a plan down into unseen
+    space lands on whatever is there. inf = off.
     guide_fallback: when the back end fails but the kinodynamic search reached the target, track the search's
     path instead (if it is clear of the inflated map); counted in ``guide_plans``. Off: the planner as published.
     """
@@ -340,15 +341,15 @@ def _inflated(cfg: LoopConfig, occupancy: jax.Array, origin: jax.Array) -> occup
 
 
 def local_target(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array, goal: jax.Array,
-                 skip: jax.Array, movers: jax.Array | None = None, observed: jax.Array | None = None) -> jax.Array:
+                 skip: jax.Array, movers: jax.Array | None = None, known: jax.Array | None = None) -> jax.Array:
     """(3,) the planner's goal: the goal when within ``horizon``, else the point ``horizon`` toward it on the
     ground; if that is occupied, a free candidate nearer, beside it or above it (ground first). ``skip`` (int)
     passes over that many free candidates (modulo their number): after failed plans the next attempt aims
     elsewhere, as EGO-Planner's random waypoint after failures does. With ``movers`` (``planner.plan``'s (M, 5)),
     free also means no mover comes within ``target_clearance`` of the point in the next ``target_mover_time``
-    seconds (each plan ends at rest there), when any candidate is so free. With ``observed`` (the map's
-    observed voxels, (X, Y, Z) bool on ``om``'s grid), a candidate other than the goal more than ``unseen_drop``
-    below ``pos`` is free only where observed."""
+    seconds (each plan ends at rest there), when any candidate is so free. With ``known`` (the map's observed
+    or network-completed voxels, (X, Y, Z) bool on ``om``'s grid), a candidate other than the goal more than
+    ``unseen_drop`` below ``pos`` is free only where known."""
     d = (goal - pos)[:2]
     dist = jnp.linalg.norm(d)
     ahead = d / jnp.maximum(dist, 1e-6)
@@ -368,8 +369,8 @@ def local_target(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array
     # Free with a margin: a target on the edge of the inflated map leaves the back end no room to converge.
     ring = cfg.target_clearance * jnp.array([[0.0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]])
     ok = ~jnp.any(occupancy_map.is_occupied(om, cand[:, None] + ring), axis=1)
-    if observed is not None:
-        ok &= (cand[:, 2] >= pos[2] - cfg.unseen_drop) | occupancy_map.grid_value(om, observed, cand, False)
+    if known is not None:
+        ok &= (cand[:, 2] >= pos[2] - cfg.unseen_drop) | occupancy_map.grid_value(om, known, cand, False)
     ok = ok.at[0].set(~occupancy_map.is_occupied(om, cand[0]) & (dist <= cfg.horizon))
     if movers is not None and cfg.target_mover_time > 0:
         clear = ok & (least_gaps(movers, cand[:, :2], cfg.target_mover_time, 7) >= cfg.target_clearance)
@@ -570,7 +571,7 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
     start = escape_start(cfg, om, pos, motion.goal)
     escaped = jnp.any(start != pos)
     vel, acc = jnp.where(escaped, 0.0, vel), jnp.where(escaped, 0.0, acc)
-    target = local_target(cfg, om, start, motion.goal, ws.failure_streak, predicted, ws.map.observed)
+    target = local_target(cfg, om, start, motion.goal, ws.failure_streak, predicted, local_map.known(ws.map))
     target_vel = target_velocity(cfg, om, target, motion.goal)
     problem = PlanProblem(occ, origin, start, vel, acc, target, target_vel, predicted)
     plan = functools.partial(_plan, cfg)
@@ -647,11 +648,11 @@ def _perceive(cfg: LoopConfig, net: perception.Perception, net_state, ws: WorldS
     yaw = jax.vmap(_yaw)(ws.sim.data)
     inputs = jax.vmap(lambda p, h, c, x, y: perception.network_inputs(net.config, p, h, c, x, y, wheel))(*cloud, pos, yaw)
     obstacle, finite = perception.predict_obstacles(net, net_state, *inputs, threshold=cfg.obstacle_threshold)
-    pred = jax.vmap(lambda m, o, x, y: perception.to_local_map(net.config, cfg.map, m, o, x, y, wheel))(
+    pred, covered = jax.vmap(lambda m, o, x, y: perception.to_local_map(net.config, cfg.map, m, o, x, y, wheel))(
         ws.map, obstacle, pos, yaw)
     centres = jax.vmap(functools.partial(local_map.voxel_centres, cfg.map))(ws.map)
     pred = pred & (jnp.linalg.norm(centres - pos[:, None, None, None], axis=-1) > cfg.self_clear)
-    maps = jax.vmap(functools.partial(local_map.mark_predicted, cfg.map))(ws.map, pred)
+    maps = jax.vmap(functools.partial(local_map.mark_predicted, cfg.map))(ws.map, pred, covered)
     return ws.replace(map=maps, perceptions=ws.perceptions + 1,
                       nan_perceptions=ws.nan_perceptions + (~finite).astype(jnp.int32))
 

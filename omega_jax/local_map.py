@@ -40,11 +40,13 @@ class MapConfig:
 @flax.struct.dataclass
 class LocalMap:
     """logodds (X, Y, Z) float32 (0 = unknown), observed (X, Y, Z) bool, origin (3,) world position (m) of the
-    corner of voxel (0, 0, 0)."""
+    corner of voxel (0, 0, 0), completed (X, Y, Z) bool: voxels inside the grid of some network run since they
+    entered the map (predicted occupied or free there)."""
 
     logodds: jax.Array
     observed: jax.Array
     origin: jax.Array
+    completed: jax.Array
 
 
 def _snap_origin(cfg: MapConfig, centre: jax.Array) -> jax.Array:
@@ -53,9 +55,15 @@ def _snap_origin(cfg: MapConfig, centre: jax.Array) -> jax.Array:
     return jnp.round(corner / cfg.resolution) * cfg.resolution
 
 
+def empty_at(cfg: MapConfig, origin) -> LocalMap:
+    """An all-unknown map whose voxel (0, 0, 0) has its corner at ``origin`` (3,) m."""
+    never = jnp.zeros(cfg.shape, bool)
+    return LocalMap(jnp.zeros(cfg.shape, jnp.float32), never, jnp.asarray(origin), never)
+
+
 def empty_map(cfg: MapConfig, centre: jax.Array) -> LocalMap:
     """An all-unknown map centred (in x, y) on ``centre`` (3,) m, whose floor is ``z_min`` below it."""
-    return LocalMap(jnp.zeros(cfg.shape, jnp.float32), jnp.zeros(cfg.shape, bool), _snap_origin(cfg, centre))
+    return empty_at(cfg, _snap_origin(cfg, centre))
 
 
 def recenter(cfg: MapConfig, m: LocalMap, centre: jax.Array) -> LocalMap:
@@ -72,7 +80,7 @@ def recenter(cfg: MapConfig, m: LocalMap, centre: jax.Array) -> LocalMap:
             a = jnp.where(keep.reshape(shape), jnp.take(a, jnp.clip(idx, 0, a.shape[axis] - 1), axis=axis), fill)
         return a
 
-    return LocalMap(move(m.logodds, 0.0), move(m.observed, False), origin)
+    return LocalMap(move(m.logodds, 0.0), move(m.observed, False), origin, move(m.completed, False))
 
 
 def voxel_index(cfg: MapConfig, m: LocalMap, points: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -117,14 +125,21 @@ def integrate_cloud(cfg: MapConfig, m: LocalMap, pos: jax.Array, rot: jax.Array,
     return integrate(cfg, m, pos + rot @ jnp.asarray(sensor_offset), jnp.asarray(dirs_body) @ rot.T, dist, mark)
 
 
-def mark_predicted(cfg: MapConfig, m: LocalMap, predicted: jax.Array) -> LocalMap:
+def mark_predicted(cfg: MapConfig, m: LocalMap, predicted: jax.Array, covered: jax.Array | None = None) -> LocalMap:
     """Query-based update: voxels ``predicted`` occupied (X, Y, Z) bool that were never observed get log-odds
-    ``cfg.predicted`` (whole columns if ``cfg.fill_columns``); observed voxels keep their evidence."""
+    ``cfg.predicted`` (whole columns if ``cfg.fill_columns``); observed voxels keep their evidence. ``covered``
+    (X, Y, Z) bool, the voxels inside the network's grid, are added to ``completed``."""
     if cfg.fill_columns:
         predicted = jnp.broadcast_to(jnp.any(predicted, axis=2, keepdims=True), cfg.shape)
     mark = predicted & ~m.observed
     logodds = jnp.where(m.observed, m.logodds, 0.0) if cfg.replace_predictions else m.logodds
-    return m.replace(logodds=jnp.where(mark, jnp.maximum(logodds, cfg.predicted), logodds))
+    completed = m.completed if covered is None else m.completed | covered
+    return m.replace(logodds=jnp.where(mark, jnp.maximum(logodds, cfg.predicted), logodds), completed=completed)
+
+
+def known(m: LocalMap) -> jax.Array:
+    """(X, Y, Z) bool: voxels the LiDAR has observed or a network run has completed."""
+    return m.observed | m.completed
 
 
 def occupied(m: LocalMap) -> jax.Array:

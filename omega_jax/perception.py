@@ -116,15 +116,16 @@ def network_inputs(config, world_points: jax.Array, hit: jax.Array, cls: jax.Arr
 
 
 def to_local_map(config, map_cfg: local_map.MapConfig, m: local_map.LocalMap, obstacle: jax.Array, pos: jax.Array,
-                 yaw: jax.Array, wheel_radius: float) -> jax.Array:
-    """(map X, Y, Z) bool: the network's obstacle voxels (grid (X, Y, Z) bool, virtual LiDAR frame of the robot
-    at ``pos`` / ``yaw`` when it was scanned) looked up at the local map's voxel centres."""
+                 yaw: jax.Array, wheel_radius: float) -> tuple[jax.Array, jax.Array]:
+    """The network's obstacle voxels (grid (X, Y, Z) bool, virtual LiDAR frame of the robot at ``pos`` / ``yaw``
+    when it was scanned) looked up at the local map's voxel centres: (map X, Y, Z) bool obstacles, and (map X,
+    Y, Z) bool the map voxels inside the network's grid."""
     origin, rot = _frame(pos, yaw, wheel_radius)
     local = (local_map.voxel_centres(map_cfg, m) - origin) @ rot
     ijk = jnp.floor((local - jnp.asarray(config.origin)) / config.voxel_size).astype(jnp.int32)
     inside = jnp.all((ijk >= 0) & (ijk < jnp.asarray(config.grid_shape)), axis=-1)
     ijk = jnp.clip(ijk, 0, jnp.asarray(config.grid_shape) - 1)
-    return inside & obstacle[ijk[..., 0], ijk[..., 1], ijk[..., 2]]
+    return inside & obstacle[ijk[..., 0], ijk[..., 1], ijk[..., 2]], inside
 
 
 def predict_obstacles(perception: Perception, state, points: jax.Array, point_mask: jax.Array,

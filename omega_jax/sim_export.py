@@ -99,7 +99,7 @@ class _Exporter:
             scn = scene_at(state, t)
             cloud = raycast.scan(self.lidar, scn, pos, rot)
             # Observed space in the KITTI grid: the LiDAR frame is the map frame, its corner at KITTI_ORIGIN.
-            empty = local_map.LocalMap(jnp.zeros(grid.shape), jnp.zeros(grid.shape, bool), jnp.asarray(KITTI_ORIGIN))
+            empty = local_map.empty_at(grid, KITTI_ORIGIN)
             seen = local_map.integrate(grid, empty, jnp.zeros(3), jnp.asarray(self.lidar.directions(), jnp.float32),
                                        cloud.dist).observed
             return cloud, seen

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from omega_jax import closed_loop, local_map, occupancy_map, perception, sim, worlds
+from omega_jax import closed_loop, local_map, occupancy_map, perception, sim, sim_export, worlds
 
 CFG = closed_loop.LoopConfig(time_limit=8.0)
 REACH, CRASH = 0, 1
@@ -99,11 +99,11 @@ def test_local_target_keeps_its_clearance():
     assert not np.any(np.asarray(occupancy_map.is_occupied(om, jnp.asarray(ring, jnp.float32))))
 
 
-def test_local_target_lands_only_where_observed():
-    """A robot flying 2.5 m up with nothing below it observed aims at the level-flight candidate straight ahead
+def test_local_target_lands_only_where_known():
+    """A robot flying 2.5 m up with nothing below it known (observed or completed) aims at the level-flight candidate straight ahead
     (2.4 m above the floor, within unseen_drop 0.6 m of its height), not at the ground; once the ground voxel
-    ahead is observed it aims there again. On the ground, with the option off, or at the goal within the
-    horizon, unobserved targets are taken as before."""
+    ahead is known it aims there again. On the ground, with the option off, or at the goal within the
+    horizon, unknown targets are taken as before."""
     cfg = closed_loop.LoopConfig(unseen_drop=0.6)
     om = closed_loop._inflated(cfg, jnp.zeros(closed_loop.MAP.shape, bool), jnp.array([0.0, 0.0, 0.05]))
     floor = float(occupancy_map.floor_height(om))
@@ -188,10 +188,24 @@ def test_perception_grid_round_trip():
     assert int(occ.sum()) == 2 and np.all(np.asarray(points[2]) == 0)
     mcfg = closed_loop.MAP
     m = local_map.empty_map(mcfg, pos.at[2].set(0.0))
-    marked = perception.to_local_map(net_cfg, mcfg, m, occ.astype(bool), pos, yaw, wheel)
+    marked, covered = perception.to_local_map(net_cfg, mcfg, m, occ.astype(bool), pos, yaw, wheel)
     flat, inside = local_map.voxel_index(mcfg, m, pts[:2])
     assert bool(jnp.all(inside)) and bool(jnp.all(marked.ravel()[flat]))
     assert 2 * 8 <= int(marked.sum()) <= 2 * 27  # one 0.2 m voxel covers 8 map voxels (more when straddling)
+    # The footprint: map voxels whose centres, in the virtual LiDAR frame (numpy: turned back by -yaw about the
+    # sensor), fall in the network's box; here the half of the map ahead of the robot (+y), floor to top.
+    c = np.asarray(local_map.voxel_centres(mcfg, m)).reshape(-1, 3)
+    sensor = np.array([*(np.asarray(pos[:2]) + np.array([[0.0, -1.0], [1.0, 0.0]]) @ sim_export.LIDAR_OFFSET[:2]),
+                       wheel + sim_export.LIDAR_OFFSET[2]])
+    d = c - sensor
+    local = np.stack([d[:, 1], -d[:, 0], d[:, 2]], axis=1)  # rotation by -90 degrees
+    lo = np.asarray(net_cfg.origin)
+    hi = lo + np.asarray(net_cfg.grid_shape) * net_cfg.voxel_size
+    box = np.all((local >= lo) & (local < hi), axis=1)
+    clear = np.min(np.abs(np.concatenate([local - lo, local - hi], axis=1)), axis=1) > 1e-4  # centres on a face
+    np.testing.assert_array_equal(np.asarray(covered).ravel()[clear], box[clear])  # round either way in float32
+    assert clear.mean() > 0.95
+    assert 0.4 < box.mean() < 0.6 and not np.asarray(marked).ravel()[~box].any()
     obstacle = perception.obstacle_classes(20)
     assert not obstacle[0] and not obstacle[9] and obstacle[13] and obstacle[14] and obstacle[5]
 

@@ -101,6 +101,27 @@ def test_recenter_moves_content_with_the_world(integrate):
     assert np.all(~np.asarray(moved.observed).ravel()[~np.asarray(was_inside)])
 
 
+def test_completed_voxels_accumulate_move_with_the_map_and_count_as_known(integrate):
+    """Each network run's grid adds to ``completed`` (its predictions may be replaced, its coverage stays);
+    ``known`` is observed or completed; re-centring carries completed voxels with the world like the evidence."""
+    m = integrate(lm.empty_map(CFG, CENTRE), CENTRE, *_scan())
+    assert not np.asarray(m.completed).any()
+    first = jnp.zeros(CFG.shape, bool).at[:10].set(True)
+    second = jnp.zeros(CFG.shape, bool).at[30:40].set(True)
+    cfg = dataclasses.replace(CFG, replace_predictions=True)
+    both = lm.mark_predicted(cfg, lm.mark_predicted(cfg, m, first, first), jnp.zeros(CFG.shape, bool), second)
+    np.testing.assert_array_equal(np.asarray(both.completed), np.asarray(first | second))
+    np.testing.assert_array_equal(np.asarray(lm.known(both)), np.asarray(first | second | m.observed))
+    assert not np.asarray(lm.occupied(both))[np.asarray(first & ~m.observed)].any()  # replaced, still known
+    moved = lm.recenter(CFG, both, CENTRE + jnp.array([0.5, -0.3, 0.2]))
+    pts = lm.voxel_centres(CFG, both).reshape(-1, 3)
+    flat, inside = lm.voxel_index(CFG, moved, pts)
+    inside = np.asarray(inside)
+    np.testing.assert_array_equal(np.asarray(moved.completed).ravel()[np.asarray(flat)][inside],
+                                  np.asarray(both.completed).ravel()[inside])
+    assert np.asarray(moved.completed).sum() < np.asarray(both.completed).sum()
+
+
 def test_predicted_voxels_fill_only_unobserved_space_until_observed(integrate):
     dirs, dist = _scan()
     m = integrate(lm.empty_map(CFG, CENTRE), CENTRE, dirs, dist)
