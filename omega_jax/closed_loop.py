@@ -85,8 +85,12 @@ class LoopConfig:
     plan_batch: worlds per planner call inside the loop (1: one at a time; 0: all worlds in one vmap).
     ground_cut: returns below this height are the floor; self_clear: predicted voxels closer than this to the
     robot are dropped (the robot stands there, and a prediction on it would block every plan's start; 0.9 m
-    covers the 4-voxel inflation cube's diagonal). obstacle_threshold: a voxel is a predicted obstacle when the
-    network's softmax mass on the obstacle classes reaches this (None: when its arg-max class is one).
+    covers the 4-voxel inflation cube's diagonal). perceive_airborne: fuse the network's predictions from scans
+    taken in the air too; off, a flying robot's map keeps the last ground run's (the network is trained on
+    ground-level scans only, and from the air, with no floor returns near it, it predicts obstacles in the
+    blind space under the robot, which no beam ever clears: over the goal, the robot hovered until the time
+    limit). obstacle_threshold: a voxel is a predicted obstacle when the network's softmax mass on the obstacle
+    classes reaches this (None: when its arg-max class is one).
     target_clearance: a local target (other than the goal itself) needs this much free space (m) around it;
     target_mover_time: and, with predicted movers, no mover within that much for this many seconds (0: movers
     are not considered). target_speed: the plan's speed (m/s) at a local target short of the goal
@@ -144,6 +148,7 @@ class LoopConfig:
     safety_samples: int = 12
     ground_cut: float = 0.05
     self_clear: float = 0.9
+    perceive_airborne: bool = False
     obstacle_threshold: float | None = None
     target_clearance: float = 0.2
     target_mover_time: float = 3.0
@@ -236,8 +241,9 @@ class WorldState:
     plans since the last success), guide_plans (search paths tracked, ``guide_fallback``), escapes (plans
     started from a free point beside a robot inside the inflated map), statuses (6,)
     planner calls per ``planner`` status code, nan_plans (non-finite planner output), unsafe (ticks whose
-    trajectory crossed the map), stops (emergency stops), perceptions (network runs), nan_perceptions
-    (non-finite logits). problem: the last planner call's inputs. tracks: the mover tracker's memory."""
+    trajectory crossed the map), stops (emergency stops), perceptions (network runs fused into the map),
+    nan_perceptions (non-finite logits among them). problem: the last planner call's inputs. tracks: the mover
+    tracker's memory."""
 
     sim: sim.SimState
     map: local_map.LocalMap
@@ -653,13 +659,22 @@ def _perceive(cfg: LoopConfig, net: perception.Perception, net_state, ws: WorldS
     centres = jax.vmap(functools.partial(local_map.voxel_centres, cfg.map))(ws.map)
     pred = pred & (jnp.linalg.norm(centres - pos[:, None, None, None], axis=-1) > cfg.self_clear)
     maps = jax.vmap(functools.partial(local_map.mark_predicted, cfg.map))(ws.map, pred, covered)
-    return ws.replace(map=maps, perceptions=ws.perceptions + 1,
-                      nan_perceptions=ws.nan_perceptions + (~finite).astype(jnp.int32))
+    fuse = jnp.full(pos.shape[0], cfg.perceive_airborne) | (pos[:, 2] <= airborne_height(cfg))
+    maps = jax.tree.map(lambda new, old: jnp.where(fuse.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
+                        maps, ws.map)
+    i32 = lambda x: x.astype(jnp.int32)  # noqa: E731
+    return ws.replace(map=maps, perceptions=ws.perceptions + i32(fuse),
+                      nan_perceptions=ws.nan_perceptions + i32(fuse & ~finite))
+
+
+def airborne_height(cfg: LoopConfig) -> float:
+    """Height (m) of the robot's centre above which it counts as airborne (the planner's ground judge)."""
+    return cfg.sim.robot.wheel_radius + cfg.planner.ground_judge
 
 
 def _physics(cfg: LoopConfig, s: sim.Sim, ws: WorldState) -> WorldState:
     """``sensor_steps`` steps of control and physics of one world; accumulates its time in the air."""
-    airborne_z = cfg.sim.robot.wheel_radius + cfg.planner.ground_judge
+    airborne_z = airborne_height(cfg)
 
     def body(carry, _):
         state, air = carry
@@ -709,7 +724,7 @@ def _tick(cfg: LoopConfig, s: sim.Sim, net, net_state, use_net, ws: WorldState, 
     ws = jax.vmap(lambda w: _physics(cfg, s, w))(ws)
     last = k + 1 >= cfg.num_ticks  # by the tick counter: the float32 clock drifts over thousands of steps
     ws = jax.vmap(lambda b, w: _score(cfg, b, w, last))(before, ws)
-    airborne = ws.sim.data.qpos[:, 2] > cfg.sim.robot.wheel_radius + cfg.planner.ground_judge
+    airborne = ws.sim.data.qpos[:, 2] > airborne_height(cfg)
     return ws, Trace(ws.sim.data.qpos[:, :3], airborne, ws.outcome)
 
 

@@ -210,6 +210,29 @@ def test_perception_grid_round_trip():
     assert not obstacle[0] and not obstacle[9] and obstacle[13] and obstacle[14] and obstacle[5]
 
 
+def test_network_runs_are_fused_only_on_the_ground():
+    """Two worlds scanned and perceived with a random tiny OccMamba: the one on its wheels gets the network's
+    grid as completed voxels and a perception count; the one flying 1.5 m up keeps its map untouched, unless
+    perceive_airborne asks for airborne runs too."""
+    net = perception.random_perception("occmamba")
+    for airborne_too in (False, True):
+        cfg = dataclasses.replace(CFG, perceive_airborne=airborne_too)
+        s = sim.make_sim(cfg.sim)
+        layouts = sim.sample_layouts(s, jax.random.key(1), 2)
+        ws = jax.vmap(lambda lay: closed_loop.init_world(cfg, s, lay))(layouts)
+        qpos = ws.sim.data.qpos.at[1, 2].set(1.5)
+        ws = ws.replace(sim=ws.sim.replace(data=ws.sim.data.replace(qpos=qpos)))
+        ws, cloud = jax.jit(jax.vmap(lambda w: closed_loop._sense(cfg, s, w)))(ws)
+        after = jax.jit(lambda w, c: closed_loop._perceive(cfg, net, net.state, w, c))(ws, cloud)
+        np.testing.assert_array_equal(np.asarray(after.perceptions), [1, int(airborne_too)])
+        assert np.asarray(after.map.completed[0]).mean() > 0.3
+        flying = jax.tree.map(lambda a: np.asarray(a[1]), (ws.map, after.map))
+        if airborne_too:
+            assert flying[1].completed.mean() > 0.3
+        else:
+            jax.tree.map(np.testing.assert_array_equal, *flying)
+
+
 def test_mover_sweep_is_the_swept_disc():
     """The planner's mover blocking equals a brute-force check of every column centre against the disc a seen
     mover sweeps in mover_horizon (sampled finely along its path); unseen movers block nothing."""
