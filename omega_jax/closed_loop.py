@@ -103,7 +103,8 @@ class LoopConfig:
     track_movers: movers the LiDAR saw this tick are tracked (off: movers are only what the map holds). The
     simulator's mover states stand in for a tracker: a mover counts as seen when a return of the mover class
     lies on it, and is then known exactly (position, velocity), as a perfect track of it would be. Returns
-    on movers then clear their rays without marking the map (no trails of stale voxels behind movers).
+    on movers then clear their rays without marking the map (no trails of stale voxels behind movers), and
+    the network's voxels of moving classes (``perception.MOVER_CLASSES``) are not fused.
     track_memory: a tracked mover out of sight stays tracked this many seconds (s), coasting at the velocity it
     was last seen with (a tracker's prediction; 0: only the movers seen this tick).
     mover_horizon: each tracked mover blocks the planner's map (and the safety check) along the disc it sweeps
@@ -653,7 +654,9 @@ def _perceive(cfg: LoopConfig, net: perception.Perception, net_state, ws: WorldS
     pos = ws.sim.data.qpos[:, :3]
     yaw = jax.vmap(_yaw)(ws.sim.data)
     inputs = jax.vmap(lambda p, h, c, x, y: perception.network_inputs(net.config, p, h, c, x, y, wheel))(*cloud, pos, yaw)
-    obstacle, finite = perception.predict_obstacles(net, net_state, *inputs, threshold=cfg.obstacle_threshold)
+    # Tracked movers stay out of the map (see _sense), so the voxels the network gives a moving class do too.
+    obstacle, finite = perception.predict_obstacles(net, net_state, *inputs, threshold=cfg.obstacle_threshold,
+                                                    movers=not _tracks_movers(cfg))
     pred, covered = jax.vmap(lambda m, o, x, y: perception.to_local_map(net.config, cfg.map, m, o, x, y, wheel))(
         ws.map, obstacle, pos, yaw)
     centres = jax.vmap(functools.partial(local_map.voxel_centres, cfg.map))(ws.map)

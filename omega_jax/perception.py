@@ -29,6 +29,8 @@ from omega_jax import checkpoint, kitti, local_map, models, sim_export
 # Crop of the official grid used by the closed loop (and by the pretrained tiny model).
 GRID = {"grid_shape": (32, 32, 16), "origin": (0.0, -3.2, -0.4), "voxel_size": 0.2}
 GROUND_CLASSES = ("road", "parking", "sidewalk", "other-ground", "terrain")
+# SemanticKITTI's classes of things that move (vehicles and people); the export labels the movers other-vehicle.
+MOVER_CLASSES = ("car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist", "motorcyclist")
 PRETRAINED = Path(__file__).parent / "pretrained" / "occmamba_tiny_sim"
 
 
@@ -85,10 +87,12 @@ def load_perception(name: str = "occmamba", checkpoint: str | Path | None = None
     return random_perception(name, seed=seed)
 
 
-def obstacle_classes(num_classes: int) -> np.ndarray:
-    """(num_classes,) bool: the learning classes that are obstacles (neither empty nor ground)."""
+def obstacle_classes(num_classes: int, movers: bool = True) -> np.ndarray:
+    """(num_classes,) bool: the learning classes that are obstacles (neither empty nor ground; without
+    ``movers``, not :data:`MOVER_CLASSES` either)."""
     names = kitti.load_label_config().class_names[:num_classes]
-    return np.array([i > 0 and n not in GROUND_CLASSES for i, n in enumerate(names)])
+    return np.array([i > 0 and n not in GROUND_CLASSES and (movers or n not in MOVER_CLASSES)
+                     for i, n in enumerate(names)])
 
 
 def _frame(pos: jax.Array, yaw: jax.Array, wheel_radius: float) -> tuple[jax.Array, jax.Array]:
@@ -129,13 +133,15 @@ def to_local_map(config, map_cfg: local_map.MapConfig, m: local_map.LocalMap, ob
 
 
 def predict_obstacles(perception: Perception, state, points: jax.Array, point_mask: jax.Array,
-                      occupancy: jax.Array, threshold: float | None = None) -> tuple[jax.Array, jax.Array]:
+                      occupancy: jax.Array, threshold: float | None = None,
+                      movers: bool = True) -> tuple[jax.Array, jax.Array]:
     """Obstacle voxels (B, X, Y, Z) bool of a batch, and whether each world's logits were finite (B,) (a world with
     non-finite logits predicts nothing). A voxel is an obstacle when its arg-max class is one, or, with
-    ``threshold``, when the softmax mass of the obstacle classes is at least ``threshold``."""
+    ``threshold``, when the softmax mass of the obstacle classes is at least ``threshold``; without ``movers``
+    the moving classes are not obstacles (:func:`obstacle_classes`)."""
     logits = perception.logits(state, points, point_mask, occupancy)
     finite = jnp.all(jnp.isfinite(logits), axis=(1, 2, 3, 4))
-    classes = jnp.asarray(obstacle_classes(logits.shape[-1]))
+    classes = jnp.asarray(obstacle_classes(logits.shape[-1], movers))
     if threshold is None:
         obstacle = classes[jnp.argmax(logits, axis=-1)]
     else:

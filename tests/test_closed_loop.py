@@ -208,6 +208,8 @@ def test_perception_grid_round_trip():
     assert 0.4 < box.mean() < 0.6 and not np.asarray(marked).ravel()[~box].any()
     obstacle = perception.obstacle_classes(20)
     assert not obstacle[0] and not obstacle[9] and obstacle[13] and obstacle[14] and obstacle[5]
+    static = perception.obstacle_classes(20, movers=False)  # SemanticKITTI's 1-8: vehicles and people
+    np.testing.assert_array_equal(static, obstacle & (np.arange(20) > 8))
 
 
 def test_network_runs_are_fused_only_on_the_ground():

@@ -34,3 +34,20 @@ def test_every_network_predicts_obstacles_from_a_scan(name):
     near = np.abs(mass - threshold) < 1e-5
     assert near.mean() < 0.1 and 0.3 < (mass >= threshold).mean() < 0.7
     np.testing.assert_array_equal(np.asarray(sure)[~near], (mass >= threshold)[~near])
+
+
+def test_without_movers_the_moving_classes_are_not_obstacles():
+    """movers=False: a voxel is an obstacle exactly when its arg-max class is a static obstacle class, so voxels
+    whose arg-max is a vehicle or a person drop out and no others change."""
+    net = perception.random_perception("occmamba")
+    rng = np.random.default_rng(1)
+    pts = jnp.asarray(rng.uniform([0.5, -3.0, 0.0], [6.0, 3.0, 1.5], (400, 3)), jnp.float32)
+    movers = jnp.full(400, worlds.CLASS_NAMES.index("mover"))
+    inputs = perception.network_inputs(net.config, pts, jnp.ones(400, bool), movers, jnp.zeros(3), jnp.asarray(0.0), 0.1)
+    batch = jax.tree.map(lambda a: a[None], inputs)
+    every, _ = perception.predict_obstacles(net, net.state, *batch)
+    static, _ = perception.predict_obstacles(net, net.state, *batch, movers=False)
+    arg = np.asarray(jnp.argmax(net.logits(net.state, *batch), -1))
+    moving = np.isin(arg, [perception.kitti.load_label_config().class_names.index(n) for n in perception.MOVER_CLASSES])
+    assert moving.any() and (~moving & np.asarray(every)).any()
+    np.testing.assert_array_equal(np.asarray(static), np.asarray(every) & ~moving)
