@@ -648,8 +648,14 @@ def _yaw(data) -> jax.Array:
     return jnp.arctan2(rot[1, 0], rot[0, 0])
 
 
+def airborne_height(cfg: LoopConfig) -> float:
+    """Height (m) of the robot's centre above which it counts as airborne (the planner's ground judge)."""
+    return cfg.sim.robot.wheel_radius + cfg.planner.ground_judge
+
+
 def _perceive(cfg: LoopConfig, net: perception.Perception, net_state, ws: WorldState, cloud) -> WorldState:
-    """The network on every world's cloud (one batch), its obstacles fused into the maps."""
+    """The network on every world's cloud (one batch), its obstacles fused into the maps of the worlds on the ground
+    (of all of them with ``perceive_airborne``)."""
     wheel = cfg.sim.robot.wheel_radius
     pos = ws.sim.data.qpos[:, :3]
     yaw = jax.vmap(_yaw)(ws.sim.data)
@@ -668,11 +674,6 @@ def _perceive(cfg: LoopConfig, net: perception.Perception, net_state, ws: WorldS
     i32 = lambda x: x.astype(jnp.int32)  # noqa: E731
     return ws.replace(map=maps, perceptions=ws.perceptions + i32(fuse),
                       nan_perceptions=ws.nan_perceptions + i32(fuse & ~finite))
-
-
-def airborne_height(cfg: LoopConfig) -> float:
-    """Height (m) of the robot's centre above which it counts as airborne (the planner's ground judge)."""
-    return cfg.sim.robot.wheel_radius + cfg.planner.ground_judge
 
 
 def _physics(cfg: LoopConfig, s: sim.Sim, ws: WorldState) -> WorldState:
