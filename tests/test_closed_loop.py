@@ -100,9 +100,9 @@ def test_local_target_keeps_its_clearance():
 
 
 def test_local_target_lands_only_where_known():
-    """A robot flying 2.5 m up with nothing below it known (observed or completed) aims at the level-flight candidate straight ahead
-    (2.4 m above the floor, within unseen_drop 0.6 m of its height), not at the ground; once the ground voxel
-    ahead is known it aims there again. On the ground, with the option off, or at the goal within the
+    """A robot flying 2.5 m up with nothing below it known (observed or completed) aims at the level-flight
+    candidate straight ahead (2.4 m above the floor, within unseen_drop 0.6 m of its height), not at the ground;
+    once the ground voxel ahead is known it aims there again. On the ground, with the option off, or at the goal within the
     horizon, unknown targets are taken as before."""
     cfg = closed_loop.LoopConfig(unseen_drop=0.6)
     om = closed_loop._inflated(cfg, jnp.zeros(closed_loop.MAP.shape, bool), jnp.array([0.0, 0.0, 0.05]))

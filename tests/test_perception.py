@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from omega_jax import models, perception, worlds
+from omega_jax import kitti, models, perception, worlds
 
 
 @pytest.mark.parametrize("name", sorted(models.MODELS))
@@ -48,6 +48,7 @@ def test_without_movers_the_moving_classes_are_not_obstacles():
     every, _ = perception.predict_obstacles(net, net.state, *batch)
     static, _ = perception.predict_obstacles(net, net.state, *batch, movers=False)
     arg = np.asarray(jnp.argmax(net.logits(net.state, *batch), -1))
-    moving = np.isin(arg, [perception.kitti.load_label_config().class_names.index(n) for n in perception.MOVER_CLASSES])
+    names = kitti.load_label_config().class_names
+    moving = np.isin(arg, [names.index(n) for n in perception.MOVER_CLASSES])
     assert moving.any() and (~moving & np.asarray(every)).any()
     np.testing.assert_array_equal(np.asarray(static), np.asarray(every) & ~moving)
