@@ -95,10 +95,14 @@ def test_resume_after_sigkill_is_exact(trained, dataset, tmp_path):
                         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5", "JAX_DEFAULT_MATMUL_PRECISION": "highest"}
     proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, env=env)
     step_4 = run_dir / "checkpoints" / "last" / "4"
-    deadline = time.monotonic() + 900
+    # A cold compilation cache on a loaded 2-core box took over 15 min to get there.
+    deadline = time.monotonic() + 1800
     while not (step_4 / "meta").is_dir() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.2)
     assert proc.poll() is None, "the run ended before it could be killed"
+    if not (step_4 / "meta").is_dir():
+        proc.kill()
+        pytest.fail("the run wrote no step-4 checkpoint within 30 min")
     proc.send_signal(signal.SIGKILL)  # after the checkpoint of step 4 (the end of epoch 1), before step 8
     proc.wait()
     summary = trainer.fit(killed, resume=True, progress=False)
