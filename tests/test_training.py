@@ -102,6 +102,7 @@ def test_resume_after_sigkill_is_exact(trained, dataset, tmp_path):
     assert proc.poll() is None, "the run ended before it could be killed"
     if not (step_4 / "meta").is_dir():
         proc.kill()
+        proc.wait()
         pytest.fail("the run wrote no step-4 checkpoint within 30 min")
     proc.send_signal(signal.SIGKILL)  # after the checkpoint of step 4 (the end of epoch 1), before step 8
     proc.wait()
