@@ -95,7 +95,7 @@ def test_resume_after_sigkill_is_exact(trained, dataset, tmp_path):
                         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5", "JAX_DEFAULT_MATMUL_PRECISION": "highest"}
     proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, env=env)
     step_4 = run_dir / "checkpoints" / "last" / "4"
-    # A cold compilation cache on a loaded 2-core box took over 15 min to get there.
+    # About 3 min alone on a 2-core box; over 15 min once, sharing it with the other worker's 8-device test.
     deadline = time.monotonic() + 1800
     while not (step_4 / "meta").is_dir() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.2)
