@@ -91,8 +91,10 @@ class OccMambaConfig:
     aux_heads: build the train-only heads (19-class semantic, 2-class completion). vfe_centre_quirk: the
     reference measures the scale-0.5 voxel centre with the 0.2 m spacing (False: the true 0.1 m).
     compute_dtype: "float32" or "bfloat16" for the convolutions and linears; scans, statistics and logits stay
-    float32. remat: recompute the activations of every dense stage (the geometry ResBlocks, the Mamba layers and
-    the U-Net's double convs) in the backward pass instead of saving them: less training memory, more compute.
+    float32. remat: recompute the activations of the semantic stages (SFE, SGFE, their heads), the geometry
+    ResBlocks, the Mamba layers and the U-Net's double convs in the backward pass instead of saving them: less
+    training memory, more compute. At the paper preset (batch 1) the backward pass saves 2.7 GiB with it, against
+    9.1 GiB without (2.8 GiB of which the sparse convolutions' gathered neighbours).
     """
 
     grid_shape: tuple[int, int, int] = (256, 256, 32)
@@ -178,13 +180,16 @@ def _max_pool(x: jax.Array) -> jax.Array:
     return x.reshape(b, *split, c).max(axis=tuple(range(2, 2 * len(spatial) + 1, 2)))
 
 
-def _apply(module: nnx.Module, *args):
-    return module(*args)
+def _apply(module: nnx.Module, *args, **closed):
+    return module(*args, **closed)
 
 
-def _run(module: nnx.Module, remat: bool, *args):
-    """``module(*args)``; with ``remat`` its activations are recomputed in the backward pass, not saved."""
-    return nnx.remat(_apply)(module, *args) if remat else module(*args)
+def _run(module: nnx.Module, remat: bool, *args, **closed):
+    """``module(*args, **closed)``; with ``remat`` its activations are recomputed in the backward pass, not saved.
+    ``closed`` are closed over rather than traced as arguments (a VoxelList: its grid must stay static)."""
+    if not remat:
+        return module(*args, **closed)
+    return nnx.remat(functools.partial(_apply, **closed))(module, *args)
 
 
 def _leaky(x: jax.Array, slope: float) -> jax.Array:
@@ -431,13 +436,13 @@ class SemanticStage(nnx.Module):
         )
 
     def __call__(self, x: jax.Array, vin: VoxelList, vout: VoxelList, aux: bool):
-        x = self.sfe(x, neighbour_rows(vin), vin.mask)
-        projected = gather_rows(self.sgfe(x, vin), vin.point_row)
+        x = _run(self.sfe, self.remat, x, neighbour_rows(vin), vin.mask)
+        projected = gather_rows(_run(self.sgfe, self.remat, x, voxels=vin), vin.point_row)
         out = scatter_max(projected, vout.point_row, vout.capacity)
         bev = bev_max(out, vout).astype(jnp.float32)
         if self.mamba is not None:
             bev = _run(self.mamba, self.remat, bev)
-        logits = self.head(out, vout.mask) if aux else None
+        logits = _run(self.head, self.remat, out, vout.mask) if aux else None
         return out, bev, logits
 
 

@@ -262,20 +262,39 @@ def test_tiny_train_step(tiny):
     assert all(moved)
 
 
+def _smooth_gradients(config, params, rest, batch):
+    """Gradients of a smooth function of every output (logits, semantic and completion heads). The network's own
+    loss would not do for comparing two programs: the Lovasz term sorts the errors, so a rounding difference in
+    the forward pass can reorder near-ties and move its gradient by far more than the rounding."""
+    graphdef = nnx.split(models.init_model(models.MODELS['occmamba'], config, seed=0), nnx.Param, ...)[0]
+
+    def loss(params):
+        model = nnx.merge(graphdef, params, rest, copy=True)
+        out = model(batch["points"], batch["point_mask"], batch["occupancy"], batch["point_labels"], aux=True,
+                    dropout_key=jax.random.key(1))
+        outputs = [out.logits, *(logits for logits, _ in out.semantic), *out.completion]
+        return sum(jnp.sum(jnp.sin(3.0 * x) + 0.5 * x**2) for x in outputs)
+
+    return jax.jit(jax.grad(loss))(params)
+
+
 def test_remat_gives_the_same_step_in_less_memory(tiny):
     config = _tiny_config(remat=True)
     graphdef, params, rest = nnx.split(models.init_model(models.MODELS['occmamba'], config, seed=0), nnx.Param, ...)
     step = _compiled_train_step(config, graphdef, params, rest, tiny["batch"])
-    (loss, (out, stats)), grads = step(params, rest, tiny["batch"], jax.random.key(1))
-    (loss0, (out0, stats0)), grads0 = tiny["result"]
+    (loss, (out, stats)), _ = step(params, rest, tiny["batch"], jax.random.key(1))
+    (loss0, (out0, stats0)), _ = tiny["result"]
     np.testing.assert_allclose(loss, loss0, rtol=1e-6)
-    np.testing.assert_allclose(out.logits, out0.logits, rtol=1e-5, atol=1e-6)
+    # XLA fuses the recomputed stages otherwise, so sums run in another order: 1.4e-5 at most on this grid.
+    np.testing.assert_allclose(out.logits, out0.logits, rtol=1e-5, atol=3e-5)
+    grads = _smooth_gradients(config, params, rest, tiny["batch"])
+    grads0 = _smooth_gradients(tiny["config"], tiny["params"], tiny["rest"], tiny["batch"])
     for new, old in ((grads, grads0), (stats, stats0)):
         # One tolerance per tree: some gradients are rounding noise (a conv bias before a batch norm has none).
         a, b = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(t)]) for t in (new, old))
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * np.abs(b).max())
     saved = step.memory_analysis().temp_size_in_bytes
-    assert saved < 0.9 * tiny["step"].memory_analysis().temp_size_in_bytes  # 16 % less on this small grid
+    assert saved < 0.8 * tiny["step"].memory_analysis().temp_size_in_bytes  # 28 % less on this small grid
 
 
 def test_tiny_determinism(tiny):
