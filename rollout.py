@@ -52,6 +52,7 @@ class Args:
     topo_segments: int | None = None  # AGR-Planner topological segments (default: PlannerConfig's)
     plan_batch: int = 1  # worlds per planner call in the loop (1 on CPU; 0 = all at once, for GPUs)
     guide_fallback: bool = False  # track the kinodynamic search's path when the planner's back end fails
+    evade_height: float = 0.0  # m: a robot on its wheels evading movers hovers this high (LoopConfig.evade_height)
     obstacle_threshold: float | None = None  # predicted obstacle: softmax mass of obstacle classes >= this (default: arg-max)
     latency_problems: int = 8  # recorded planning problems timed per method (0: skip the timing)
     devices: int | None = None  # split the worlds over this many devices (default: all visible)
@@ -82,6 +83,8 @@ def check_args(args: Args) -> tuple[tuple[str, ...], str | None]:
         raise SystemExit(f"--latency-problems must be >= 0, got {args.latency_problems}")
     if args.trials is not None and args.trials < 1:
         raise SystemExit(f"--trials must be >= 1, got {args.trials}")
+    if args.evade_height < 0:
+        raise SystemExit(f"--evade-height must be >= 0 m, got {args.evade_height}")
     if args.obstacle_threshold is not None and not 0.0 < args.obstacle_threshold <= 1.0:
         raise SystemExit(f"--obstacle-threshold must be in (0, 1], got {args.obstacle_threshold}")
     try:
@@ -107,7 +110,7 @@ def loop_config(args: Args, kind: str, planner_kind: str) -> closed_loop.LoopCon
     return closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config(kind), mode=args.mode),
                                   planner=plan_cfg, planner_kind=planner_kind, time_limit=limit,
                                   plan_batch=args.plan_batch, guide_fallback=args.guide_fallback,
-                                  obstacle_threshold=args.obstacle_threshold)
+                                  obstacle_threshold=args.obstacle_threshold, evade_height=args.evade_height)
 
 
 def _layouts(s: sim.Sim, seeds: list[int]) -> worlds.Layout:

@@ -115,6 +115,11 @@ class LoopConfig:
     mover_clearance: added to the planner's mover collision radius (theirs plus the planner's robot radius), m.
     evade_time: with predicted movers, a robot whose plan failed holds at the nearby free point that keeps
     farthest from them over this many seconds (:func:`evade_point`), not where it stands; 0 = where it stands.
+    evade_height: m above the driving height; a robot on its wheels whose evade point lies away from it takes
+    off and holds hovering this high over that point (:func:`hold_point`): in the air it moves off at once in
+    any direction, on its wheels it must turn first. 0 = it holds on its wheels. On the paper protocol's 100
+    `dynamic` layouts (MJX, AGR-Planner) 0.3 m gave 10 collisions against 16 but 12 timeouts against 8: success
+    78 % against 76 %, within the spread, for 25 % more energy (BENCHMARKS.md). So it is off by default.
     give_way: s. Each planner mover's collision radius is at most its current distance less 0.05 m and less
     what it closes on the robot in this many seconds (never below the mover's and the hull's radii together),
     so that from inside the radius, or beside a fast mover, plans which move away are valid; 0: off (every
@@ -162,6 +167,7 @@ class LoopConfig:
     max_movers: int = 8
     mover_clearance: float = 0.2
     evade_time: float = 2.0
+    evade_height: float = 0.0
     give_way: float = 0.0
     movers_in_map: bool = True
     unseen_drop: float = 0.6
@@ -176,7 +182,7 @@ class LoopConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("target_clearance", "target_mover_time", "target_speed", "track_memory", "mover_clearance",
-                     "escape_radius", "mover_horizon", "evade_time", "unseen_drop"):
+                     "escape_radius", "mover_horizon", "evade_time", "evade_height", "unseen_drop"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.plan_batch < 0:
@@ -438,6 +444,23 @@ def evade_point(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array,
     return cand[jnp.argmax(score)]
 
 
+def hold_point(cfg: LoopConfig, om: occupancy_map.OccupancyMap, pos: jax.Array, ground: jax.Array,
+               movers: jax.Array | None) -> tuple[jax.Array, jax.Array]:
+    """(3,) where and () whether on its wheels a robot at ``pos`` (on the ground: ``ground``) holds when its plan
+    failed and its trajectory is unsafe: ``pos`` without predicted movers (``planner.plan``'s (M, 5)) or with
+    ``evade_time`` 0, else :func:`evade_point`; with ``evade_height``, a robot on its wheels whose evade point
+    lies away from it hovers that high above the driving height over the point, where that is outside the
+    inflated map."""
+    if movers is None or cfg.evade_time == 0:
+        return pos, ground
+    hold = evade_point(cfg, om, pos, movers)
+    if cfg.evade_height == 0:
+        return hold, ground
+    lifted = hold.at[2].set(occupancy_map.floor_height(om) + cfg.evade_height)
+    fly = ground & (jnp.linalg.norm(hold[:2] - pos[:2]) > 0.05) & ~occupancy_map.is_occupied(om, lifted)
+    return jnp.where(fly, lifted, hold), ground & ~fly
+
+
 def trajectory_unsafe(cfg: LoopConfig, om: occupancy_map.OccupancyMap, spline: control.Spline, t: jax.Array,
                       movers: jax.Array | None = None) -> jax.Array:
     """Whether the next ``safety_time`` seconds of ``spline`` (at spline time t) cross the inflated map, or its
@@ -594,9 +617,9 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
         planned = jax.tree.map(lambda a, b: jnp.where(use_guide, a, b), guide, planned)
     ok = need & ((res.success & finite) | use_guide)
     stop = need & ~ok & unsafe
-    hold = start if predicted is None or cfg.evade_time == 0 else evade_point(cfg, om, start, predicted)
+    hold, hold_ground = hold_point(cfg, om, start, ground, predicted)
     spline = jax.tree.map(lambda a, b, c: jnp.where(ok, a, jnp.where(stop, b, c)),
-                          planned, hold_spline(cfg, hold, ground), ws.spline)
+                          planned, hold_spline(cfg, hold, hold_ground), ws.spline)
     i32 = lambda x: x.astype(jnp.int32)  # noqa: E731
     return ws.replace(
         spline=spline,

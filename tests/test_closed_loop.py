@@ -400,3 +400,41 @@ def test_evade_point_steps_out_of_a_movers_path():
     assert np.linalg.norm(got - np.asarray(pos)) <= cfg.escape_radius + 1e-6
     far = jnp.array([[50.0, 0.0, -1.0, 0.0, reach]])
     np.testing.assert_allclose(np.asarray(closed_loop.evade_point(cfg, om, pos, far)), np.asarray(pos))
+
+
+def test_hold_point_takes_off_only_to_evade():
+    """With evade_height, a robot on its wheels whose evade point lies away from it hovers that high above the
+    driving height over the point; it stays on its wheels with no mover near, when already airborne, where the
+    hover point is inside the inflated map, and with evade_height 0 (the evade point itself)."""
+    cfg = closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config("dynamic")), evade_height=0.3)
+    origin = jnp.array([-3.2, -3.2, 0.05])
+    om = closed_loop._inflated(cfg, jnp.zeros(cfg.map.shape, bool), origin)
+    pos = jnp.array([0.0, 0.0, 0.1])
+    reach = cfg.sim.world.mover_radius + cfg.planner.robot_radius
+    movers = jnp.array([[2.0, 0.0, -1.0, 0.0, reach]])
+    evade = np.asarray(closed_loop.evade_point(cfg, om, pos, movers))
+    assert np.linalg.norm(evade[:2]) > 0.05
+    hold, ground = closed_loop.hold_point(cfg, om, pos, jnp.asarray(True), movers)
+    np.testing.assert_allclose(np.asarray(hold), [evade[0], evade[1], 0.1 + 0.3], atol=1e-6)
+    assert not bool(ground)
+    off = dataclasses.replace(cfg, evade_height=0.0)
+    hold, ground = closed_loop.hold_point(off, om, pos, jnp.asarray(True), movers)
+    np.testing.assert_allclose(np.asarray(hold), evade)
+    assert bool(ground)
+    far = jnp.array([[50.0, 0.0, -1.0, 0.0, reach]])
+    hold, ground = closed_loop.hold_point(cfg, om, pos, jnp.asarray(True), far)
+    np.testing.assert_allclose(np.asarray(hold), np.asarray(pos))
+    assert bool(ground)
+    up = pos.at[2].set(1.0)
+    hold, ground = closed_loop.hold_point(cfg, om, up, jnp.asarray(False), movers)
+    assert not bool(ground) and float(hold[2]) == pytest.approx(1.0)
+    occ = np.zeros(cfg.map.shape, bool)
+    occ[:, :, 6] = True  # a layer at 0.7 m: its inflation covers the hover height (0.4 m), not the floor
+    low = closed_loop._inflated(cfg, jnp.asarray(occ), origin)
+    assert bool(occupancy_map.is_occupied(low, jnp.array([*evade[:2], 0.4])))
+    assert not bool(occupancy_map.is_occupied(low, jnp.asarray(evade)))
+    hold, ground = closed_loop.hold_point(cfg, low, pos, jnp.asarray(True), movers)
+    np.testing.assert_allclose(np.asarray(hold), evade)
+    assert bool(ground)
+    hold, ground = closed_loop.hold_point(cfg, om, pos, jnp.asarray(True), None)
+    np.testing.assert_allclose(np.asarray(hold), np.asarray(pos))

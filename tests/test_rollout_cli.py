@@ -32,6 +32,7 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     (["--checkpoint", "/nonexistent/ckpt"], "--checkpoint"),
     (["--perception", "none", "--methods", "omega"], "need a network"),
     (["--obstacle-threshold", "1.5"], "--obstacle-threshold"),
+    (["--evade-height", "-0.3"], "--evade-height"),
     (["--devices", "0"], "--devices"),
 ])
 def test_cli_rejects_bad_options(argv, message):
