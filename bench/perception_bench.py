@@ -62,7 +62,7 @@ class Args:
     train_dtypes: tuple[DType, ...] = ("float32",)
     """compute dtypes of the train step (bfloat16 = TrainConfig.mixed_precision)"""
     remat: bool = False
-    """recompute the dense stages' activations in the backward pass (OccMambaConfig.remat; networks without
+    """recompute the stages' activations in the backward pass (OccMambaConfig.remat; networks without
     the option are skipped)"""
     seed: int = 0
     json: Path | None = None

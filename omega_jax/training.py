@@ -101,8 +101,8 @@ class TrainConfig:
     mixed_precision: bool = False
     """bfloat16 convolutions and linears (scans, statistics and losses stay float32)"""
     remat: bool = False
-    """recompute the dense stages' activations in the backward pass instead of keeping them (OccMamba, SSC-RS):
-    less memory per sample, more compute"""
+    """recompute the stages' activations (semantic stages, geometry ResBlocks, Mamba layers, U-Net) in the backward
+    pass instead of keeping them (OccMamba, SSC-RS): less memory per sample, more compute"""
 
     def __post_init__(self):
         models.get_spec(self.model)
