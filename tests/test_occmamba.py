@@ -262,11 +262,10 @@ def test_tiny_train_step(tiny):
     assert all(moved)
 
 
-def _smooth_gradients(config, params, rest, batch):
+def _smooth_gradients(graphdef, params, rest, batch):
     """Gradients of a smooth function of every output (logits, semantic and completion heads). The network's own
     loss would not do for comparing two programs: the Lovasz term sorts the errors, so a rounding difference in
     the forward pass can reorder near-ties and move its gradient by far more than the rounding."""
-    graphdef = nnx.split(models.init_model(models.MODELS['occmamba'], config, seed=0), nnx.Param, ...)[0]
 
     def loss(params):
         model = nnx.merge(graphdef, params, rest, copy=True)
@@ -287,8 +286,8 @@ def test_remat_gives_the_same_step_in_less_memory(tiny):
     np.testing.assert_allclose(loss, loss0, rtol=1e-6)
     # XLA fuses the recomputed stages otherwise, so sums run in another order: 1.4e-5 at most on this grid.
     np.testing.assert_allclose(out.logits, out0.logits, rtol=1e-5, atol=3e-5)
-    grads = _smooth_gradients(config, params, rest, tiny["batch"])
-    grads0 = _smooth_gradients(tiny["config"], tiny["params"], tiny["rest"], tiny["batch"])
+    grads = _smooth_gradients(graphdef, params, rest, tiny["batch"])
+    grads0 = _smooth_gradients(nnx.split(tiny["model"], nnx.Param, ...)[0], tiny["params"], tiny["rest"], tiny["batch"])
     for new, old in ((grads, grads0), (stats, stats0)):
         # One tolerance per tree: some gradients are rounding noise (a conv bias before a batch norm has none).
         a, b = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(t)]) for t in (new, old))
