@@ -91,43 +91,47 @@ def _unpack(keys: jax.Array, dtype) -> tuple[jax.Array, jax.Array]:
 
 
 def _jaccard_curve(fg_sorted: jax.Array) -> jax.Array:
-    """Jaccard loss of the top-k prefixes, k = 1..N, of foreground flags sorted by descending error (rows)."""
+    """Jaccard loss of the top-k prefixes, k = 1..N, of foreground flags sorted by descending error (..., N)."""
     gts = fg_sorted.sum(axis=-1, keepdims=True)
     intersection = gts - jnp.cumsum(fg_sorted, axis=-1)
     union = gts + jnp.cumsum(1.0 - fg_sorted, axis=-1)
     return 1.0 - intersection / union
 
 
+def _sorted_curve(keys: jax.Array, dtype) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Sorted keys, errors in that order, and the Jaccard curve, of one row of packed keys."""
+    sorted_keys = jnp.sort(keys)
+    sorted_errors, fg_sorted = _unpack(sorted_keys, dtype)
+    return sorted_keys, sorted_errors, _jaccard_curve(fg_sorted)
+
+
 @jax.custom_vjp
-def _lovasz_rows(errors: jax.Array, fg: jax.Array) -> jax.Array:
-    """Lovasz extension of the Jaccard loss per row: errors >= 0, fg in {0, 1}, float (C, N) -> (C,)."""
-    sorted_errors, fg_sorted = _unpack(jnp.sort(_packed_keys(errors, fg), axis=-1), errors.dtype)
-    jaccard = _jaccard_curve(fg_sorted)
-    return (sorted_errors * jnp.diff(jaccard, axis=-1, prepend=0.0)).sum(axis=-1)
+def _lovasz_row(errors: jax.Array, fg: jax.Array) -> jax.Array:
+    """Lovasz extension of the Jaccard loss of one class: errors >= 0, fg in {0, 1}, float (N,) -> ()."""
+    return _lovasz_row_fwd(errors, fg)[0]
 
 
-def _lovasz_rows_fwd(errors, fg):
+def _lovasz_row_fwd(errors, fg):
+    # Only the packed keys are kept for the backward pass, which sorts them again: one more sort of N integers,
+    # instead of the sorted keys and the Jaccard curve held from the forward pass to the backward for every class.
     keys = _packed_keys(errors, fg)
-    sorted_keys = jnp.sort(keys, axis=-1)
-    sorted_errors, fg_sorted = _unpack(sorted_keys, errors.dtype)
-    jaccard = _jaccard_curve(fg_sorted)
-    loss = (sorted_errors * jnp.diff(jaccard, axis=-1, prepend=0.0)).sum(axis=-1)
-    return loss, (keys, sorted_keys, jaccard)
+    _, sorted_errors, jaccard = _sorted_curve(keys, errors.dtype)
+    return (sorted_errors * jnp.diff(jaccard, prepend=0.0)).sum(), keys
 
 
-def _lovasz_rows_bwd(residuals, g):
+def _lovasz_row_bwd(keys, g):
     # d loss / d error of the element at sorted position k is jaccard[k] - jaccard[k-1]. Elements with equal
     # keys share their block's mean, a convex combination of the per-order gradients and so a valid subgradient
-    # (the reference breaks ties in an arbitrary order); the ranks come from binary search, not a second sort.
-    keys, sorted_keys, jaccard = residuals
-    padded = jnp.concatenate([jnp.zeros_like(jaccard[:, :1]), jaccard], axis=-1)
-    search = jax.vmap(lambda a, v, side: jnp.searchsorted(a, v, side=side), in_axes=(0, 0, None))
-    lo, hi = search(sorted_keys, keys, "left"), search(sorted_keys, keys, "right")
-    block = jnp.take_along_axis(padded, hi, axis=-1) - jnp.take_along_axis(padded, lo, axis=-1)
-    return g[:, None] * block / (hi - lo).astype(jaccard.dtype), None
+    # (the reference breaks ties in an arbitrary order); the ranks come from binary search, not an argsort.
+    dtype = jnp.float64 if keys.dtype == jnp.int64 else jnp.float32
+    sorted_keys, _, jaccard = _sorted_curve(keys, dtype)
+    padded = jnp.concatenate([jnp.zeros_like(jaccard[:1]), jaccard])
+    lo = jnp.searchsorted(sorted_keys, keys, side="left")
+    hi = jnp.searchsorted(sorted_keys, keys, side="right")
+    return g * (padded[hi] - padded[lo]) / (hi - lo).astype(dtype), None
 
 
-_lovasz_rows.defvjp(_lovasz_rows_fwd, _lovasz_rows_bwd)
+_lovasz_row.defvjp(_lovasz_row_fwd, _lovasz_row_bwd)
 
 
 @functools.partial(jax.jit, static_argnames="ignore_index")
@@ -144,7 +148,8 @@ def lovasz_softmax(probs: jax.Array, target: jax.Array, ignore_index: int = IGNO
     fg = (target[None, :] == jnp.arange(num_classes)[:, None]) & valid[None, :]
     fg = fg.astype(probs.dtype)
     errors = jnp.where(valid[None, :], jnp.abs(fg - probs.T), 0.0)
-    losses = _lovasz_rows(errors, jax.lax.stop_gradient(fg))
+    # One class at a time: the backward pass then holds one class's sort, ranks and curve at once, not all C.
+    losses = jax.lax.map(lambda row: _lovasz_row(*row), (errors, jax.lax.stop_gradient(fg)))
     present = fg.sum(axis=1) > 0
     count = present.sum()
     return jnp.where(count > 0, jnp.where(present, losses, 0.0).sum() / jnp.maximum(count, 1), 0.0)

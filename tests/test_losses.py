@@ -103,6 +103,18 @@ def test_lovasz_properties():
     assert float(losses.weighted_cross_entropy(jnp.zeros((4, 3)), all_ignored)) == 0.0
 
 
+def test_lovasz_backward_works_one_class_at_a_time():
+    # Batched over the classes, the backward pass held 12 (C, N) arrays of temporaries (sorted keys, curve, ranks
+    # for every class at once); class by class, with only the keys kept, about 3: the probabilities, the keys,
+    # the gradient.
+    n, c = 2**14, 20
+    rng = np.random.default_rng(7)
+    probs = jax.nn.softmax(jnp.asarray(rng.normal(size=(n, c)), jnp.float32))
+    target = jnp.asarray(rng.integers(0, c, n))
+    compiled = jax.jit(jax.value_and_grad(losses.lovasz_softmax)).lower(probs, target).compile()
+    assert compiled.memory_analysis().temp_size_in_bytes < 6 * n * c * 4
+
+
 def test_targets():
     label = jnp.array([0, 1, 19, 255, 9])
     np.testing.assert_array_equal(losses.completion_target(label), [0, 1, 1, 255, 1])
