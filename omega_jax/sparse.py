@@ -9,6 +9,7 @@ whole batch, as spconv's BatchNorm1d over the concatenated batch does. Grids are
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import flax.struct
@@ -97,12 +98,41 @@ def voxelize(coords: jax.Array, point_mask: jax.Array, grid: tuple[int, int, int
     return VoxelList(keys=unique, coords=voxel_coords, mask=mask, point_row=rows, grid=grid)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _segment_max(values: jax.Array, rows: jax.Array, num_rows: int) -> jax.Array:
+    """(num_rows, C) maximum of values (N, C) per row int (N,); empty rows -inf, rows outside dropped."""
+    return jax.ops.segment_max(values, rows, num_segments=num_rows)
+
+
+def _segment_max_fwd(values, rows, num_rows):
+    # The backward pass needs only which element won each (row, channel): one bool per element, where JAX's own
+    # rule keeps three (N, C) float arrays to share the gradient among ties. Ties go to the lowest index, a
+    # valid subgradient, and where tied elements are copies of one row (a gather, then this max), the same one.
+    out = _segment_max(values, rows, num_rows)
+    n = values.shape[0]
+    index = jnp.arange(n, dtype=jnp.int32)[:, None]
+    rows = jnp.where((rows >= 0) & (rows < num_rows), rows, num_rows)  # one out-of-range value, filled below
+    at = jnp.take(out, rows, axis=0, mode="fill", fill_value=jnp.nan)
+    first = jax.ops.segment_min(jnp.where(values == at, index, n), rows, num_segments=num_rows)
+    won = jnp.take(first, rows, axis=0, mode="fill", fill_value=n) == index
+    return out, (won, rows)
+
+
+def _segment_max_bwd(num_rows, residuals, g):
+    won, rows = residuals
+    return jnp.where(won, jnp.take(g, rows, axis=0, mode="fill", fill_value=0), 0).astype(g.dtype), None
+
+
+_segment_max.defvjp(_segment_max_fwd, _segment_max_bwd)
+
+
 def scatter_max(values: jax.Array, rows: jax.Array, num_rows: int) -> jax.Array:
     """(B, num_rows, C): per row the maximum of values (B, N, C) with rows int (B, N); empty rows 0.
 
-    Elements whose row is outside [0, num_rows) are dropped.
+    Elements whose row is outside [0, num_rows) are dropped. The gradient goes to each (row, channel)'s winner,
+    the lowest-indexed element among ties.
     """
-    out = jax.vmap(lambda v, r: jax.ops.segment_max(v, r, num_segments=num_rows))(values, rows)
+    out = jax.vmap(lambda v, r: _segment_max(v, r, num_rows))(values, rows)
     return jnp.where(jnp.isneginf(out), jnp.zeros((), out.dtype), out)
 
 

@@ -57,6 +57,40 @@ def test_scatter_max_and_mean_match_numpy(cloud):
                 np.testing.assert_array_equal(vmean[b, r], 0.0)
 
 
+def _autodiff_scatter_max(values, rows, num_rows):
+    """JAX's own segment_max gradient (ties share it equally), empty rows 0: the reference."""
+    out = jax.vmap(lambda v, r: jax.ops.segment_max(v, r, num_segments=num_rows))(values, rows)
+    return jnp.where(jnp.isneginf(out), 0.0, out)
+
+
+def test_scatter_max_gradient_goes_to_the_winner(cloud):
+    coords, mask, values, voxels = cloud
+    rows = jnp.where(jnp.asarray(mask), voxels.point_row, -3)  # negative rows are dropped too
+    weights = jnp.asarray(np.random.default_rng(1).normal(size=(2, voxels.capacity, 3)), jnp.float32)
+    loss = lambda f: lambda v: (f(v, rows, voxels.capacity) * weights).sum()  # noqa: E731
+    ours = jax.grad(loss(sparse.scatter_max))(jnp.asarray(values))
+    np.testing.assert_array_equal(ours, jax.grad(loss(_autodiff_scatter_max))(jnp.asarray(values)))  # no ties
+    assert (np.asarray(ours)[~mask] == 0).all()
+    # Ties between copies of one row (a gather, then the max): the gathered rows' gradients agree with JAX's.
+    source = jnp.asarray(values[:, :8])
+    copies = lambda f: lambda s: loss(f)(sparse.gather_rows(s, jnp.asarray(coords[..., 0] % 8)))  # noqa: E731
+    ours, ref = jax.grad(copies(sparse.scatter_max))(source), jax.grad(copies(_autodiff_scatter_max))(source)
+    np.testing.assert_allclose(ours, ref, rtol=1e-6, atol=1e-7)
+    # Ties between distinct elements: all of the row's gradient goes to the lowest index.
+    tied = jax.grad(lambda v: sparse.scatter_max(v, jnp.asarray([[0, 0, 0, 1]]), 2).sum())(
+        jnp.asarray([[[1.0], [2.0], [2.0], [5.0]]])
+    )
+    np.testing.assert_array_equal(tied[0, :, 0], [0.0, 1.0, 0.0, 1.0])
+    with jax.enable_x64(True):
+        v64 = jnp.asarray(values, jnp.float64)
+        g = np.asarray(jax.grad(loss(sparse.scatter_max))(v64))
+        direction = np.random.default_rng(2).normal(size=values.shape)
+        eps = 1e-6
+        f = loss(sparse.scatter_max)
+        fd = (float(f(v64 + eps * direction)) - float(f(v64 - eps * direction))) / (2 * eps)
+    assert float((g * direction).sum()) == pytest.approx(fd, rel=1e-6)
+
+
 def test_gather_rows_fills_out_of_range_with_zeros():
     values = jnp.arange(12.0).reshape(1, 4, 3)
     out = sparse.gather_rows(values, jnp.array([[2, 4, 0]]))
