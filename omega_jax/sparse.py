@@ -100,14 +100,16 @@ def voxelize(coords: jax.Array, point_mask: jax.Array, grid: tuple[int, int, int
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
 def _segment_max(values: jax.Array, rows: jax.Array, num_rows: int) -> jax.Array:
-    """(num_rows, C) maximum of values (N, C) per row int (N,); empty rows -inf, rows outside dropped."""
-    return jax.ops.segment_max(values, rows, num_segments=num_rows)
+    """(num_rows, C) maximum of values (N, C) per row int (N,); empty rows 0, rows outside dropped."""
+    out = jax.ops.segment_max(values, rows, num_segments=num_rows)
+    return jnp.where(jnp.isneginf(out), jnp.zeros((), out.dtype), out)
 
 
 def _segment_max_fwd(values, rows, num_rows):
     # The backward pass needs only which element won each (row, channel): one bool per element, where JAX's own
     # rule keeps three (N, C) float arrays to share the gradient among ties. Ties go to the lowest index, a
     # valid subgradient, and where tied elements are copies of one row (a gather, then this max), the same one.
+    # Empty rows have no winner, so their zeros pass no gradient, as a constant's would.
     out = _segment_max(values, rows, num_rows)
     n = values.shape[0]
     index = jnp.arange(n, dtype=jnp.int32)[:, None]
@@ -132,8 +134,7 @@ def scatter_max(values: jax.Array, rows: jax.Array, num_rows: int) -> jax.Array:
     Elements whose row is outside [0, num_rows) are dropped. The gradient goes to each (row, channel)'s winner,
     the lowest-indexed element among ties.
     """
-    out = jax.vmap(lambda v, r: _segment_max(v, r, num_rows))(values, rows)
-    return jnp.where(jnp.isneginf(out), jnp.zeros((), out.dtype), out)
+    return jax.vmap(lambda v, r: _segment_max(v, r, num_rows))(values, rows)
 
 
 def scatter_mean(values: jax.Array, rows: jax.Array, num_rows: int) -> jax.Array:
