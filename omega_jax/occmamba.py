@@ -180,16 +180,13 @@ def _max_pool(x: jax.Array) -> jax.Array:
     return x.reshape(b, *split, c).max(axis=tuple(range(2, 2 * len(spatial) + 1, 2)))
 
 
-def _apply(module: nnx.Module, *args, **closed):
-    return module(*args, **closed)
+def _apply(module: nnx.Module, *args):
+    return module(*args)
 
 
-def _run(module: nnx.Module, remat: bool, *args, **closed):
-    """``module(*args, **closed)``; with ``remat`` its activations are recomputed in the backward pass, not saved.
-    ``closed`` are closed over rather than traced as arguments (a VoxelList: its grid must stay static)."""
-    if not remat:
-        return module(*args, **closed)
-    return nnx.remat(functools.partial(_apply, **closed))(module, *args)
+def _run(module: nnx.Module, remat: bool, *args):
+    """``module(*args)``; with ``remat`` its activations are recomputed in the backward pass, not saved."""
+    return nnx.remat(_apply)(module, *args) if remat else module(*args)
 
 
 def _leaky(x: jax.Array, slope: float) -> jax.Array:
@@ -437,7 +434,7 @@ class SemanticStage(nnx.Module):
 
     def __call__(self, x: jax.Array, vin: VoxelList, vout: VoxelList, aux: bool):
         x = _run(self.sfe, self.remat, x, neighbour_rows(vin), vin.mask)
-        projected = gather_rows(_run(self.sgfe, self.remat, x, voxels=vin), vin.point_row)
+        projected = gather_rows(_run(self.sgfe, self.remat, x, vin), vin.point_row)
         out = scatter_max(projected, vout.point_row, vout.capacity)
         bev = bev_max(out, vout).astype(jnp.float32)
         if self.mamba is not None:

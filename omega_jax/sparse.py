@@ -8,7 +8,6 @@ whole batch, as spconv's BatchNorm1d over the concatenated batch does. Grids are
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 
@@ -49,7 +48,7 @@ class VoxelList:
     coords: jax.Array
     mask: jax.Array
     point_row: jax.Array
-    grid: tuple[int, int, int] = dataclasses.field(metadata=dict(static=True))
+    grid: tuple[int, int, int] = flax.struct.field(pytree_node=False)
 
     @property
     def capacity(self) -> int:

@@ -23,6 +23,13 @@ def cloud():
     return coords, mask, values, sparse.voxelize(jnp.asarray(coords), jnp.asarray(mask), GRID)
 
 
+def test_voxel_list_crosses_jit_with_a_static_grid(cloud):
+    *_, voxels = cloud
+    assert len(jax.tree.leaves(voxels)) == 4  # keys, coords, mask, point_row: the grid is no leaf
+    pooled = jax.jit(lambda v: sparse.group_mean(v.coords.astype(jnp.float32), v, 2))(voxels)
+    np.testing.assert_array_equal(pooled, sparse.group_mean(voxels.coords.astype(jnp.float32), voxels, 2))
+
+
 def _keys(coords):
     return (coords[..., 0] * GRID[1] + coords[..., 1]) * GRID[2] + coords[..., 2]
 
