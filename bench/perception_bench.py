@@ -11,6 +11,10 @@ For each network of ``omega_jax.models.MODELS`` on synthetic random inputs of th
   config has ``compute_dtype``, bfloat16; FPS = 1 / median step time.
 - train: ``training.make_train_step`` (AdamW, the network's loss, state donated) at ``--batch``; step time and
   samples/s.
+- stages (OccMamba only): where the inference time goes. Each part of the eval-mode forward at batch 1 (voxel
+  lists, point VFE, semantic branch, geometry branch, BEV U-Net with the head, arg-max) jitted alone on the
+  previous parts' outputs, next to the whole eval step; XLA fuses across parts in the whole step, so the parts
+  need not add up to it.
 
 Each (network, phase, dtype) runs in a fresh spawned process, so ``peak_bytes_in_use`` of
 ``jax.devices()[0].memory_stats()`` is that measurement's own peak (None on CPU, which keeps no statistics) and
@@ -34,12 +38,14 @@ from pathlib import Path
 from typing import Literal
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import tyro
+from flax import nnx
 
-from omega_jax import data, models, training
+from omega_jax import data, models, occmamba, sparse, training
 
-Phase = Literal["infer", "train"]
+Phase = Literal["infer", "train", "stages"]
 DType = Literal["float32", "bfloat16"]
 
 
@@ -59,6 +65,7 @@ class Args:
     """per measurement: skip the remaining repeats once its calls (warm-up included) took this long"""
     phases: tuple[Phase, ...] = ("infer", "train")
     infer_dtypes: tuple[DType, ...] = ("float32", "bfloat16")
+    """compute dtypes of the infer and stages phases"""
     train_dtypes: tuple[DType, ...] = ("float32",)
     """compute dtypes of the train step (bfloat16 = TrainConfig.mixed_precision)"""
     remat: bool = False
@@ -156,6 +163,50 @@ def measure_train(args: Args, model: training.Model, params, rest, rng) -> dict:
     return row | {"step_ms": seconds * 1e3, "samples_per_s": args.batch / seconds, "repeats": n}
 
 
+def occmamba_stages(module: occmamba.OccMamba, batch: dict) -> list[tuple[str, object, tuple]]:
+    """(name, jitted function, example inputs) of each part of OccMamba's eval forward, in order; the inputs of
+    a part are the outputs of those before it, computed here once."""
+    config = module.config
+
+    def vfe(points, pv):
+        features = module.preprocess(points, pv)
+        return features, sparse.bev_max(features, pv.voxels[1])
+
+    def unet(occupancy, bev_dense, sem, com):
+        x = jnp.concatenate([occupancy.astype(jnp.float32), bev_dense], axis=-1)
+        return occmamba.class_major_logits(module.bev(x, sem, com, None).astype(jnp.float32), config.num_classes)
+
+    parts = {
+        "voxel lists": lambda: (lambda p, m: occmamba.point_voxels(p, m, config), (batch["points"], batch["point_mask"])),
+        "point VFE": lambda: (vfe, (batch["points"], out["voxel lists"])),
+        "semantic branch": lambda: (lambda f, pv: module.semantic(f, pv, False)[0],
+                                    (out["point VFE"][0], out["voxel lists"])),
+        "geometry branch": lambda: (lambda o: module.geometry(o, False)[0], (batch["occupancy"],)),
+        "BEV U-Net + head": lambda: (unet, (batch["occupancy"], out["point VFE"][1], out["semantic branch"],
+                                            out["geometry branch"])),
+        "arg-max": lambda: (models.logits_to_ids, (out["BEV U-Net + head"],)),
+    }  # fmt: skip
+    out, stages = {}, []
+    for name, make in parts.items():
+        fn, example = make()
+        fn = jax.jit(fn)
+        out[name] = fn(*example)
+        stages.append((name, fn, example))
+    return stages
+
+
+def measure_stages(args: Args, model: training.Model, params, rest, rng) -> dict:
+    """Per-part times of OccMamba's inference forward at batch 1 (``occmamba_stages``) and the whole eval step."""
+    batch = synthetic_batch(model.config, args.points, 1, rng, labels=False)
+    row = measure_infer(args, model, params, rest, rng)
+    module = nnx.merge(model.eval_graph, params, rest)
+    parts = {}
+    for name, fn, example in occmamba_stages(module, batch):
+        call = lambda: jax.block_until_ready(fn(*example))  # noqa: E731
+        parts[name] = median_seconds(call, args.repeats, args.max_seconds)[0] * 1e3
+    return row | {"stages_ms": parts}
+
+
 def device_name() -> str:
     """The CPU model (and core count) or the accelerator's kind."""
     device = jax.devices()[0]
@@ -171,7 +222,7 @@ def measure(args: Args, job: Job) -> dict:
     """One measurement in this (fresh) process: the row of ``job`` with the process's peak device memory."""
     spec, config = models.get_spec(job.model), net_config(args, job.model, job.dtype)
     model, params, rest = training.build_model(spec, config, args.seed)
-    phase = measure_infer if job.phase == "infer" else measure_train
+    phase = {"infer": measure_infer, "train": measure_train, "stages": measure_stages}[job.phase]
     row = phase(args, model, params, rest, np.random.default_rng(args.seed))
     stats = jax.devices()[0].memory_stats()
     peak = stats.get("peak_bytes_in_use") if stats else None
@@ -186,6 +237,8 @@ def run_isolated(args: Args, job: Job) -> dict:
     row = dataclasses.asdict(job)
     if net_config(args, job.model, job.dtype) is None:
         return row | {"note": f"skipped: {job.model} has no compute_dtype or no remat option"}
+    if job.phase == "stages" and job.model != "occmamba":
+        return row | {"note": "skipped: stage times are OccMamba's only"}
     context = multiprocessing.get_context("spawn")  # fork would copy this process's state, spawn starts clean
     try:
         with concurrent.futures.ProcessPoolExecutor(1, mp_context=context) as pool:
@@ -195,7 +248,7 @@ def run_isolated(args: Args, job: Job) -> dict:
 
 
 def jobs(args: Args) -> list[Job]:
-    dtypes = {"infer": args.infer_dtypes, "train": args.train_dtypes}
+    dtypes = {"infer": args.infer_dtypes, "train": args.train_dtypes, "stages": args.infer_dtypes}
     return [Job(m, p, d) for m in args.models for p in args.phases for d in dtypes[p]]
 
 
@@ -218,6 +271,10 @@ def table(args: Args, rows: list[dict]) -> list[str]:
     found = {(r["model"], r["phase"], r["dtype"]): r for r in rows}
     cols = [("infer", d) for d in args.infer_dtypes if "infer" in args.phases]
     cols += [("train", d) for d in args.train_dtypes if "train" in args.phases]
+    notes = [r for r in rows if "note" in r or "error" in r]
+    notes = [f"- {r['model']} {r['phase']} {r['dtype']}: {r.get('note') or r['error']}" for r in notes]
+    if not cols:
+        return notes
     head = ["model", "params"]
     head += [column_name(*c) + (" FPS" if c[0] == "infer" else " ms / samples/s") for c in cols]
     head += [f"peak GiB ({', '.join(column_name(*c) for c in cols)})", "XLA temp GiB (same order)",
@@ -234,8 +291,20 @@ def table(args: Args, rows: list[dict]) -> list[str]:
         per_phase = [" / ".join(cell(r, key, spec) for r in cells)
                      for key, spec in (("peak_gib", ".2f"), ("xla_temp_gib", ".3f"), ("compile_s", ".1f"))]  # fmt: skip
         lines.append("| " + " | ".join([m, params, *speed, *per_phase]) + " |")
-    notes = [r for r in rows if "note" in r or "error" in r]
-    lines += [f"- {r['model']} {r['phase']} {r['dtype']}: {r.get('note') or r['error']}" for r in notes]
+    return lines + notes
+
+
+def stages_table(rows: list[dict]) -> list[str]:
+    """Markdown lines of the stages phase: one row per part, one column per dtype; none without such rows."""
+    measured = [r for r in rows if "stages_ms" in r]
+    if not measured:
+        return []
+    lines = ["", "| OccMamba part, batch 1 | " + " | ".join(f"{column_name('infer', r['dtype'])} ms" for r in measured) + " |",
+             "|---|" + "---|" * len(measured)]  # fmt: skip
+    for name in measured[0]["stages_ms"]:
+        lines.append(f"| {name} | " + " | ".join(f"{r['stages_ms'][name]:.2f}" for r in measured) + " |")
+    lines.append("| sum of the parts | " + " | ".join(f"{sum(r['stages_ms'].values()):.2f}" for r in measured) + " |")
+    lines.append("| whole eval step | " + " | ".join(f"{r['step_ms']:.2f}" for r in measured) + " |")
     return lines
 
 
@@ -250,7 +319,7 @@ def main(args: Args) -> dict:
         f"{time.strftime('%Y-%m-%d')}, preset {args.preset}, grid {args.grid}, {args.points} points, "
         f"train batch {args.batch}, inference batch 1{', remat' if args.remat else ''}"
     )
-    print("\n".join([header, *table(args, rows)]))
+    print("\n".join([header, *table(args, rows), *stages_table(rows)]))
     result = {"header": header, "args": json.loads(json.dumps(dataclasses.asdict(args), default=str)), "rows": rows}
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=1))
