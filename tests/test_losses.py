@@ -104,9 +104,8 @@ def test_lovasz_properties():
 
 
 def test_lovasz_backward_works_one_class_at_a_time():
-    # Batched over the classes, the backward pass held 12 (C, N) arrays of temporaries (sorted keys, curve, ranks
-    # for every class at once); class by class, with only the keys kept, about 3: the probabilities, the keys,
-    # the gradient.
+    # Batched over the classes, value and gradient took 12 (C, N) float arrays of temporaries (the sorted keys,
+    # curves and ranks of every class at once); class by class, with only the keys kept, 3.25 (2026-12-21).
     n, c = 2**14, 20
     rng = np.random.default_rng(7)
     probs = jax.nn.softmax(jnp.asarray(rng.normal(size=(n, c)), jnp.float32))
