@@ -196,8 +196,11 @@ def occmamba_stages(module: occmamba.OccMamba, batch: dict) -> list[tuple[str, o
 
 
 def measure_stages(args: Args, model: training.Model, params, rest, rng) -> dict:
-    """Per-part times of OccMamba's inference forward at batch 1 (``occmamba_stages``) and the whole eval step."""
+    """Per-part times of OccMamba's inference forward at batch 1 (``occmamba_stages``) and the whole eval step,
+    both on the same batch (the generator is rewound in between)."""
+    state = rng.bit_generator.state
     batch = synthetic_batch(model.config, args.points, 1, rng, labels=False)
+    rng.bit_generator.state = state
     row = measure_infer(args, model, params, rest, rng)
     module = nnx.merge(model.eval_graph, params, rest)
     parts = {}
