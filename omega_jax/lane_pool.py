@@ -1,0 +1,107 @@
+"""Many runs of one while loop through a fixed pool of lanes that are refilled as runs end.
+
+``jax.vmap`` of a ``lax.while_loop`` steps every lane until the slowest one ends: N runs of very different
+lengths cost N lanes x the longest run. Here ``pool_size`` lanes step together and a lane whose run has ended
+is handed the next item, so N runs cost about N x the mean run / pool_size steps of the pool, plus the tail of
+the last runs. Every item goes through the same ``init``, ``body`` calls and ``finish`` as under ``run``.
+
+The planner's two loops (the kinodynamic search and the B-spline optimiser) are ``Loop`` s; ``planner.plan_batch``
+runs them pooled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["Loop", "run", "run_pooled"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Loop:
+    """One run per item x: ``s = init(x)``; ``while cond(x, s): s = body(x, s)``; the result is ``finish(x, s)``.
+    The four functions see one item (no batch axis) and must be vmap-able."""
+
+    init: Callable[[Any], Any]
+    cond: Callable[[Any, Any], jax.Array]
+    body: Callable[[Any, Any], Any]
+    finish: Callable[[Any, Any], Any]
+
+
+def run(loop: Loop, x):
+    """The result of one item's run (jit-able; under ``vmap`` it is the plain batched while loop)."""
+    s = jax.lax.while_loop(lambda s: loop.cond(x, s), lambda s: loop.body(x, s), loop.init(x))
+    return loop.finish(x, s)
+
+
+def _take(tree, index):
+    return jax.tree.map(lambda a: a[index], tree)
+
+
+def _put(tree, index, values):
+    """``tree[index] = values`` along the leading axis; an index past the end is dropped."""
+    return jax.tree.map(lambda a, v: a.at[index].set(v, mode="drop"), tree, values)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Pool:
+    """Static sizes: n items, p lanes, k lanes harvested (finished and refilled) per step at most."""
+
+    n: int
+    p: int
+    k: int
+
+
+def _harvest(loop: Loop, pool: _Pool, xs, count, carry, done):
+    """Finish up to k ended lanes into the results and hand each the next item (or mark it idle)."""
+    lane_x, lane_s, lane_item, next_item, out = carry
+    (slots,) = jnp.nonzero(done, size=pool.k, fill_value=pool.p)
+    taken = slots < pool.p
+    lanes = jnp.minimum(slots, pool.p - 1)
+    results = jax.vmap(loop.finish)(_take(lane_x, lanes), _take(lane_s, lanes))
+    out = _put(out, jnp.where(taken, lane_item[lanes], pool.n), results)
+    new_item = next_item + jnp.cumsum(taken) - 1
+    refill = taken & (new_item < count)
+    new_x = _take(xs, jnp.clip(new_item, 0, pool.n - 1))
+    target = jnp.where(refill, lanes, pool.p)
+    lane_x = _put(lane_x, target, new_x)
+    lane_s = _put(lane_s, target, jax.vmap(loop.init)(new_x))
+    lane_item = lane_item.at[jnp.where(taken, lanes, pool.p)].set(jnp.where(refill, new_item, -1), mode="drop")
+    return lane_x, lane_s, lane_item, next_item + jnp.sum(refill), out
+
+
+def run_pooled(loop: Loop, xs, *, pool_size: int, count=None, harvest: int | None = None):
+    """``results[i] = run(loop, xs[i])`` for the first ``count`` items of ``xs`` (leading axis N), through
+    ``pool_size`` lanes (jit-able). Results past ``count`` (default N; it may be traced) are zeros.
+
+    harvest: at most this many ended lanes are finished and refilled per step of the pool (default
+    ``pool_size // 8``): ``finish`` and ``init`` run on that many lanes, in the steps where some lane ended;
+    the other ended lanes wait a step.
+    """
+    n = jax.tree.leaves(xs)[0].shape[0]
+    p = max(1, min(pool_size, n))
+    pool = _Pool(n=n, p=p, k=max(1, min(harvest or p // 8, p)))
+    count = jnp.asarray(n if count is None else count, jnp.int32)
+    first = jnp.arange(p)
+    lane_x = _take(xs, first)
+    lane_s = jax.vmap(loop.init)(lane_x)
+    lane_item = jnp.where(first < count, first, -1)
+    shapes = jax.eval_shape(loop.finish, _take(xs, 0), _take(lane_s, 0))
+    out = jax.tree.map(lambda a: jnp.zeros((n, *a.shape), a.dtype), shapes)
+    carry = (lane_x, lane_s, lane_item, jnp.minimum(count, p), out)
+
+    def step(carry):
+        lane_x, lane_s, lane_item, next_item, out = carry
+        running = (lane_item >= 0) & jax.vmap(loop.cond)(lane_x, lane_s)
+        stepped = jax.vmap(loop.body)(lane_x, lane_s)
+        lane_s = jax.tree.map(lambda a, b: jnp.where(running.reshape((p,) + (1,) * (a.ndim - 1)), a, b), stepped, lane_s)
+        done = (lane_item >= 0) & ~jax.vmap(loop.cond)(lane_x, lane_s)
+        carry = (lane_x, lane_s, lane_item, next_item, out)
+        return jax.lax.cond(jnp.any(done), lambda c: _harvest(loop, pool, xs, count, c, done), lambda c: c, carry)
+
+    # Runs that end at once (cond false after init) are harvested by the first step, which leaves them as they are.
+    carry = jax.lax.while_loop(lambda c: jnp.any(c[2] >= 0), step, carry)
+    return carry[4]
