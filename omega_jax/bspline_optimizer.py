@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import optax
 
 from omega_jax.bspline import derivative_control_points, evaluate_bspline, num_valid, retime_bspline
+from omega_jax.lane_pool import Loop, run
 from omega_jax.movers import dynamic_hits, mover_gaps
 from omega_jax.occupancy_map import OccupancyMap, floor_height, is_occupied
 
@@ -39,6 +40,7 @@ __all__ = [
     "CollisionTerm",
     "CostTerms",
     "OptimizerConfig",
+    "OptInput",
     "OptResult",
     "Problem",
     "assemble",
@@ -51,6 +53,7 @@ __all__ = [
     "fitness_cost",
     "ground_curvatures",
     "optimize",
+    "optimizer_loop",
     "smoothness_cost",
     "terminal_cost",
     "when",
@@ -440,6 +443,74 @@ def _iteration(cfg, term, m, opt, start_vel, start_acc, s: _Loop) -> _Loop:
     return when((finished & refine) | over, lambda s: s.replace(x=assemble(s.x, s.problem, s.ground), phase=jnp.int32(_DONE)), s)
 
 
+@flax.struct.dataclass
+class OptInput:
+    """One optimisation's inputs (what ``optimize`` takes besides the term and config): the collision term's
+    data, the map, the problem, the initial ground flags (N,), start velocity and acceleration (3,)."""
+
+    data: Any
+    m: OccupancyMap
+    problem: Problem
+    ground: jax.Array
+    start_vel: jax.Array
+    start_acc: jax.Array
+
+
+def optimizer_loop(term: CollisionTerm, cfg: OptimizerConfig) -> Loop:
+    """``optimize`` as a ``lane_pool.Loop`` over ``OptInput`` (one L-BFGS iteration per step): for pooled batches."""
+    opt = _lbfgs(cfg)
+
+    def init(x: OptInput) -> _Loop:
+        x0 = assemble(x.problem.base, x.problem, x.ground)
+        return _Loop(
+            x=x0,
+            opt_state=opt.init(x0),
+            it=jnp.int32(0),
+            phase=jnp.int32(_ROUND),
+            problem=x.problem,
+            ground=x.ground,
+            data=x.data,
+            lambda_collision=jnp.asarray(cfg.lambda_collision, jnp.float32),
+            rounds=jnp.int32(0),
+            rebounds=jnp.int32(0),
+            restarts=jnp.int32(0),
+            iterations=jnp.int32(0),
+            status=jnp.int32(RUNNING),
+        )
+
+    def body(x: OptInput, s: _Loop) -> _Loop:
+        return _iteration(cfg, term, x.m, opt, x.start_vel, x.start_acc, s)
+
+    def finish(x: OptInput, s: _Loop) -> OptResult:
+        m, problem = x.m, x.problem
+        q, mask, dt = s.x, s.problem.mask, s.problem.dt
+        final = problem.replace(base=q, mask=mask, dt=dt)
+        hit, _ = check_trajectory(m, q, mask, dt, cfg.check_samples, cfg.check_fraction, problem.movers)
+        kappa, triple = ground_curvatures(q, mask, s.ground)
+        tol = 1.0 + cfg.feasibility_tolerance
+        feasible = feasibility_ratio(q, mask, dt, cfg.v_max, cfg.a_max) <= tol
+        feasible &= jnp.all(~triple | (kappa <= cfg.kappa_max * tol))
+        reached = jnp.sqrt(terminal_cost(q, mask, problem.goal)) <= cfg.goal_tolerance
+        terms = cost_terms(q, final, s.ground, cfg, term, s.data, m, False)
+        return OptResult(
+            control_points=q,
+            mask=mask,
+            dt=dt,
+            ground=s.ground,
+            success=(s.status == SUCCESS) & ~hit & feasible & reached,
+            collision_free=~hit,
+            feasible=feasible,
+            reached=reached,
+            terms=terms,
+            cost=_weighted(terms, cfg, cfg.lambda_collision),
+            iterations=s.iterations,
+            rebounds=s.rebounds,
+            restarts=s.restarts,
+        )
+
+    return Loop(init=init, cond=lambda x, s: s.phase != _DONE, body=body, finish=finish)
+
+
 def optimize(term: CollisionTerm, data, m: OccupancyMap, problem: Problem, ground, cfg: OptimizerConfig, start_vel, start_acc) -> OptResult:
     """Run the rebound/restart rounds, then time re-allocation when needed; the start state is kept.
 
@@ -448,45 +519,4 @@ def optimize(term: CollisionTerm, data, m: OccupancyMap, problem: Problem, groun
     segment fails, another hit restarts with lc' doubled (at most ``max_restarts``), none succeeds; at most
     ``max_rounds``. Then the refine phase if the feasibility ratio exceeds 1 + ``feasibility_tolerance``.
     """
-    opt = _lbfgs(cfg)
-    x0 = assemble(problem.base, problem, ground)
-    s = _Loop(
-        x=x0,
-        opt_state=opt.init(x0),
-        it=jnp.int32(0),
-        phase=jnp.int32(_ROUND),
-        problem=problem,
-        ground=ground,
-        data=data,
-        lambda_collision=jnp.asarray(cfg.lambda_collision, jnp.float32),
-        rounds=jnp.int32(0),
-        rebounds=jnp.int32(0),
-        restarts=jnp.int32(0),
-        iterations=jnp.int32(0),
-        status=jnp.int32(RUNNING),
-    )
-    s = jax.lax.while_loop(lambda s: s.phase != _DONE, lambda s: _iteration(cfg, term, m, opt, start_vel, start_acc, s), s)
-    q, mask, dt = s.x, s.problem.mask, s.problem.dt
-    final = problem.replace(base=q, mask=mask, dt=dt)
-    hit, _ = check_trajectory(m, q, mask, dt, cfg.check_samples, cfg.check_fraction, problem.movers)
-    kappa, triple = ground_curvatures(q, mask, s.ground)
-    tol = 1.0 + cfg.feasibility_tolerance
-    feasible = feasibility_ratio(q, mask, dt, cfg.v_max, cfg.a_max) <= tol
-    feasible &= jnp.all(~triple | (kappa <= cfg.kappa_max * tol))
-    reached = jnp.sqrt(terminal_cost(q, mask, problem.goal)) <= cfg.goal_tolerance
-    terms = cost_terms(q, final, s.ground, cfg, term, s.data, m, False)
-    return OptResult(
-        control_points=q,
-        mask=mask,
-        dt=dt,
-        ground=s.ground,
-        success=(s.status == SUCCESS) & ~hit & feasible & reached,
-        collision_free=~hit,
-        feasible=feasible,
-        reached=reached,
-        terms=terms,
-        cost=_weighted(terms, cfg, cfg.lambda_collision),
-        iterations=s.iterations,
-        rebounds=s.rebounds,
-        restarts=s.restarts,
-    )
+    return run(optimizer_loop(term, cfg), OptInput(data, m, problem, ground, start_vel, start_acc))

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from omega_jax.lane_pool import Loop, run
 from omega_jax.movers import dynamic_hits
 from omega_jax.occupancy_map import OccupancyMap, floor_height, is_occupied
 
@@ -43,10 +44,13 @@ __all__ = [
     "RUNNING",
     "KinoAstarConfig",
     "KinoPath",
+    "SearchInput",
     "input_set",
     "kinodynamic_astar",
     "obvp_cost",
     "obvp_heuristic",
+    "search_input",
+    "search_loop",
 ]
 
 RUNNING, REACHED, NO_PATH = 0, 1, 2
@@ -350,6 +354,62 @@ def _sample_path(m, cfg, st: _Search, goal, goal_vel):
     return samples, total, air_time, too_long
 
 
+@flax.struct.dataclass
+class SearchInput:
+    """One search's inputs: the map, the start (3,) m and (3,) m/s, the goal (3,) m, the goal velocity (3,) m/s
+    and the movers (M, 5) or None (see ``kinodynamic_astar``)."""
+
+    m: OccupancyMap
+    start_pos: jax.Array
+    start_vel: jax.Array
+    goal: jax.Array
+    goal_vel: jax.Array
+    movers: jax.Array | None
+
+
+def search_input(m: OccupancyMap, start_pos, start_vel, goal, movers=None, goal_vel=None) -> SearchInput:
+    """The search's inputs (goal_vel None: at rest)."""
+    return SearchInput(m=m, start_pos=start_pos, start_vel=start_vel, goal=goal,
+                       goal_vel=jnp.zeros(3, jnp.float32) if goal_vel is None else jnp.asarray(goal_vel, jnp.float32),
+                       movers=movers)
+
+
+def search_loop(cfg: KinoAstarConfig) -> Loop:
+    """``kinodynamic_astar`` as a ``lane_pool.Loop`` over ``SearchInput`` (one expansion per step)."""
+
+    def init(x: SearchInput) -> _Search:
+        start_pos, start_vel = _snap_start(x, cfg)
+        return _initial_search(x.m, cfg, start_pos, start_vel, x.goal, x.goal_vel)
+
+    def cond(x: SearchInput, st: _Search) -> jax.Array:
+        return (st.status == RUNNING) & (st.expansions < cfg.max_expansions)
+
+    def body(x: SearchInput, st: _Search) -> _Search:
+        return _search_step(x.m, cfg, x.goal, x.goal_vel, x.movers, st)
+
+    def finish(x: SearchInput, st: _Search) -> KinoPath:
+        samples, total, air_time, too_long = _sample_path(x.m, cfg, st, x.goal, x.goal_vel)
+        ok = (st.status == REACHED) & ~too_long
+        cost = st.g[st.goal_node] + st.shot_cost
+        return KinoPath(
+            status=jnp.where(ok, REACHED, NO_PATH).astype(jnp.int32),
+            cost=jnp.where(ok, cost, jnp.inf),
+            samples=jnp.where(ok, samples, x.goal),
+            duration=jnp.where(ok, total, 0.0),
+            air_time=jnp.where(ok, air_time, 0.0),
+            expansions=st.expansions,
+            num_nodes=st.count,
+        )
+
+    return Loop(init=init, cond=cond, body=body, finish=finish)
+
+
+def _snap_start(x: SearchInput, cfg: KinoAstarConfig):
+    on_ground = x.start_pos[2] - floor_height(x.m) <= cfg.ground_judge
+    return (x.start_pos.at[2].set(jnp.where(on_ground, floor_height(x.m), x.start_pos[2])),
+            x.start_vel.at[2].set(jnp.where(on_ground, 0.0, x.start_vel[2])))
+
+
 def kinodynamic_astar(m: OccupancyMap, start_pos, start_vel, goal, cfg: KinoAstarConfig,
                       movers: jax.Array | None = None, goal_vel: jax.Array | None = None) -> KinoPath:
     """Search from (start_pos (3,) m, start_vel (3,) m/s) to goal (3,) m, arriving at ``goal_vel`` (3,) m/s
@@ -358,26 +418,4 @@ def kinodynamic_astar(m: OccupancyMap, start_pos, start_vel, goal, cfg: KinoAsta
     A start within ground_judge of the floor is snapped onto it with v_z = 0. ``movers`` (M, 5) or None: moving
     obstacles at the start time (:mod:`omega_jax.movers`), avoided in time.
     """
-    goal_vel = jnp.zeros(3, jnp.float32) if goal_vel is None else jnp.asarray(goal_vel, jnp.float32)
-    ground = floor_height(m)
-    start_on_ground = start_pos[2] - ground <= cfg.ground_judge
-    start_pos = start_pos.at[2].set(jnp.where(start_on_ground, ground, start_pos[2]))
-    start_vel = start_vel.at[2].set(jnp.where(start_on_ground, 0.0, start_vel[2]))
-    st0 = _initial_search(m, cfg, start_pos, start_vel, goal, goal_vel)
-
-    def cond(st):
-        return (st.status == RUNNING) & (st.expansions < cfg.max_expansions)
-
-    st = jax.lax.while_loop(cond, lambda s: _search_step(m, cfg, goal, goal_vel, movers, s), st0)
-    samples, total, air_time, too_long = _sample_path(m, cfg, st, goal, goal_vel)
-    ok = (st.status == REACHED) & ~too_long
-    cost = st.g[st.goal_node] + st.shot_cost
-    return KinoPath(
-        status=jnp.where(ok, REACHED, NO_PATH).astype(jnp.int32),
-        cost=jnp.where(ok, cost, jnp.inf),
-        samples=jnp.where(ok, samples, goal),
-        duration=jnp.where(ok, total, 0.0),
-        air_time=jnp.where(ok, air_time, 0.0),
-        expansions=st.expansions,
-        num_nodes=st.count,
-    )
+    return run(search_loop(cfg), search_input(m, start_pos, start_vel, goal, movers, goal_vel))
