@@ -1,13 +1,14 @@
 """AGR-Planner benchmark: success rate, single-plan latency, batched throughput, ESDF baseline.
 
 CPU (modest):  python bench/planner_bench.py --chunk 0 --batch-sizes 1 8
-GPU (full):    python bench/planner_bench.py --num-problems 1000 --batch-sizes 1 64 1024 4096
+GPU (full):    python bench/planner_bench.py --num-problems 1000 --batch-sizes 1 64 1024 4096 --pool-sizes 1024 4096
 Times are medians over ``repeats`` calls after compilation; the ESDF time includes its distance transform.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import platform
 import time
@@ -18,7 +19,7 @@ import numpy as np
 import tyro
 
 from omega_jax.occupancy_map import make_map
-from omega_jax.planner import PlannerConfig, plan
+from omega_jax.planner import PlannerConfig, plan, plan_batch
 from omega_jax.planner_esdf import esdf, plan_esdf
 from omega_jax.planner_scenarios import random_problems
 
@@ -37,6 +38,8 @@ class Args:
     seed: int = 0
     topo_segments: int = 0
     """flipped segments for the topological alternatives (2^S candidates; the planner default is 0)"""
+    pool_sizes: tuple[int, ...] = (256,)
+    """lane pools for ``plan_batch`` (pooled throughput beside the vmap's, at each batch size >= 64; none: skip)"""
     retry: bool = True
     """AGR-Planner's second attempt for failed plans (``PlannerConfig.retry_other_init``)"""
     esdf: bool = True
@@ -71,8 +74,8 @@ def _batch(problems, idx):
 
 
 def _planner(fn, cfg):
-    zero = jnp.zeros(3)
-    return lambda occ, origin, res, start, goal: fn(occ, origin, res, start, zero, zero, goal, cfg)
+    """fn(occupancy, origin, resolution, start, goal) from rest; batched or not as ``fn`` is."""
+    return lambda occ, origin, res, start, goal: fn(occ, origin, res, start, jnp.zeros_like(start), jnp.zeros_like(start), goal, cfg)
 
 
 def _sweep(single, batched, problems, chunk):
@@ -102,6 +105,11 @@ def main(args: Args):
     for b in args.batch_sizes:
         t = _median_time(batched, *_batch(problems, np.arange(b)), repeats=args.repeats)
         out["throughput"][b] = {"seconds": t, "plans_per_s": b / t}
+        for p in args.pool_sizes if b >= 64 else ():
+            pooled = jax.jit(_planner(functools.partial(plan_batch, pool_size=p), cfg))
+            t = _median_time(pooled, *_batch(problems, np.arange(b)), repeats=args.repeats)
+            status_p = np.asarray(pooled(*_batch(problems, np.arange(b))).status)
+            out["throughput"][b][f"pool_{p}"] = {"seconds": t, "plans_per_s": b / t, "success_rate": float(np.mean(status_p == 0))}
     if args.esdf:
         base = _planner(plan_esdf, cfg)
         single_esdf = jax.jit(base)

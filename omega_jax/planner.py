@@ -29,6 +29,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from omega_jax import lane_pool
 from omega_jax.anchor_pairs import (
     PairSet,
     add_pairs,
@@ -40,8 +41,8 @@ from omega_jax.anchor_pairs import (
     segment_labels,
 )
 from omega_jax.bspline import evaluate_bspline, fit_bspline
-from omega_jax.bspline_optimizer import CostTerms, OptimizerConfig, OptResult, Problem, optimize, when
-from omega_jax.kinodynamic_astar import REACHED, KinoAstarConfig, KinoPath, kinodynamic_astar
+from omega_jax.bspline_optimizer import CostTerms, OptimizerConfig, OptInput, OptResult, Problem, optimizer_loop, when
+from omega_jax.kinodynamic_astar import REACHED, KinoAstarConfig, KinoPath, SearchInput, search_input, search_loop
 from omega_jax.occupancy_map import OccupancyMap, floor_height, height_above_floor, is_occupied, make_map, voxel_index
 
 __all__ = [
@@ -60,6 +61,8 @@ __all__ = [
     "initial_from_guide",
     "initial_min_jerk",
     "plan",
+    "plan_batch",
+    "plan_batch_with_collision",
     "pair_term",
     "plan_with_collision",
 ]
@@ -273,75 +276,88 @@ class _Attempt:
     ok: jax.Array
 
 
-def _optimize_candidates(term, m, q0, mask, dt, goal, path, start_vel, start_acc, cfg: PlannerConfig, movers) -> _Attempt:
-    """Optimise the initial curve ``q0`` (N, 3) and its alternatives; keep the cheapest successful one."""
+@flax.struct.dataclass
+class _Start:
+    """A plan's checked inputs: the pre-check's status (OK or why not) and the start state, goal and goal
+    velocity, replaced by a harmless stand-in problem (stay at the start) when it failed."""
+
+    status: jax.Array
+    pos: jax.Array
+    vel: jax.Array
+    acc: jax.Array
+    goal: jax.Array
+    goal_vel: jax.Array
+
+
+def _start(m: OccupancyMap, start_pos, start_vel, start_acc, goal, goal_vel) -> _Start:
+    status = _precheck(m, start_pos, goal)
+    ok = status == OK
+    # Failed pre-checks still run (static shapes, vmap) on the stand-in problem.
+    dims = jnp.array(m.occupied.shape, jnp.float32)
+    start_safe = jnp.clip(start_pos, m.origin, m.origin + dims * m.resolution - 1e-3)
+    start_pos = jnp.where(ok, start_pos, start_safe)
+    return _Start(
+        status=status,
+        pos=start_pos,
+        vel=jnp.where(ok, start_vel, 0.0),
+        acc=jnp.where(ok, start_acc, 0.0),
+        goal=jnp.where(ok, goal, start_pos),
+        goal_vel=jnp.where(ok, jnp.zeros(3) if goal_vel is None else jnp.asarray(goal_vel, jnp.float32), 0.0),
+    )
+
+
+def _search(m: OccupancyMap, st: _Start, movers) -> SearchInput:
+    return search_input(m, st.pos, st.vel, st.goal, movers, st.goal_vel)
+
+
+def _initial_curve(path: KinoPath, st: _Start, cfg: PlannerConfig, from_guide: bool):
+    """The initial curve (control points (N, 3), mask (N,), dt): the search's path, or the minimum-jerk curve."""
+    if from_guide:
+        return initial_from_guide(path, st.vel, st.acc, cfg, st.goal_vel)
+    return initial_min_jerk(st.pos, st.vel, st.acc, st.goal, cfg, st.goal_vel)
+
+
+def _candidates(term, m: OccupancyMap, curve, path: KinoPath, st: _Start, cfg: PlannerConfig, movers) -> tuple[OptInput, jax.Array]:
+    """The optimiser's inputs for the initial curve (q0 (N, 3), mask, dt) and its alternatives, with a leading
+    candidate axis K, and which candidates are valid (K,)."""
+    q0, mask, dt = curve
     ground0 = (height_above_floor(m, q0) <= cfg.ground_judge) & mask
     index = jnp.arange(cfg.num_ctrl)
     # EGO-Planner keeps the last three points (the goal at rest) fixed; EGO-Swarm frees them.
     rows = (index >= 3) & (index <= jnp.sum(mask) - (1 if cfg.free_end else 4))
     data, valid, ground = term.initial(m, assemble_ground(q0, ground0, m), rows, ground0, path.samples)
-    problem = Problem(base=q0, free=rows, mask=mask, dt=dt, goal=goal, z_ground=floor_height(m), reference=q0, movers=movers)
+    problem = Problem(base=q0, free=rows, mask=mask, dt=dt, goal=st.goal, z_ground=floor_height(m), reference=q0, movers=movers)
+    k = valid.shape[0]
+    shared = OptInput(data=None, m=m, problem=problem, ground=ground, start_vel=st.vel, start_acc=st.acc)
+    shared = jax.tree.map(lambda a: jnp.broadcast_to(a, (k, *jnp.shape(a))), shared)
+    return shared.replace(data=data), valid
 
-    def run(candidate_data):
-        return optimize(term, candidate_data, m, problem, ground, cfg.optimizer, start_vel, start_acc)
 
-    # One candidate (the default) runs unbatched: under vmap, even of size 1, every while loop's predicate is
-    # batched, so each iteration selects all loop-carried arrays and each cond runs both branches (2.3x the time).
-    if valid.shape[0] == 1:
-        results = jax.tree.map(lambda a: a[None], run(jax.tree.map(lambda a: a[0], data)))
-    else:
-        results = jax.vmap(run)(data)
+def _best(m: OccupancyMap, results: OptResult, valid: jax.Array, cfg: PlannerConfig) -> _Attempt:
+    """The cheapest successful candidate (cost + ``w_air_rank`` x air time) of results (K,)."""
     air_times = jax.vmap(lambda r: _air_time(m, r.control_points, r.mask, r.dt, cfg.ground_judge, cfg.optimizer.check_samples))(results)
     score = jnp.where(results.success & valid, results.cost + cfg.w_air_rank * air_times, jnp.inf)
     best = jnp.argmin(score)
     return _Attempt(result=jax.tree.map(lambda a: a[best], results), air_time=air_times[best], ok=results.success[best] & valid[best])
 
 
-def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, goal, config: PlannerConfig,
-                        movers: jax.Array | None = None, goal_vel: jax.Array | None = None) -> PlanResult:
-    """The planning pipeline on an inflated map with any collision term (see ``plan``)."""
-    cfg = config
-    status0 = _precheck(m, start_pos, goal)
-    ok0 = status0 == OK
-    # Failed pre-checks still run (static shapes, vmap) on a harmless stand-in problem: stay at the start.
-    dims = jnp.array(m.occupied.shape, jnp.float32)
-    start_safe = jnp.clip(start_pos, m.origin, m.origin + dims * m.resolution - 1e-3)
-    start_pos = jnp.where(ok0, start_pos, start_safe)
-    goal = jnp.where(ok0, goal, start_pos)
-    start_vel = jnp.where(ok0, start_vel, 0.0)
-    start_acc = jnp.where(ok0, start_acc, 0.0)
-    goal_vel = jnp.where(ok0, jnp.zeros(3) if goal_vel is None else jnp.asarray(goal_vel, jnp.float32), 0.0)
+def _needs_retry(st: _Start, path: KinoPath, first: _Attempt) -> jax.Array:
+    # EGO-Planner's FSM retries a failed plan from another initial curve.
+    return (st.status == OK) & (path.status == REACHED) & ~first.ok
 
-    movers = None if movers is None else jnp.asarray(movers, jnp.float32)
-    path = kinodynamic_astar(m, start_pos, start_vel, goal, cfg.search, movers, goal_vel)
 
-    def attempt(q0, mask, dt):
-        return _optimize_candidates(term, m, q0, mask, dt, goal, path, start_vel, start_acc, cfg, movers)
+def _after_retry(first: _Attempt, second: _Attempt) -> _Attempt:
+    """The retry's attempt where it succeeded, else the first; iterations count both."""
+    b = jax.tree.map(lambda x, y: jnp.where(second.ok, x, y), second, first)
+    return b.replace(result=b.result.replace(iterations=first.result.iterations + second.result.iterations))
 
-    def from_guide():
-        return initial_from_guide(path, start_vel, start_acc, cfg, goal_vel)
 
-    def min_jerk():
-        return initial_min_jerk(start_pos, start_vel, start_acc, goal, cfg, goal_vel)
-
-    init, other = (from_guide, min_jerk) if cfg.init_from_guide else (min_jerk, from_guide)
-    chosen = attempt(*init())
-    if cfg.retry_other_init:
-        # EGO-Planner's FSM retries a failed plan from another initial curve.
-        retry = ok0 & (path.status == REACHED) & ~chosen.ok
-
-        def second(a: _Attempt) -> _Attempt:
-            b = attempt(*other())
-            b = jax.tree.map(lambda x, y: jnp.where(b.ok, x, y), b, a)
-            return b.replace(result=b.result.replace(iterations=a.result.iterations + b.result.iterations))
-
-        chosen = when(retry, second, chosen)
-    res, air_time, ok = chosen.result, chosen.air_time, chosen.ok
-
+def _plan_result(m: OccupancyMap, st: _Start, path: KinoPath, chosen: _Attempt, cfg: PlannerConfig) -> PlanResult:
+    res, ok0 = chosen.result, st.status == OK
     status = jnp.where(
-        ~ok0, status0, jnp.where(path.status != REACHED, NO_PATH, jnp.where(ok, OK, NOT_CONVERGED))
+        ~ok0, st.status, jnp.where(path.status != REACHED, NO_PATH, jnp.where(chosen.ok, OK, NOT_CONVERGED))
     ).astype(jnp.int32)
-    q = jnp.where(ok0, res.control_points, start_pos)
+    q = jnp.where(ok0, res.control_points, st.pos)
     air = (height_above_floor(m, q) > cfg.ground_judge) & res.mask
     return PlanResult(
         control_points=q,
@@ -353,7 +369,7 @@ def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, 
         terms=res.terms,
         air=air,
         duration=(jnp.sum(res.mask) - 3) * res.dt,
-        air_time=jnp.where(ok0, air_time, 0.0),
+        air_time=jnp.where(ok0, chosen.air_time, 0.0),
         collision_free=res.collision_free,
         feasible=res.feasible,
         reached=res.reached,
@@ -362,6 +378,72 @@ def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, 
         rebounds=res.rebounds,
         restarts=res.restarts,
     )
+
+
+def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, goal, config: PlannerConfig,
+                        movers: jax.Array | None = None, goal_vel: jax.Array | None = None) -> PlanResult:
+    """The planning pipeline on an inflated map with any collision term (see ``plan``)."""
+    cfg = config
+    movers = None if movers is None else jnp.asarray(movers, jnp.float32)
+    st = _start(m, start_pos, start_vel, start_acc, goal, goal_vel)
+    path = lane_pool.run(search_loop(cfg.search), _search(m, st, movers))
+    loop = optimizer_loop(term, cfg.optimizer)
+
+    def attempt(from_guide: bool) -> _Attempt:
+        xs, valid = _candidates(term, m, _initial_curve(path, st, cfg, from_guide), path, st, cfg, movers)
+        # One candidate (the default) runs unbatched: under vmap, even of size 1, every while loop's predicate is
+        # batched, so each iteration selects all loop-carried arrays and each cond runs both branches (2.3x the time).
+        if valid.shape[0] == 1:
+            results = jax.tree.map(lambda a: a[None], lane_pool.run(loop, jax.tree.map(lambda a: a[0], xs)))
+        else:
+            results = jax.vmap(lambda x: lane_pool.run(loop, x))(xs)
+        return _best(m, results, valid, cfg)
+
+    chosen = attempt(cfg.init_from_guide)
+    if cfg.retry_other_init:
+        chosen = when(_needs_retry(st, path, chosen), lambda a: _after_retry(a, attempt(not cfg.init_from_guide)), chosen)
+    return _plan_result(m, st, path, chosen, cfg)
+
+
+def plan_batch_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, goal, config: PlannerConfig,
+                              movers: jax.Array | None = None, goal_vel: jax.Array | None = None, *,
+                              pool_size: int = 1024, harvest: int | None = None) -> PlanResult:
+    """``vmap(plan_with_collision)`` over a leading batch axis B of every input, with the search and the
+    optimiser run through pools of ``pool_size`` lanes (``lane_pool.run_pooled``): a lane whose search or
+    optimisation has ended takes the next one, and only failed plans are optimised again. The batch's time then
+    follows the mean plan, not the slowest. Same results as the vmap, up to float rounding."""
+    cfg = config
+    movers = None if movers is None else jnp.asarray(movers, jnp.float32)
+    st = jax.vmap(_start)(m, start_pos, start_vel, start_acc, goal, goal_vel)
+    b = st.status.shape[0]
+    searches = jax.vmap(_search)(m, st, movers)
+    path = lane_pool.run_pooled(search_loop(cfg.search), searches, pool_size=pool_size, harvest=harvest)
+    loop = optimizer_loop(term, cfg.optimizer)
+
+    def attempt(from_guide: bool, which: jax.Array) -> _Attempt:
+        def inputs(m, path, st, mv):
+            return _candidates(term, m, _initial_curve(path, st, cfg, from_guide), path, st, cfg, mv)
+
+        xs, valid = jax.vmap(inputs)(m, path, st, movers)  # (B, K, ...)
+        k = valid.shape[1]
+        flat = jax.tree.map(lambda a: a.reshape((b * k, *a.shape[2:])), xs)
+        # Only the plans in ``which`` are optimised: their candidates first, in order.
+        wanted = jnp.repeat(which, k)
+        (order,) = jnp.nonzero(wanted, size=b * k, fill_value=0)
+        count = jnp.sum(wanted)
+        done = lane_pool.run_pooled(loop, jax.tree.map(lambda a: a[order], flat), pool_size=pool_size, count=count,
+                                    harvest=harvest)
+        slots = jnp.where(jnp.arange(b * k) < count, order, b * k)
+        results = jax.tree.map(lambda z, r: z.at[slots].set(r, mode="drop"), jax.tree.map(jnp.zeros_like, done), done)
+        results = jax.tree.map(lambda a: a.reshape((b, k, *a.shape[1:])), results)
+        return jax.vmap(lambda m, r, v: _best(m, r, v, cfg))(m, results, valid)
+
+    chosen = attempt(cfg.init_from_guide, jnp.ones(b, bool))
+    if cfg.retry_other_init:
+        retry = jax.vmap(_needs_retry)(st, path, chosen)
+        merged = jax.vmap(_after_retry)(chosen, attempt(not cfg.init_from_guide, retry))
+        chosen = jax.tree.map(lambda x, y: jnp.where(retry.reshape((b,) + (1,) * (x.ndim - 1)), x, y), merged, chosen)
+    return jax.vmap(lambda m, st, p, c: _plan_result(m, st, p, c, cfg))(m, st, path, chosen)
 
 
 def assemble_ground(q: jax.Array, ground: jax.Array, m: OccupancyMap) -> jax.Array:
@@ -397,3 +479,14 @@ def plan(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal, c
     m = make_map(occupancy, origin, resolution, config.robot_radius, config.max_inflation_voxels)
     start_pos, start_vel, start_acc, goal = (jnp.asarray(a, jnp.float32) for a in (start_pos, start_vel, start_acc, goal))
     return plan_with_collision(pair_term(config), m, start_pos, start_vel, start_acc, goal, config, movers, goal_vel)
+
+
+def plan_batch(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal, config: PlannerConfig = PlannerConfig(),
+               movers=None, goal_vel=None, *, pool_size: int = 1024, harvest: int | None = None) -> PlanResult:
+    """``vmap(plan)`` over a leading batch axis B of every input (occupancy (B, X, Y, Z), origin (B, 3), resolution
+    (B,), ...), through lane pools (``plan_batch_with_collision``): for large batches of plans whose lengths differ."""
+    cfg = config
+    m = jax.vmap(lambda o, org, r: make_map(o, org, r, cfg.robot_radius, cfg.max_inflation_voxels))(occupancy, origin, resolution)
+    start_pos, start_vel, start_acc, goal = (jnp.asarray(a, jnp.float32) for a in (start_pos, start_vel, start_acc, goal))
+    return plan_batch_with_collision(pair_term(cfg), m, start_pos, start_vel, start_acc, goal, cfg, movers, goal_vel,
+                                     pool_size=pool_size, harvest=harvest)

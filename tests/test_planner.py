@@ -9,7 +9,7 @@ import pytest
 
 from omega_jax.bspline import evaluate_bspline
 from omega_jax.occupancy_map import make_map
-from omega_jax.planner import GOAL_IN_OBSTACLE, NOT_CONVERGED, OFF_MAP, OK, START_IN_OBSTACLE, PlannerConfig, plan
+from omega_jax.planner import GOAL_IN_OBSTACLE, NOT_CONVERGED, OFF_MAP, OK, START_IN_OBSTACLE, PlannerConfig, plan, plan_batch
 from omega_jax.planner_esdf import esdf, plan_esdf
 from omega_jax.planner_scenarios import random_problems
 
@@ -99,10 +99,28 @@ def test_vmap_equals_loop(problems, batched, single):
     _assert_batch_matches_loop(problems, batched, single)
 
 
-def test_vmap_equals_loop_one_candidate(problems, default_single):
+@pytest.fixture(scope="module")
+def default_batched(problems):
+    return jax.jit(jax.vmap(_plan_fn(plan, PlannerConfig())))(*_args(problems))
+
+
+def test_vmap_equals_loop_one_candidate(problems, default_batched, default_single):
     # The default single candidate runs unbatched inside ``plan``; under an outer vmap it is batched again.
-    batched = jax.jit(jax.vmap(_plan_fn(plan, PlannerConfig())))(*_args(problems))
-    _assert_batch_matches_loop(problems, batched, default_single)
+    _assert_batch_matches_loop(problems, default_batched, default_single)
+
+
+def test_plan_batch_equals_vmap_of_its_pool_width(problems, default_batched):
+    # The problems twice through a pool as wide as the vmap: the second six refill lanes that ended, the retry
+    # pass takes only the failed plans, and one lane is harvested per step. Each lane's arithmetic is the vmap's
+    # at the same width, so every field matches to the bit (widths differ only in XLA's last-bit rounding).
+    n = len(problems.start)
+    args = [np.concatenate([a, a]) for a in _args(problems)]
+    zero = np.zeros((2 * n, 3), np.float32)
+    pooled = jax.jit(lambda occ, org, res, s, g: plan_batch(occ, org, res, s, zero, zero, g, PlannerConfig(), pool_size=n,
+                                                           harvest=1))(*args)
+    assert np.any(np.asarray(default_batched.status) == NOT_CONVERGED)  # the retry pass has work
+    for half in (slice(0, n), slice(n, 2 * n)):
+        jax.tree.map(np.testing.assert_array_equal, jax.tree.map(lambda a: a[half], pooled), default_batched)
 
 
 def test_failed_plan_is_retried_from_the_guide_path(default_single, no_retry):
