@@ -19,7 +19,7 @@ def _collatz_loop():
 
 
 def _reference(loop, xs, n):
-    """One plain while loop per item, in numpy order."""
+    """One plain jitted while loop per item."""
     return [jax.jit(lambda x: lane_pool.run(loop, x))(jax.tree.map(lambda a: a[i], xs)) for i in range(n)]
 
 
