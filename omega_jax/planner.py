@@ -411,7 +411,9 @@ def plan_batch_with_collision(term, m: OccupancyMap, start_pos, start_vel, start
     """``vmap(plan_with_collision)`` over a leading batch axis B of every input, with the search and the
     optimiser run through pools of ``pool_size`` lanes (``lane_pool.run_pooled``): a lane whose search or
     optimisation has ended takes the next one, and only failed plans are optimised again. The batch's time then
-    follows the mean plan, not the slowest. Same results as the vmap, up to float rounding."""
+    follows the mean plan, not the slowest. The vmap's results to the bit at equal width (XLA rounds the last bit
+    differently at other widths). The second attempt's inputs are built for every plan, a small vmapped cost; only
+    the failed plans' optimisations run."""
     cfg = config
     movers = None if movers is None else jnp.asarray(movers, jnp.float32)
     st = jax.vmap(_start)(m, start_pos, start_vel, start_acc, goal, goal_vel)
