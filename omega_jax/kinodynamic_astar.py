@@ -286,13 +286,20 @@ def _search_step(m, cfg, goal, goal_vel, movers, st: _Search) -> _Search:
         return _try_shot(m, cfg, p, st.vel[cur], st.time[cur], goal, goal_vel, floor_height(m), movers)
 
     free, shot_cost, shot_t, shot_air = jax.lax.cond(near, shot, lambda: no_shot)
-    reached = near & free
-    closed = st.replace(state=st.state.at[cur].set(_CLOSED), expansions=st.expansions + 1)
-    expanded = _insert_children(m, cfg, closed, cur, _expand(m, cfg, goal, goal_vel, movers, closed, cur))
-    done = st.replace(
-        status=jnp.where(has_open, REACHED, NO_PATH), goal_node=cur, shot_time=shot_t, shot_cost=shot_cost, shot_air=shot_air
+    stop = (near & free) | ~has_open
+    # A search that ends keeps its arrays: its children are dropped rather than the whole state selected
+    # (a select would copy the node pool and the voxel table every step).
+    child_p, child_v, g, f, air, valid = _expand(m, cfg, goal, goal_vel, movers, st, cur)
+    closed = st.replace(state=st.state.at[jnp.where(stop, st.state.shape[0], cur)].set(_CLOSED, mode="drop"),
+                        expansions=st.expansions + (~stop).astype(jnp.int32))
+    st = _insert_children(m, cfg, closed, cur, (child_p, child_v, g, f, air, valid & ~stop))
+    return st.replace(
+        status=jnp.where(stop, jnp.where(has_open, REACHED, NO_PATH), st.status).astype(jnp.int32),
+        goal_node=jnp.where(stop, cur, st.goal_node),
+        shot_time=jnp.where(stop, shot_t, st.shot_time),
+        shot_cost=jnp.where(stop, shot_cost, st.shot_cost),
+        shot_air=jnp.where(stop, shot_air, st.shot_air),
     )
-    return jax.tree.map(lambda a, b: jnp.where(reached | ~has_open, a, b), done, expanded)
 
 
 def _initial_search(m, cfg, start_p, start_v, goal, goal_vel) -> _Search:
