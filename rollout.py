@@ -51,6 +51,7 @@ class Args:
     mode: Literal["dynamic", "kinematic"] = "dynamic"
     topo_segments: int | None = None  # AGR-Planner topological segments (default: PlannerConfig's)
     plan_batch: int = 1  # worlds per planner call in the loop (1 on CPU; 0 = all at once, for GPUs)
+    plan_pool: int = 0  # > 0: the loop's planner calls go through lane pools this wide instead (GPUs; LoopConfig.plan_pool)
     guide_fallback: bool = False  # track the kinodynamic search's path when the planner's back end fails
     evade_height: float = 0.0  # m: a robot on its wheels evading movers hovers this high (LoopConfig.evade_height)
     obstacle_threshold: float | None = None  # predicted obstacle: softmax mass of obstacle classes >= this (default: arg-max)
@@ -83,6 +84,9 @@ def check_args(args: Args) -> tuple[tuple[str, ...], str | None]:
         raise SystemExit(f"--latency-problems must be >= 0, got {args.latency_problems}")
     if args.trials is not None and args.trials < 1:
         raise SystemExit(f"--trials must be >= 1, got {args.trials}")
+    for flag, value in (("--plan-batch", args.plan_batch), ("--plan-pool", args.plan_pool)):
+        if value < 0:
+            raise SystemExit(f"{flag} must be >= 0, got {value}")
     if args.evade_height < 0:
         raise SystemExit(f"--evade-height must be >= 0 m, got {args.evade_height}")
     if args.obstacle_threshold is not None and not 0.0 < args.obstacle_threshold <= 1.0:
@@ -109,7 +113,8 @@ def loop_config(args: Args, kind: str, planner_kind: str) -> closed_loop.LoopCon
         plan_cfg = dataclasses.replace(plan_cfg, topo_segments=args.topo_segments)
     return closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config(kind), mode=args.mode),
                                   planner=plan_cfg, planner_kind=planner_kind, time_limit=limit,
-                                  plan_batch=args.plan_batch, guide_fallback=args.guide_fallback,
+                                  plan_batch=args.plan_batch, plan_pool=args.plan_pool,
+                                  guide_fallback=args.guide_fallback,
                                   obstacle_threshold=args.obstacle_threshold, evade_height=args.evade_height)
 
 
@@ -154,7 +159,7 @@ def run_kind(args: Args, kind: str, methods: tuple[str, ...], net, mesh) -> tupl
                 bar.close()
             latency = float("nan")
             if args.latency_problems:
-                n = min(args.latency_problems, trials) if cfg.plan_batch else trials
+                n = min(args.latency_problems, trials) if cfg.plan_batch and not cfg.plan_pool else trials
                 latency = closed_loop.planning_latency(cfg, jax.tree.map(lambda a: a[:n], ws.problem))
             records += rollout_report.trial_records(label, kind, seeds, closed_loop.trial_metrics(ws), latency)
             traces[(label, kind)] = (trace, ws, layouts)

@@ -39,6 +39,7 @@ class Args:
     worlds_per_device: int = 64
     world: str = "static"
     plan_batch: int = 0  # rollouts: worlds per planner call (0 = all of a device's worlds in one vmap)
+    plan_pool: int = 0  # rollouts: > 0 runs the planner calls through lane pools this wide (LoopConfig.plan_pool)
     chunks: int = 3  # timed rollout chunks (20 ticks each) after the compiling one
     repeats: int = 5
     max_seconds: float = 60.0
@@ -72,7 +73,7 @@ def train_row(args: Args, n: int) -> dict:
 def rollout_row(args: Args, n: int) -> dict:
     mesh = parallel.make_mesh(n)
     cfg = closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config(args.world)), plan_batch=args.plan_batch,
-                                 time_limit=1e6)  # fmt: skip
+                                 plan_pool=args.plan_pool, time_limit=1e6)  # fmt: skip
     loop = closed_loop.ClosedLoop(cfg, mesh=mesh if n > 1 else None)
     layouts = sim.sample_layouts(loop.sim, jax.random.key(args.seed), n * args.worlds_per_device)
     ws = loop.init(layouts)

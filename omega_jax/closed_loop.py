@@ -24,6 +24,8 @@ Batching: the per-world phases are vmapped, except the planner, which runs throu
 ``plan_batch`` worlds at a time (1 = one world after another: under vmap every ``while_loop`` of the planner runs
 until its slowest lane and both sides of every ``cond`` execute, which makes batches slower than single plans on a
 CPU; on a GPU pass the batch size). Inside ``lax.map`` a world that needs no replan skips the planner entirely.
+With ``plan_pool`` the tick's planner calls go instead through the batched planner's lane pools, which run only
+the worlds that replan, each lane taking the next plan as its last one ends.
 Schedules (perception, periodic replanning) depend only on the tick counter, so they are real branches.
 
 The planner sees the local map with its z origin set so that the centre of its layer 0 is the wheels' driving
@@ -51,6 +53,7 @@ from omega_jax.movers import dynamic_hits, least_gaps
 OUTCOMES = ("running", "success", "collision", "timeout", "numerical")
 RUNNING, SUCCESS, COLLISION, TIMEOUT, NUMERICAL = range(len(OUTCOMES))
 PLANNERS = {"agr": planner.plan, "esdf": planner_esdf.plan_esdf}
+BATCH_PLANNERS = {"agr": planner.plan_batch, "esdf": planner_esdf.plan_esdf_batch}
 
 # 360-degree LiDAR of the loop, mounted where the export's sensor sits (perception's training data).
 LIDAR = raycast.Lidar(n_azimuth=180, n_elevation=16, elevation_deg=(-15.0, 15.0), max_range=10.0,
@@ -83,6 +86,11 @@ class LoopConfig:
     sensor_steps: physics steps per tick (the LiDAR period); perception_every / replan_every: ticks between
     network runs / periodic replans; chunk_ticks: ticks per jitted call (the progress granularity).
     plan_batch: worlds per planner call inside the loop (1: one at a time; 0: all worlds in one vmap).
+    plan_pool: when > 0, the planner calls of a tick run through the batched planner (``planner.plan_batch``)
+    with pools of this many lanes instead (``plan_batch`` is then unused): only the worlds that replan are
+    searched and optimised, and a lane whose plan ended takes the next, so a tick costs about the mean plan, not
+    the slowest (for GPUs; on a CPU one plan after another is faster). Plans equal the ``plan_batch`` 0 vmap's
+    to the bit when the pool is as wide as the worlds.
     ground_cut: returns below this height are the floor; self_clear: predicted voxels closer than this to the
     robot are dropped (the robot stands there, and a prediction on it would block every plan's start; 0.9 m
     covers the 4-voxel inflation cube's diagonal). perceive_airborne: fuse the network's predictions from scans
@@ -173,6 +181,7 @@ class LoopConfig:
     unseen_drop: float = 0.6
     guide_fallback: bool = False
     plan_batch: int = 1
+    plan_pool: int = 0
     chunk_ticks: int = 20
 
     def __post_init__(self):
@@ -187,6 +196,8 @@ class LoopConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.plan_batch < 0:
             raise ValueError(f"plan_batch must be >= 0 (0 = all worlds at once), got {self.plan_batch}")
+        if self.plan_pool < 0:
+            raise ValueError(f"plan_pool must be >= 0 (0 = no pools, plan_batch decides), got {self.plan_pool}")
         for name in ("horizon", "goal_radius", "time_limit", "safety_time", "mover_safety_time"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -486,6 +497,16 @@ def _plan(cfg: LoopConfig, problem: PlanProblem) -> planner.PlanResult:
                                       p.start_acc, p.goal, cfg.planner, p.movers, p.goal_vel)
 
 
+def _plan_some(cfg: LoopConfig, problems: PlanProblem, active: jax.Array) -> planner.PlanResult:
+    """The plans (leading axis W) of ``problems`` where ``active`` (W,), zeros elsewhere, through the batched
+    planner's pools of ``plan_pool`` lanes."""
+    p = problems
+    resolution = jnp.full(active.shape, cfg.map.resolution, jnp.float32)
+    return BATCH_PLANNERS[cfg.planner_kind](p.occupancy, p.origin, resolution, p.start_pos, p.start_vel, p.start_acc,
+                                            p.goal, cfg.planner, p.movers, p.goal_vel, pool_size=cfg.plan_pool,
+                                            active=active)
+
+
 def seen_movers(cfg: LoopConfig, xy: jax.Array, vel: jax.Array, points: jax.Array, hit: jax.Array,
                 cls: jax.Array) -> Movers:
     """The movers at ``xy`` (M, 2) m moving at ``vel`` (M, 2) m/s that a scan (world points (R, 3), hit (R,),
@@ -588,14 +609,25 @@ def _start_state(cfg: LoopConfig, ws: WorldState, motion: _Motion):
     return pos, vel, acc, ground
 
 
-def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: jax.Array) -> WorldState:
-    """Safety check and, when due, a planner call for one world whose physics is ``motion`` (``ws.sim`` is not
-    read: mapped loops slice every leaf, and MJX data has empty ones). Returns the world with its spline,
-    plan_t0, counters and problem updated."""
+@flax.struct.dataclass
+class _Request:
+    """A world's replanning step before the planner call: whether it calls (need), the call's problem, and what
+    applying the result reads (the inflated map, the trajectory's safety, the start and its kind)."""
+
+    need: jax.Array
+    problem: PlanProblem
+    om: occupancy_map.OccupancyMap
+    unsafe: jax.Array
+    ground: jax.Array
+    escaped: jax.Array
+
+
+def _replan_request(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: jax.Array) -> _Request:
+    """Safety check of one world whose physics is ``motion`` (``ws.sim`` is not read: mapped loops slice every
+    leaf, and MJX data has empty ones) and, when a plan is due, its problem."""
     occ, origin, predicted = planner_inputs(cfg, ws.map, motion.movers, motion.qpos[:3])
     om = _inflated(cfg, occ, origin)
-    t = motion.t
-    unsafe = trajectory_unsafe(cfg, om, ws.spline, t - ws.plan_t0, predicted)
+    unsafe = trajectory_unsafe(cfg, om, ws.spline, motion.t - ws.plan_t0, predicted)
     need = (periodic | unsafe) & (ws.outcome == RUNNING)
     pos, vel, acc, ground = _start_state(cfg, ws, motion)
     start = escape_start(cfg, om, pos, motion.goal)
@@ -604,9 +636,14 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
     target = local_target(cfg, om, start, motion.goal, ws.failure_streak, predicted, local_map.known(ws.map))
     target_vel = target_velocity(cfg, om, target, motion.goal)
     problem = PlanProblem(occ, origin, start, vel, acc, target, target_vel, predicted)
-    plan = functools.partial(_plan, cfg)
-    blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(plan, problem))
-    res = jax.lax.cond(need, plan, lambda _: blank, problem)
+    return _Request(need, problem, om, unsafe, ground, escaped)
+
+
+def _replan_apply(cfg: LoopConfig, ws: WorldState, t: jax.Array, req: _Request, res: planner.PlanResult) -> WorldState:
+    """The world at time t (s) after the planner answered its request with ``res`` (read only if ``req.need``):
+    its spline, plan_t0, counters and problem updated."""
+    need, unsafe, om, problem = req.need, req.unsafe, req.om, req.problem
+    start, predicted = problem.start_pos, problem.movers
     finite = jnp.all(jnp.isfinite(res.control_points)) & jnp.isfinite(res.dt)
     planned = spline_from_plan(res)
     use_guide = jnp.asarray(False)
@@ -617,7 +654,7 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
         planned = jax.tree.map(lambda a, b: jnp.where(use_guide, a, b), guide, planned)
     ok = need & ((res.success & finite) | use_guide)
     stop = need & ~ok & unsafe
-    hold, hold_ground = hold_point(cfg, om, start, ground, predicted)
+    hold, hold_ground = hold_point(cfg, om, start, req.ground, predicted)
     spline = jax.tree.map(lambda a, b, c: jnp.where(ok, a, jnp.where(stop, b, c)),
                           planned, hold_spline(cfg, hold, hold_ground), ws.spline)
     i32 = lambda x: x.astype(jnp.int32)  # noqa: E731
@@ -629,12 +666,29 @@ def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: ja
         failure_streak=jnp.where(ok, 0, ws.failure_streak + i32(need)),
         statuses=ws.statuses.at[res.status].add(i32(need)),
         guide_plans=ws.guide_plans + i32(use_guide),
-        escapes=ws.escapes + i32(need & escaped),
+        escapes=ws.escapes + i32(need & req.escaped),
         nan_plans=ws.nan_plans + i32(need & ~finite),
         unsafe=ws.unsafe + i32(unsafe & (ws.outcome == RUNNING)),
         stops=ws.stops + i32(stop),
         problem=jax.tree.map(lambda a, b: jnp.where(need, a, b), problem, ws.problem),
     )
+
+
+def _replan_world(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: jax.Array) -> WorldState:
+    """Safety check and, when due, a planner call for one world (see ``_replan_request``)."""
+    req = _replan_request(cfg, ws, motion, periodic)
+    plan = functools.partial(_plan, cfg)
+    blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(plan, req.problem))
+    res = jax.lax.cond(req.need, plan, lambda _: blank, req.problem)
+    return _replan_apply(cfg, ws, motion.t, req, res)
+
+
+def _replan_pooled(cfg: LoopConfig, ws: WorldState, motion: _Motion, periodic: jax.Array) -> WorldState:
+    """``_replan_world`` of every world (leading axis W), the planner calls of the worlds that need one run
+    together through the batched planner's lane pools (``plan_pool`` lanes)."""
+    req = jax.vmap(lambda w, mo: _replan_request(cfg, w, mo, periodic))(ws, motion)
+    res = _plan_some(cfg, req.problem, req.need)
+    return jax.vmap(functools.partial(_replan_apply, cfg))(ws, motion.t, req, res)
 
 
 def _tracks_movers(cfg: LoopConfig) -> bool:
@@ -742,11 +796,10 @@ def _tick(cfg: LoopConfig, s: sim.Sim, net, net_state, use_net, ws: WorldState, 
         movers = jax.vmap(functools.partial(tracked_movers, cfg))(ws.tracks, ws.sim.t)
     motion = _Motion(ws.sim.data.qpos, ws.sim.data.qvel, ws.sim.t, ws.sim.layout.goal, movers)
 
-    def replan(args):
-        light, mo = args
-        return _replan_world(cfg, light, mo, periodic)
-
-    light = _map_worlds(cfg, replan, (ws.replace(sim=None), motion))
+    if cfg.plan_pool:
+        light = _replan_pooled(cfg, ws.replace(sim=None), motion, periodic)
+    else:
+        light = _map_worlds(cfg, lambda args: _replan_world(cfg, *args, periodic), (ws.replace(sim=None), motion))
     ws = light.replace(sim=ws.sim)
     ws = jax.vmap(lambda w: _physics(cfg, s, w))(ws)
     last = k + 1 >= cfg.num_ticks  # by the tick counter: the float32 clock drifts over thousands of steps
@@ -859,17 +912,20 @@ def _map_worlds(cfg: LoopConfig, fn, xs):
 
 @functools.lru_cache(maxsize=None)
 def _planner_runner(cfg: LoopConfig):
+    if cfg.plan_pool:
+        return jax.jit(lambda p: _plan_some(cfg, p, jnp.ones(p.start_pos.shape[0], bool)))
     plan = functools.partial(_plan, cfg)
     return jax.jit(lambda p: _map_worlds(cfg, plan, p))
 
 
 def planning_latency(cfg: LoopConfig, problems: PlanProblem, repeats: int = 3) -> float:
     """Median wall time (ms) per plan of the loop's planner on ``problems`` (leading axis W), called exactly as in
-    the loop (``lax.map`` with ``plan_batch`` worlds at a time, or one vmap), after compilation, each call ended
-    by ``block_until_ready``. The compiled planner is shared by every loop config with the same planner."""
+    the loop (``lax.map`` with ``plan_batch`` worlds at a time, one vmap, or the pools of ``plan_pool`` lanes), after
+    compilation, each call ended by ``block_until_ready``. The compiled planner is shared by every loop config with
+    the same planner."""
     # The planner reads only these fields: one compilation serves every world kind.
     run = _planner_runner(LoopConfig(planner=cfg.planner, planner_kind=cfg.planner_kind, map=cfg.map,
-                                     plan_batch=cfg.plan_batch, horizon=cfg.horizon))
+                                     plan_batch=cfg.plan_batch, plan_pool=cfg.plan_pool, horizon=cfg.horizon))
     jax.block_until_ready(run(problems))
     times = []
     for _ in range(repeats):

@@ -57,6 +57,7 @@ __all__ = [
     "PlanResult",
     "PlannerConfig",
     "assemble_ground",
+    "batch_maps",
     "evaluate_bspline",
     "initial_from_guide",
     "initial_min_jerk",
@@ -405,21 +406,38 @@ def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, 
     return _plan_result(m, st, path, chosen, cfg)
 
 
+def _run_some(loop: lane_pool.Loop, xs, which: jax.Array, pool_size: int, harvest: int | None):
+    """``run(loop, xs[i])`` for the items where ``which`` (N,) holds, zeros elsewhere: those items are moved to
+    the front and the pool runs only them (``lane_pool.run_pooled`` with a traced count)."""
+    n = which.shape[0]
+    (order,) = jnp.nonzero(which, size=n, fill_value=0)
+    count = jnp.sum(which)
+    done = lane_pool.run_pooled(loop, jax.tree.map(lambda a: a[order], xs), pool_size=pool_size, count=count,
+                                harvest=harvest)
+    slots = jnp.where(jnp.arange(n) < count, order, n)
+    return jax.tree.map(lambda z, r: z.at[slots].set(r, mode="drop"), jax.tree.map(jnp.zeros_like, done), done)
+
+
 def plan_batch_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, goal, config: PlannerConfig,
                               movers: jax.Array | None = None, goal_vel: jax.Array | None = None, *,
-                              pool_size: int = 1024, harvest: int | None = None) -> PlanResult:
+                              pool_size: int = 1024, harvest: int | None = None,
+                              active: jax.Array | None = None) -> PlanResult:
     """``vmap(plan_with_collision)`` over a leading batch axis B of every input, with the search and the
     optimiser run through pools of ``pool_size`` lanes (``lane_pool.run_pooled``): a lane whose search or
     optimisation has ended takes the next one, and only failed plans are optimised again. The batch's time then
     follows the mean plan, not the slowest. The vmap's results to the bit at equal width (XLA rounds the last bit
     differently at other widths). The second attempt's inputs are built for every plan, a small vmapped cost; only
-    the failed plans' optimisations run."""
+    the failed plans' optimisations run.
+
+    active (B,) bool or None (all): only these plans are searched and optimised; the others' results are zeros
+    (a closed loop's worlds that need no new plan this tick cost the pools nothing)."""
     cfg = config
     movers = None if movers is None else jnp.asarray(movers, jnp.float32)
     st = jax.vmap(_start)(m, start_pos, start_vel, start_acc, goal, goal_vel)
     b = st.status.shape[0]
+    active = jnp.ones(b, bool) if active is None else jnp.asarray(active, bool)
     searches = jax.vmap(_search)(m, st, movers)
-    path = lane_pool.run_pooled(search_loop(cfg.search), searches, pool_size=pool_size, harvest=harvest)
+    path = _run_some(search_loop(cfg.search), searches, active, pool_size, harvest)
     loop = optimizer_loop(term, cfg.optimizer)
 
     def attempt(from_guide: bool, which: jax.Array) -> _Attempt:
@@ -429,23 +447,17 @@ def plan_batch_with_collision(term, m: OccupancyMap, start_pos, start_vel, start
         xs, valid = jax.vmap(inputs)(m, path, st, movers)  # (B, K, ...)
         k = valid.shape[1]
         flat = jax.tree.map(lambda a: a.reshape((b * k, *a.shape[2:])), xs)
-        # Only the plans in ``which`` are optimised: their candidates first, in order.
-        wanted = jnp.repeat(which, k)
-        (order,) = jnp.nonzero(wanted, size=b * k, fill_value=0)
-        count = jnp.sum(wanted)
-        done = lane_pool.run_pooled(loop, jax.tree.map(lambda a: a[order], flat), pool_size=pool_size, count=count,
-                                    harvest=harvest)
-        slots = jnp.where(jnp.arange(b * k) < count, order, b * k)
-        results = jax.tree.map(lambda z, r: z.at[slots].set(r, mode="drop"), jax.tree.map(jnp.zeros_like, done), done)
+        results = _run_some(loop, flat, jnp.repeat(which, k), pool_size, harvest)
         results = jax.tree.map(lambda a: a.reshape((b, k, *a.shape[1:])), results)
         return jax.vmap(lambda m, r, v: _best(m, r, v, cfg))(m, results, valid)
 
-    chosen = attempt(cfg.init_from_guide, jnp.ones(b, bool))
+    chosen = attempt(cfg.init_from_guide, active)
     if cfg.retry_other_init:
-        retry = jax.vmap(_needs_retry)(st, path, chosen)
+        retry = active & jax.vmap(_needs_retry)(st, path, chosen)
         merged = jax.vmap(_after_retry)(chosen, attempt(not cfg.init_from_guide, retry))
         chosen = jax.tree.map(lambda x, y: jnp.where(retry.reshape((b,) + (1,) * (x.ndim - 1)), x, y), merged, chosen)
-    return jax.vmap(lambda m, st, p, c: _plan_result(m, st, p, c, cfg))(m, st, path, chosen)
+    res = jax.vmap(lambda m, st, p, c: _plan_result(m, st, p, c, cfg))(m, st, path, chosen)
+    return jax.tree.map(lambda a: jnp.where(active.reshape((b,) + (1,) * (a.ndim - 1)), a, jnp.zeros_like(a)), res)
 
 
 def assemble_ground(q: jax.Array, ground: jax.Array, m: OccupancyMap) -> jax.Array:
@@ -483,12 +495,20 @@ def plan(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal, c
     return plan_with_collision(pair_term(config), m, start_pos, start_vel, start_acc, goal, config, movers, goal_vel)
 
 
+def batch_maps(occupancy, origin, resolution, config: PlannerConfig) -> OccupancyMap:
+    """Inflated maps (leading axis B) of raw grids occupancy (B, X, Y, Z), origins (B, 3) m, resolutions (B,) m."""
+    return jax.vmap(lambda o, org, r: make_map(o, org, r, config.robot_radius, config.max_inflation_voxels))(
+        occupancy, origin, resolution)
+
+
 def plan_batch(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal, config: PlannerConfig = PlannerConfig(),
-               movers=None, goal_vel=None, *, pool_size: int = 1024, harvest: int | None = None) -> PlanResult:
+               movers=None, goal_vel=None, *, pool_size: int = 1024, harvest: int | None = None,
+               active: jax.Array | None = None) -> PlanResult:
     """``vmap(plan)`` over a leading batch axis B of every input (occupancy (B, X, Y, Z), origin (B, 3), resolution
-    (B,), ...), through lane pools (``plan_batch_with_collision``): for large batches of plans whose lengths differ."""
+    (B,), ...), through lane pools (``plan_batch_with_collision``, which says what ``active`` does): for large
+    batches of plans whose lengths differ."""
     cfg = config
-    m = jax.vmap(lambda o, org, r: make_map(o, org, r, cfg.robot_radius, cfg.max_inflation_voxels))(occupancy, origin, resolution)
+    m = batch_maps(occupancy, origin, resolution, cfg)
     start_pos, start_vel, start_acc, goal = (jnp.asarray(a, jnp.float32) for a in (start_pos, start_vel, start_acc, goal))
     return plan_batch_with_collision(pair_term(cfg), m, start_pos, start_vel, start_acc, goal, cfg, movers, goal_vel,
-                                     pool_size=pool_size, harvest=harvest)
+                                     pool_size=pool_size, harvest=harvest, active=active)

@@ -17,9 +17,9 @@ import jax
 import jax.numpy as jnp
 
 from omega_jax.occupancy_map import OccupancyMap, make_map
-from omega_jax.planner import PlannerConfig, PlanResult, plan_with_collision
+from omega_jax.planner import PlannerConfig, PlanResult, batch_maps, plan_batch_with_collision, plan_with_collision
 
-__all__ = ["EsdfCollision", "edt_1d", "esdf", "plan_esdf", "squared_edt", "trilinear"]
+__all__ = ["EsdfCollision", "edt_1d", "esdf", "plan_esdf", "plan_esdf_batch", "squared_edt", "trilinear"]
 
 _BIG = 1e9
 
@@ -113,11 +113,27 @@ class EsdfCollision:
         return esdf(m)[None], jnp.ones(1, bool), ground
 
 
+def _tabv(config: PlannerConfig) -> PlannerConfig:
+    # As TABV's planner: from the guide path, one attempt.
+    return dataclasses.replace(config, init_from_guide=True, retry_other_init=False)
+
+
 def plan_esdf(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal, config: PlannerConfig = PlannerConfig(),
               movers=None, goal_vel=None, d0: float = 0.4) -> PlanResult:
     """The ESDF baseline with ``planner.plan``'s signature; the distance transform is part of the call. As TABV's
     planner it starts from the guide path and makes one attempt (``init_from_guide``, no ``retry_other_init``)."""
-    config = dataclasses.replace(config, init_from_guide=True, retry_other_init=False)
+    config = _tabv(config)
     m = make_map(occupancy, origin, resolution, config.robot_radius, config.max_inflation_voxels)
     start_pos, start_vel, start_acc, goal = (jnp.asarray(a, jnp.float32) for a in (start_pos, start_vel, start_acc, goal))
     return plan_with_collision(EsdfCollision(d0=d0), m, start_pos, start_vel, start_acc, goal, config, movers, goal_vel)
+
+
+def plan_esdf_batch(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal,
+                    config: PlannerConfig = PlannerConfig(), movers=None, goal_vel=None, d0: float = 0.4, *,
+                    pool_size: int = 1024, harvest: int | None = None, active: jax.Array | None = None) -> PlanResult:
+    """``vmap(plan_esdf)`` through lane pools, as ``planner.plan_batch`` is ``vmap(plan)``."""
+    config = _tabv(config)
+    m = batch_maps(occupancy, origin, resolution, config)
+    start_pos, start_vel, start_acc, goal = (jnp.asarray(a, jnp.float32) for a in (start_pos, start_vel, start_acc, goal))
+    return plan_batch_with_collision(EsdfCollision(d0=d0), m, start_pos, start_vel, start_acc, goal, config, movers,
+                                     goal_vel, pool_size=pool_size, harvest=harvest, active=active)

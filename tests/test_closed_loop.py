@@ -64,11 +64,36 @@ def test_worlds_do_not_interact_and_runs_repeat(loop):
         np.testing.assert_array_equal(m3[key], m[key], err_msg=key)
 
 
+def test_pooled_planning_equals_the_vmap(loop):
+    """Planner calls through lane pools as wide as the worlds (``plan_pool``) give the ``plan_batch`` 0 vmap's
+    worlds to the bit. The crashed world, first here, replans at the first tick only (it collides in it); from
+    then on the pools move the other world's plans into their first lane and back."""
+    _, layouts, _, _, _ = loop
+    layouts = jax.tree.map(lambda a: a[::-1], layouts)
+    crash, reach = 0, 1
+    runs = []
+    for cfg in (dataclasses.replace(CFG, plan_batch=0), dataclasses.replace(CFG, plan_pool=2)):
+        lp = closed_loop.ClosedLoop(cfg)
+        ws = lp.init(layouts)
+        traces = []
+        for k0 in (0, cfg.chunk_ticks):
+            ws, trace = lp.chunk(ws, k0)
+            traces.append(trace)
+        runs.append((ws, traces))
+    (ws_v, tr_v), (ws_p, tr_p) = runs
+    assert int(ws_p.replans[reach]) >= 2 and int(ws_p.replans[crash]) == 1
+    for a, b in zip(jax.tree.leaves((ws_v.replace(sim=None), tr_v)), jax.tree.leaves((ws_p.replace(sim=None), tr_p))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(ws_v.sim.data.qpos), np.asarray(ws_p.sim.data.qpos))
+
+
 def test_config_errors():
     with pytest.raises(ValueError, match="planner_kind"):
         closed_loop.LoopConfig(planner_kind="rrt")
     with pytest.raises(ValueError, match="replan_every"):
         closed_loop.LoopConfig(replan_every=0)
+    with pytest.raises(ValueError, match="plan_pool"):
+        closed_loop.LoopConfig(plan_pool=-1)
     with pytest.raises(ValueError, match="horizon"):
         closed_loop.LoopConfig(horizon=5.0)
     with pytest.raises(ValueError, match="target_clearance"):

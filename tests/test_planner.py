@@ -10,7 +10,7 @@ import pytest
 from omega_jax.bspline import evaluate_bspline
 from omega_jax.occupancy_map import make_map
 from omega_jax.planner import GOAL_IN_OBSTACLE, NOT_CONVERGED, OFF_MAP, OK, START_IN_OBSTACLE, PlannerConfig, plan, plan_batch
-from omega_jax.planner_esdf import esdf, plan_esdf
+from omega_jax.planner_esdf import esdf, plan_esdf, plan_esdf_batch
 from omega_jax.planner_scenarios import random_problems
 
 CFG = PlannerConfig(topo_segments=1)
@@ -121,6 +121,21 @@ def test_plan_batch_equals_vmap_of_its_pool_width(problems, default_batched):
     assert np.any(np.asarray(default_batched.status) == NOT_CONVERGED)  # the retry pass has work
     for half in (slice(0, n), slice(n, 2 * n)):
         jax.tree.map(np.testing.assert_array_equal, jax.tree.map(lambda a: a[half], pooled), default_batched)
+
+
+def test_esdf_plan_batch_plans_only_the_active_problems(problems):
+    # The ESDF baseline through the pools: the active plans are the vmap's (same width) to the bit, the others
+    # zeros; the active ones are moved to the front lanes and back.
+    n = len(problems.start)
+    active = np.arange(n) % 2 == 1
+    zero = np.zeros((n, 3), np.float32)
+    batched = jax.jit(jax.vmap(_plan_fn(plan_esdf, PlannerConfig())))(*_args(problems))
+    pooled = jax.jit(lambda occ, org, res, s, g: plan_esdf_batch(occ, org, res, s, zero, zero, g, PlannerConfig(),
+                                                                pool_size=n, active=active))(*_args(problems))
+    assert np.any(np.asarray(batched.status)[active] == OK)
+    for a, b in zip(jax.tree.leaves(pooled), jax.tree.leaves(batched)):
+        np.testing.assert_array_equal(a[active], b[active])
+        np.testing.assert_array_equal(a[~active], np.zeros_like(a[~active]))
 
 
 def test_failed_plan_is_retried_from_the_guide_path(default_single, no_retry):

@@ -33,6 +33,7 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     (["--perception", "none", "--methods", "omega"], "need a network"),
     (["--obstacle-threshold", "1.5"], "--obstacle-threshold"),
     (["--evade-height", "-0.3"], "--evade-height"),
+    (["--plan-pool", "-1"], "--plan-pool"),
     (["--devices", "0"], "--devices"),
 ])
 def test_cli_rejects_bad_options(argv, message):
