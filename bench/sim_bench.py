@@ -43,6 +43,8 @@ class Args:
     height: int = 40
     lidar_azimuth: int = 180
     lidar_elevation: int = 16
+    lidar_sectors: tuple[int, ...] = (18, 1)
+    """LiDAR azimuth sectors to compare (``Lidar.sectors``; 1 = every beam against every kept primitive)"""
     seed: int = 0
     json: Path | None = None
 
@@ -118,7 +120,8 @@ def main(args: Args) -> dict:
     cfg = sim.SimConfig(world=worlds.world_config(args.world), mode=args.mode)
     s = sim.make_sim(cfg)
     camera = raycast.DepthCamera(width=args.width, height=args.height)
-    lidar = raycast.Lidar(n_azimuth=args.lidar_azimuth, n_elevation=args.lidar_elevation)
+    lidars = [raycast.Lidar(n_azimuth=args.lidar_azimuth, n_elevation=args.lidar_elevation, sectors=k)
+              for k in args.lidar_sectors]
     result = {
         "date": datetime.date.today().isoformat(),
         "machine": _cpu_model() if jax.default_backend() == "cpu" else jax.devices()[0].device_kind,
@@ -131,8 +134,9 @@ def main(args: Args) -> dict:
     for n in args.camera_worlds:
         result["camera"].append(bench_sensor(s, camera, n, args))
         print("camera", result["camera"][-1], flush=True)
-        result["lidar"].append(bench_sensor(s, lidar, n, args))
-        print("lidar", result["lidar"][-1], flush=True)
+        for lidar in lidars:
+            result["lidar"].append({"sectors": lidar.sectors, **bench_sensor(s, lidar, n, args)})
+            print("lidar", result["lidar"][-1], flush=True)
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2))
     return result

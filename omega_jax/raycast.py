@@ -2,7 +2,9 @@
 
 Our own caster because ``mjx.ray`` (3.17) has no cylinder intersection (design/sim.md 1.4). Cost is
 O(rays x primitives), so sensors first keep the k nearest primitives inside their view cone
-(:func:`cull`); the result is exact whenever at most k primitives of a kind are in view.
+(:func:`cull`); the result is exact whenever at most k primitives of a kind are in view. The LiDAR then splits
+its beams into azimuth sectors and casts each sector against the primitives that reach into it
+(:func:`cull_sectors`), which is exact whenever at most ``sector_k`` of the kept ones of a kind do.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from omega_jax.geometry import Prims, Scene, bounding_radius
+from omega_jax.geometry import KINDS, Prims, Scene, bounding_radius
 
 _EPS = 1e-9
 
@@ -132,6 +134,41 @@ def cull(scene: Scene, origin, axis, half_angle: float, max_range: float, k: tup
     return scene.replace(**groups)
 
 
+def _horizontal_radius(kind: str, prims: Prims, rot: jax.Array) -> jax.Array:
+    """(n,) radius of a disc about each primitive's centre that contains its projection on the x-y plane of the
+    frame whose axes are the columns of ``rot`` (3, 3), world frame."""
+    axes = jnp.einsum("ji,njk->nik", rot, prims.rot)  # primitive axes (columns) in that frame
+    spread_xy = jnp.linalg.norm(axes[:, :2, :], axis=1)  # (n, 3): x-y length of each unit axis
+    if kind == "box":
+        return jnp.sum(prims.size * spread_xy, -1)
+    # Capsule and cylinder: a disc of radius r (any orientation) plus the half-length along the axis.
+    return prims.size[:, 0] + prims.size[:, 1] * spread_xy[:, 2]
+
+
+def cull_sectors(scene: Scene, origin, rot, centres: np.ndarray, half_width: np.ndarray, max_range: float,
+                 k: tuple[tuple[str, int], ...]) -> Scene:
+    """One scene per azimuth sector (leading axis S): per kind in ``k``, the ``count`` nearest primitives within
+    ``max_range`` m of ``origin`` (3,) whose x-y projection (in the sensor frame ``rot`` (3, 3)) reaches into the
+    sector of azimuths ``centres`` (S,) +- ``half_width`` (S,) rad. Other kinds are kept whole in every sector."""
+    n_sectors = len(centres)
+    groups = {}
+    for kind in KINDS:
+        prims, count = getattr(scene, kind), dict(k).get(kind)
+        if count is None or prims.count <= count:
+            groups[kind] = jax.tree.map(lambda a: jnp.broadcast_to(a, (n_sectors, *a.shape)), prims)
+            continue
+        rel = (prims.pos - origin) @ rot  # sensor frame
+        dist, rb = jnp.linalg.norm(rel, axis=-1), bounding_radius(kind, prims.size)
+        r_xy, d_xy = _horizontal_radius(kind, prims, rot), jnp.linalg.norm(rel[:, :2], axis=-1)
+        spread = jnp.where(d_xy > r_xy, jnp.arcsin(jnp.clip(r_xy / jnp.maximum(d_xy, _EPS), 0.0, 1.0)), jnp.pi)
+        gap = jnp.abs(jnp.remainder(jnp.arctan2(rel[:, 1], rel[:, 0])[None] - centres[:, None] + jnp.pi, 2 * jnp.pi) - jnp.pi)
+        reaches = gap <= half_width[:, None] + spread[None] + 1e-4
+        score = jnp.where(prims.valid & reaches & (dist - rb < max_range), dist - rb, jnp.inf)  # (S, n)
+        neg, idx = jax.lax.top_k(-score, count)
+        groups[kind] = prims.take(idx, jnp.isfinite(neg))
+    return scene.replace(**groups)
+
+
 @dataclasses.dataclass(frozen=True)
 class DepthCamera:
     """Pinhole depth camera like the D435i: looks along body x, pixels row-major from the top-left (deg, m)."""
@@ -159,7 +196,9 @@ class DepthCamera:
 
 @dataclasses.dataclass(frozen=True)
 class Lidar:
-    """Spinning 360-degree LiDAR: ``n_azimuth`` x ``n_elevation`` beams (deg, m)."""
+    """Spinning 360-degree LiDAR: ``n_azimuth`` x ``n_elevation`` beams (deg, m). After ``cull_k``, each of
+    ``sectors`` azimuth sectors is cast against the ``sector_k`` nearest primitives per kind that reach into it
+    (:func:`cull_sectors`; None or 1 sector: every beam against every kept primitive)."""
 
     n_azimuth: int = 180
     n_elevation: int = 16
@@ -167,13 +206,44 @@ class Lidar:
     max_range: float = 10.0
     offset: tuple[float, float, float] = (0.0, 0.0, 0.1)
     cull_k: tuple[tuple[str, int], ...] | None = (("box", 48), ("capsule", 128), ("cylinder", 48))
+    # 18 sectors of 20 degrees, 16 / 48 / 16 primitives each: on 96 random poses in 16 static and 16 dynamic
+    # worlds every range equals the unsectored scan's to the bit, in a third of its time (BENCHMARKS.md).
+    # Counts that are multiples of 16 keep XLA's float rounding that of the full scan (24 boxes moved ~1e-6 m).
+    sectors: int = 18
+    sector_k: tuple[tuple[str, int], ...] | None = (("box", 16), ("capsule", 48), ("cylinder", 16))
+
+    def __post_init__(self):
+        if not 1 <= self.sectors <= self.n_azimuth:
+            raise ValueError(f"sectors must be in [1, n_azimuth={self.n_azimuth}], got {self.sectors}")
+
+    def azimuths(self) -> np.ndarray:
+        """(n_azimuth,) beam azimuths (rad) in the body frame."""
+        return np.linspace(-np.pi, np.pi, self.n_azimuth, endpoint=False)
 
     def directions(self) -> np.ndarray:
         """(n_elevation * n_azimuth, 3) unit beam directions in the body frame, elevation-major."""
-        az = np.linspace(-np.pi, np.pi, self.n_azimuth, endpoint=False)
         el = np.radians(np.linspace(*self.elevation_deg, self.n_elevation))
-        e, a = np.meshgrid(el, az, indexing="ij")
+        e, a = np.meshgrid(el, self.azimuths(), indexing="ij")
         return np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1).reshape(-1, 3)
+
+    def sector_rays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The beams by azimuth sector: rays (S, G) indices into ``directions()`` (a sector's last ray repeated
+        where it has fewer than G), where (n_rays,) each ray's flat index in rays, and per sector the centre and
+        half-width (rad) of its beams' azimuths."""
+        j = np.arange(self.n_azimuth)
+        sector = j * self.sectors // self.n_azimuth
+        size = np.bincount(sector, minlength=self.sectors).max()
+        rays = np.zeros((self.sectors, size * self.n_elevation), np.int64)
+        where = np.zeros(self.n_elevation * self.n_azimuth, np.int64)
+        az = self.azimuths()
+        centres, half = np.zeros(self.sectors), np.zeros(self.sectors)
+        for s in range(self.sectors):
+            cols = j[sector == s]
+            centres[s], half[s] = (az[cols[0]] + az[cols[-1]]) / 2, (az[cols[-1]] - az[cols[0]]) / 2
+            members = (np.arange(self.n_elevation)[:, None] * self.n_azimuth + cols).ravel()
+            rays[s] = np.concatenate([members, np.full(rays.shape[1] - len(members), members[-1])])
+            where[members] = s * rays.shape[1] + np.arange(len(members))
+        return rays, where, centres, half
 
     def half_angle(self) -> float:
         return float(np.pi)
@@ -197,7 +267,14 @@ def scan(sensor: DepthCamera | Lidar, scene: Scene, pos: jax.Array, rot: jax.Arr
     origin = pos + rot @ offset
     if sensor.cull_k is not None:
         scene = cull(scene, origin, rot[:, 0], sensor.half_angle(), sensor.max_range, sensor.cull_k)
-    hits = cast(scene, origin, dirs_body @ rot.T, sensor.max_range)
+    dirs = dirs_body @ rot.T
+    if isinstance(sensor, Lidar) and sensor.sector_k is not None and sensor.sectors > 1:
+        rays, where, centres, half = sensor.sector_rays()
+        scenes = cull_sectors(scene, origin, rot, centres, half, sensor.max_range, sensor.sector_k)
+        by_sector = jax.vmap(lambda sc, d: cast(sc, origin, d, sensor.max_range))(scenes, dirs[rays])
+        hits = jax.tree.map(lambda a: a.reshape(-1)[where], by_sector)
+    else:
+        hits = cast(scene, origin, dirs, sensor.max_range)
     points = jnp.where(hits.hit[:, None], offset + jnp.where(hits.hit, hits.dist, 0.0)[:, None] * dirs_body, 0.0)
     return PointCloud(points, hits.hit, hits.cls, hits.dist)
 

@@ -61,7 +61,7 @@ class ExportArgs:
 def _lidar(args: ExportArgs) -> raycast.Lidar:
     return raycast.Lidar(n_azimuth=args.azimuths, n_elevation=args.elevations, elevation_deg=args.elevation_deg,
                          max_range=args.max_range,
-                         offset=LIDAR_OFFSET, cull_k=None)
+                         offset=LIDAR_OFFSET, cull_k=None, sector_k=None)  # exact: every beam, every primitive
 
 
 def _lut(ids: dict) -> np.ndarray:

@@ -126,9 +126,56 @@ def test_culling_only_drops_unseen_primitives(name):
         rot = jnp.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]], jnp.float32)
         for kind, sensor in (("camera", raycast.DepthCamera(width=32, height=20)), ("lidar", raycast.Lidar(n_azimuth=90))):
             culled = np.asarray(scan(sensor, scene, pos, rot).dist)
-            exact = np.asarray(scan(dataclasses.replace(sensor, cull_k=None), scene, pos, rot).dist)
+            uncut = {"cull_k": None} | ({"sector_k": None} if kind == "lidar" else {})
+            exact = np.asarray(scan(dataclasses.replace(sensor, **uncut), scene, pos, rot).dist)
             # Culling removes primitives, so it can only lengthen rays, never invent hits.
             assert np.all(culled >= exact - 1e-5)
             same[kind].append(np.mean(np.isclose(culled, exact, atol=1e-4) | (np.isinf(culled) & np.isinf(exact))))
     for kind, fractions in same.items():
         assert min(fractions) > 0.99, (kind, fractions)
+
+
+def _tilted(yaw, roll, pitch):
+    cy, sy, cr, sr, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    return jnp.asarray(rz @ ry @ rx, jnp.float32)
+
+
+@pytest.mark.parametrize("cfg", [worlds.world_config("static"), worlds.world_config("dynamic"), CYLINDER_DYNAMIC],
+                         ids=["static", "dynamic", "cylinder-movers"])
+def test_lidar_sectors_change_no_range(cfg):
+    """Casting each azimuth sector against the primitives that reach into it gives the ranges and classes of
+    every beam against every kept primitive, from tilted poses too, with equal sectors (180 beams in 18) and
+    unequal ones (90 in 12)."""
+    m, d, tables = c_world(cfg)
+    rng = np.random.default_rng(7)
+    scan = jax.jit(raycast.scan, static_argnums=0)
+    lidars = [raycast.Lidar(), raycast.Lidar(n_azimuth=90, n_elevation=6, sectors=12)]
+    for seed in range(3):
+        layout = worlds.sample_layout(jax.random.key(seed), cfg, ROBOT)
+        worlds.layout_into_mujoco(m, d, tables, cfg, layout, t=float(seed))
+        scene = c_scene(m, d, tables)
+        for _ in range(2):
+            pos = jnp.asarray([*rng.uniform(-8, 8, 2), rng.uniform(0.2, 2.5)], jnp.float32)
+            rot = _tilted(rng.uniform(0, 2 * np.pi), *rng.uniform(-0.3, 0.3, 2))
+            for lidar in lidars:
+                sectored = scan(lidar, scene, pos, rot)
+                whole = scan(dataclasses.replace(lidar, sectors=1), scene, pos, rot)
+                np.testing.assert_array_equal(np.asarray(sectored.hit), np.asarray(whole.hit))
+                np.testing.assert_array_equal(np.asarray(sectored.cls), np.asarray(whole.cls))
+                hit = np.asarray(whole.hit)
+                np.testing.assert_allclose(np.asarray(sectored.dist)[hit], np.asarray(whole.dist)[hit], atol=1e-4)
+
+
+def test_lidar_sector_rays_cover_every_beam_once():
+    lidar = raycast.Lidar(n_azimuth=90, n_elevation=3, sectors=12)
+    rays, where, centres, half = lidar.sector_rays()
+    n = 90 * 3
+    assert rays.shape[0] == 12 and sorted(set(rays.ravel().tolist())) == list(range(n))
+    np.testing.assert_array_equal(rays.ravel()[where], np.arange(n))
+    az = lidar.azimuths()[rays % 90]  # every beam of a sector lies within its centre +- half-width
+    assert np.all(np.abs(az - centres[:, None]) <= half[:, None] + 1e-9)
+    with pytest.raises(ValueError, match="sectors"):
+        raycast.Lidar(n_azimuth=90, sectors=91)
