@@ -11,6 +11,7 @@ import dataclasses
 import functools
 import json
 import platform
+import sys
 import time
 
 import jax
@@ -45,6 +46,11 @@ class Args:
     esdf: bool = True
     output: str = ""
     """optional JSON file for the figures"""
+
+
+def _progress(what, value):
+    """One measured figure to stderr as soon as it is known, so a run cut off by a time limit keeps what it had."""
+    print(f"planner_bench: {what}: {value}", file=sys.stderr, flush=True)
 
 
 def _median_time(fn, *args, repeats):
@@ -100,16 +106,20 @@ def main(args: Args):
     status = _sweep(single, batched, sweep_set, args.chunk)
     out["success_rate"] = float(np.mean(status == 0))
     out["status_counts"] = np.bincount(status, minlength=6).tolist()
+    _progress("success", f"{out['success_rate']:.3f} over {len(status)} problems")
     out.update(_latency(single, problems, min(args.latency_problems, args.num_problems), args.repeats, "single"))
+    _progress("single plan", f"{out['single_ms']:.2f} ms median")
     out["throughput"] = {}
     for b in args.batch_sizes:
         t = _median_time(batched, *_batch(problems, np.arange(b)), repeats=args.repeats)
         out["throughput"][b] = {"seconds": t, "plans_per_s": b / t}
+        _progress(f"vmap at batch {b}", f"{b / t:.1f} plans/s")
         for p in args.pool_sizes if b >= 64 else ():
             pooled = jax.jit(_planner(functools.partial(plan_batch, pool_size=p), cfg))
             t = _median_time(pooled, *_batch(problems, np.arange(b)), repeats=args.repeats)
             status_p = np.asarray(pooled(*_batch(problems, np.arange(b))).status)
             out["throughput"][b][f"pool_{p}"] = {"seconds": t, "plans_per_s": b / t, "success_rate": float(np.mean(status_p == 0))}
+            _progress(f"pool {p} at batch {b}", f"{b / t:.1f} plans/s, success {np.mean(status_p == 0):.3f}")
     if args.esdf:
         base = _planner(plan_esdf, cfg)
         single_esdf = jax.jit(base)
