@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import json
 import platform
 import sys
@@ -41,6 +42,8 @@ class Args:
     """flipped segments for the topological alternatives (2^S candidates; the planner default is 0)"""
     pool_sizes: tuple[int, ...] = (256,)
     """lane pools for ``plan_batch`` (pooled throughput beside the vmap's, at each batch size >= 64; none: skip)"""
+    harvest_when: tuple[int, ...] = (0,)
+    """``plan_batch``'s harvest_when values timed for each pool (same plans; 0: its default, a quarter of the harvest)"""
     retry: bool = True
     """AGR-Planner's second attempt for failed plans (``PlannerConfig.retry_other_init``)"""
     esdf: bool = True
@@ -114,12 +117,13 @@ def main(args: Args):
         t = _median_time(batched, *_batch(problems, np.arange(b)), repeats=args.repeats)
         out["throughput"][b] = {"seconds": t, "plans_per_s": b / t}
         _progress(f"vmap at batch {b}", f"{b / t:.1f} plans/s")
-        for p in args.pool_sizes if b >= 64 else ():
-            pooled = jax.jit(_planner(functools.partial(plan_batch, pool_size=p), cfg))
+        for p, w in itertools.product(args.pool_sizes if b >= 64 else (), args.harvest_when):
+            pooled = jax.jit(_planner(functools.partial(plan_batch, pool_size=p, harvest_when=w or None), cfg))
             t = _median_time(pooled, *_batch(problems, np.arange(b)), repeats=args.repeats)
             status_p = np.asarray(pooled(*_batch(problems, np.arange(b))).status)
-            out["throughput"][b][f"pool_{p}"] = {"seconds": t, "plans_per_s": b / t, "success_rate": float(np.mean(status_p == 0))}
-            _progress(f"pool {p} at batch {b}", f"{b / t:.1f} plans/s, success {np.mean(status_p == 0):.3f}")
+            name = f"pool_{p}" + (f"_when_{w}" if w else "")
+            out["throughput"][b][name] = {"seconds": t, "plans_per_s": b / t, "success_rate": float(np.mean(status_p == 0))}
+            _progress(f"{name} at batch {b}", f"{b / t:.1f} plans/s, success {np.mean(status_p == 0):.3f}")
     if args.esdf:
         base = _planner(plan_esdf, cfg)
         single_esdf = jax.jit(base)

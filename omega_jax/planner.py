@@ -406,21 +406,21 @@ def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, 
     return _plan_result(m, st, path, chosen, cfg)
 
 
-def _run_some(loop: lane_pool.Loop, xs, which: jax.Array, pool_size: int, harvest: int | None):
+def _run_some(loop: lane_pool.Loop, xs, which: jax.Array, **pool):
     """``run(loop, xs[i])`` for the items where ``which`` (N,) holds, zeros elsewhere: those items are moved to
-    the front and the pool runs only them (``lane_pool.run_pooled`` with a traced count)."""
+    the front and the pool runs only them (``lane_pool.run_pooled`` with a traced count and the ``pool``
+    keywords)."""
     n = which.shape[0]
     (order,) = jnp.nonzero(which, size=n, fill_value=0)
     count = jnp.sum(which)
-    done = lane_pool.run_pooled(loop, jax.tree.map(lambda a: a[order], xs), pool_size=pool_size, count=count,
-                                harvest=harvest)
+    done = lane_pool.run_pooled(loop, jax.tree.map(lambda a: a[order], xs), count=count, **pool)
     slots = jnp.where(jnp.arange(n) < count, order, n)
     return jax.tree.map(lambda z, r: z.at[slots].set(r, mode="drop"), jax.tree.map(jnp.zeros_like, done), done)
 
 
 def plan_batch_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, goal, config: PlannerConfig,
                               movers: jax.Array | None = None, goal_vel: jax.Array | None = None, *,
-                              pool_size: int = 1024, harvest: int | None = None,
+                              pool_size: int = 1024, harvest: int | None = None, harvest_when: int | None = None,
                               active: jax.Array | None = None) -> PlanResult:
     """``vmap(plan_with_collision)`` over a leading batch axis B of every input, with the search and the
     optimiser run through pools of ``pool_size`` lanes (``lane_pool.run_pooled``): a lane whose search or
@@ -430,14 +430,16 @@ def plan_batch_with_collision(term, m: OccupancyMap, start_pos, start_vel, start
     the failed plans' optimisations run.
 
     active (B,) bool or None (all): only these plans are searched and optimised; the others' results are zeros
-    (a closed loop's worlds that need no new plan this tick cost the pools nothing)."""
+    (a closed loop's worlds that need no new plan this tick cost the pools nothing). harvest, harvest_when: as
+    ``lane_pool.run_pooled``'s (they change the time, never the results)."""
     cfg = config
+    pool = dict(pool_size=pool_size, harvest=harvest, harvest_when=harvest_when)
     movers = None if movers is None else jnp.asarray(movers, jnp.float32)
     st = jax.vmap(_start)(m, start_pos, start_vel, start_acc, goal, goal_vel)
     b = st.status.shape[0]
     active = jnp.ones(b, bool) if active is None else jnp.asarray(active, bool)
     searches = jax.vmap(_search)(m, st, movers)
-    path = _run_some(search_loop(cfg.search), searches, active, pool_size, harvest)
+    path = _run_some(search_loop(cfg.search), searches, active, **pool)
     loop = optimizer_loop(term, cfg.optimizer)
 
     def attempt(from_guide: bool, which: jax.Array) -> _Attempt:
@@ -447,7 +449,7 @@ def plan_batch_with_collision(term, m: OccupancyMap, start_pos, start_vel, start
         xs, valid = jax.vmap(inputs)(m, path, st, movers)  # (B, K, ...)
         k = valid.shape[1]
         flat = jax.tree.map(lambda a: a.reshape((b * k, *a.shape[2:])), xs)
-        results = _run_some(loop, flat, jnp.repeat(which, k), pool_size, harvest)
+        results = _run_some(loop, flat, jnp.repeat(which, k), **pool)
         results = jax.tree.map(lambda a: a.reshape((b, k, *a.shape[1:])), results)
         return jax.vmap(lambda m, r, v: _best(m, r, v, cfg))(m, results, valid)
 
@@ -503,7 +505,7 @@ def batch_maps(occupancy, origin, resolution, config: PlannerConfig) -> Occupanc
 
 def plan_batch(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal, config: PlannerConfig = PlannerConfig(),
                movers=None, goal_vel=None, *, pool_size: int = 1024, harvest: int | None = None,
-               active: jax.Array | None = None) -> PlanResult:
+               harvest_when: int | None = None, active: jax.Array | None = None) -> PlanResult:
     """``vmap(plan)`` over a leading batch axis B of every input (occupancy (B, X, Y, Z), origin (B, 3), resolution
     (B,), ...), through lane pools (``plan_batch_with_collision``, which says what ``active`` does): for large
     batches of plans whose lengths differ."""
@@ -511,4 +513,4 @@ def plan_batch(occupancy, origin, resolution, start_pos, start_vel, start_acc, g
     m = batch_maps(occupancy, origin, resolution, cfg)
     start_pos, start_vel, start_acc, goal = (jnp.asarray(a, jnp.float32) for a in (start_pos, start_vel, start_acc, goal))
     return plan_batch_with_collision(pair_term(cfg), m, start_pos, start_vel, start_acc, goal, cfg, movers, goal_vel,
-                                     pool_size=pool_size, harvest=harvest, active=active)
+                                     pool_size=pool_size, harvest=harvest, harvest_when=harvest_when, active=active)

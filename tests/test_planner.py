@@ -125,13 +125,14 @@ def test_plan_batch_equals_vmap_of_its_pool_width(problems, default_batched):
 
 def test_esdf_plan_batch_plans_only_the_active_problems(problems):
     # The ESDF baseline through the pools: the active plans are the vmap's (same width) to the bit, the others
-    # zeros; the active ones are moved to the front lanes and back.
+    # zeros; the active ones are moved to the front lanes and back; harvests wait for two ended lanes.
     n = len(problems.start)
     active = np.arange(n) % 2 == 1
     zero = np.zeros((n, 3), np.float32)
     batched = jax.jit(jax.vmap(_plan_fn(plan_esdf, PlannerConfig())))(*_args(problems))
     pooled = jax.jit(lambda occ, org, res, s, g: plan_esdf_batch(occ, org, res, s, zero, zero, g, PlannerConfig(),
-                                                                pool_size=n, active=active))(*_args(problems))
+                                                                pool_size=n, active=active, harvest_when=2))(
+        *_args(problems))
     assert np.any(np.asarray(batched.status)[active] == OK)
     for a, b in zip(jax.tree.leaves(pooled), jax.tree.leaves(batched)):
         np.testing.assert_array_equal(a[active], b[active])
