@@ -81,8 +81,8 @@ def run_pooled(loop: Loop, xs, *, pool_size: int, count=None, harvest: int | Non
     ``pool_size`` lanes (jit-able). Results past ``count`` (default N; it may be traced) are zeros.
 
     harvest: at most this many ended lanes are finished and refilled per step of the pool (default
-    ``pool_size // 8``): ``finish`` and ``init`` run on that many lanes, in the steps where some lane ended;
-    the other ended lanes wait a step.
+    ``pool_size // 8``): ``finish`` and ``init`` run on that many lanes in each step that harvests; the
+    other ended lanes wait for the next.
     harvest_when: harvest only in the steps where at least this many lanes have ended (or no lane is still
     running; default: a quarter of ``harvest``); ended lanes wait idle until then. Fewer harvests run
     ``finish`` / ``init`` less often at the price of idle lanes (on an H200, 4,096 plans through 1,024 lanes:
