@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
+from omega_jax.bspline_optimizer import OptimizerConfig
 from omega_jax.occupancy_map import make_map
 from omega_jax.planner import PlannerConfig, plan, plan_batch
 from omega_jax.planner_esdf import esdf, plan_esdf
@@ -44,6 +45,8 @@ class Args:
     """lane pools for ``plan_batch`` (pooled throughput beside the vmap's, at each batch size >= 64; none: skip)"""
     harvest_when: tuple[int, ...] = (0,)
     """``plan_batch``'s harvest_when values timed for each pool (same plans; 0: its default, a quarter of the harvest)"""
+    linesearch_steps: int = OptimizerConfig().linesearch_steps
+    """the zoom line search's cap of cost evaluations per L-BFGS iteration (``OptimizerConfig.linesearch_steps``)"""
     retry: bool = True
     """AGR-Planner's second attempt for failed plans (``PlannerConfig.retry_other_init``)"""
     esdf: bool = True
@@ -98,7 +101,8 @@ def _sweep(single, batched, problems, chunk):
 
 
 def main(args: Args):
-    cfg = PlannerConfig(topo_segments=args.topo_segments, retry_other_init=args.retry)
+    cfg = PlannerConfig(topo_segments=args.topo_segments, retry_other_init=args.retry,
+                        solver=OptimizerConfig(linesearch_steps=args.linesearch_steps))
     problems = random_problems(args.seed, max(args.num_problems, max(args.batch_sizes)))
     sweep_set = dataclasses.replace(problems, **{f.name: getattr(problems, f.name)[: args.num_problems] for f in dataclasses.fields(problems)})
     out = {"device": str(jax.devices()[0]), "jax": jax.__version__, "machine": platform.processor() or platform.machine(), "config": repr(cfg)}
