@@ -33,7 +33,7 @@ def test_pooled_runs_equal_separate_runs(pool, harvest, count, when):
     n = jnp.asarray(np.random.default_rng(0).permutation(np.arange(1, 58)), jnp.int32)  # includes n = 1: ends at once
     xs = {"n": n, "w": jnp.linspace(0.5, 1.5, 57, dtype=jnp.float32), "id": jnp.arange(57)}
     pooled = jax.jit(lambda xs, c: lane_pool.run_pooled(loop, xs, pool_size=pool, harvest=harvest, count=c,
-                                                                harvest_when=when))(xs, count)
+                                                        harvest_when=when))(xs, count)
     ref = _reference(loop, xs, count)
     for i, r in enumerate(ref):
         assert int(pooled["steps"][i]) == int(r["steps"]) and int(pooled["id"][i]) == i
