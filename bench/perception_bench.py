@@ -15,6 +15,8 @@ For each network of ``omega_jax.models.MODELS`` on synthetic random inputs of th
   lists, point VFE, semantic branch, geometry branch, BEV U-Net with the head, arg-max) jitted alone on the
   previous parts' outputs, next to the whole eval step; XLA fuses across parts in the whole step, so the parts
   need not add up to it.
+- kernels: the whole eval step at batch 1 traced by the JAX profiler (``kernel_profile``): the device time of
+  each HLO instruction with the Python line that made it, and the time per line (``--top`` rows of each).
 
 Each (network, phase, dtype) runs in a fresh spawned process, so ``peak_bytes_in_use`` of
 ``jax.devices()[0].memory_stats()`` is that measurement's own peak (None on CPU, which keeps no statistics) and
@@ -43,9 +45,9 @@ import numpy as np
 import tyro
 from flax import nnx
 
-from omega_jax import data, models, occmamba, sparse, training
+from omega_jax import data, kernel_profile, models, occmamba, sparse, training
 
-Phase = Literal["infer", "train", "stages"]
+Phase = Literal["infer", "train", "stages", "kernels"]
 DType = Literal["float32", "bfloat16"]
 
 
@@ -71,6 +73,8 @@ class Args:
     remat: bool = False
     """recompute the stages' activations in the backward pass (OccMambaConfig.remat; networks without
     the option are skipped)"""
+    top: int = 25
+    """rows of the kernels phase's tables"""
     seed: int = 0
     json: Path | None = None
 
@@ -163,6 +167,22 @@ def measure_train(args: Args, model: training.Model, params, rest, rng) -> dict:
     return row | {"step_ms": seconds * 1e3, "samples_per_s": args.batch / seconds, "repeats": n}
 
 
+def measure_kernels(args: Args, model: training.Model, params, rest, rng) -> dict:
+    """The eval step at batch 1 (as ``measure_infer``) traced over ``args.repeats`` calls: the ``args.top``
+    most expensive HLO instructions and Python lines, in ms per call."""
+    batch = synthetic_batch(model.config, args.points, 1, rng, labels=False)
+    compiled, row = compiled_with_stats(training.make_eval_step(model), params, rest, batch)
+    call = lambda: jax.block_until_ready(compiled(params, rest, batch))  # noqa: E731
+    seconds, _ = median_seconds(call, args.repeats, args.max_seconds)
+    rows = kernel_profile.profile(call, compiled.as_text(), calls=args.repeats)
+    return row | {
+        "step_ms": seconds * 1e3,
+        "kernels": [dataclasses.asdict(r) for r in rows[: args.top]],
+        "kernels_total_ms": sum(r.ms_per_call for r in rows),
+        "lines_ms": kernel_profile.by_source(rows)[: args.top],
+    }
+
+
 def occmamba_stages(module: occmamba.OccMamba, batch: dict) -> list[tuple[str, object, tuple]]:
     """(name, jitted function, example inputs) of each part of OccMamba's eval forward, in order; the inputs of
     a part are the outputs of those before it, computed here once."""
@@ -225,7 +245,7 @@ def measure(args: Args, job: Job) -> dict:
     """One measurement in this (fresh) process: the row of ``job`` with the process's peak device memory."""
     spec, config = models.get_spec(job.model), net_config(args, job.model, job.dtype)
     model, params, rest = training.build_model(spec, config, args.seed)
-    phase = {"infer": measure_infer, "train": measure_train, "stages": measure_stages}[job.phase]
+    phase = {"infer": measure_infer, "train": measure_train, "stages": measure_stages, "kernels": measure_kernels}[job.phase]
     row = phase(args, model, params, rest, np.random.default_rng(args.seed))
     stats = jax.devices()[0].memory_stats()
     peak = stats.get("peak_bytes_in_use") if stats else None
@@ -251,7 +271,8 @@ def run_isolated(args: Args, job: Job) -> dict:
 
 
 def jobs(args: Args) -> list[Job]:
-    dtypes = {"infer": args.infer_dtypes, "train": args.train_dtypes, "stages": args.infer_dtypes}
+    dtypes = {"infer": args.infer_dtypes, "train": args.train_dtypes, "stages": args.infer_dtypes,
+              "kernels": args.infer_dtypes}  # fmt: skip
     return [Job(m, p, d) for m in args.models for p in args.phases for d in dtypes[p]]
 
 
@@ -311,6 +332,18 @@ def stages_table(rows: list[dict]) -> list[str]:
     return lines
 
 
+def kernels_tables(args: Args, rows: list[dict]) -> list[str]:
+    """Markdown lines of the kernels phase: per measured (network, dtype) its top instructions and lines."""
+    lines = []
+    for r in (r for r in rows if "kernels" in r):
+        kernels = [kernel_profile.KernelRow(**k) for k in r["kernels"]]
+        lines += ["", f"{r['model']} eval step, {column_name('infer', r['dtype'])}: kernels "
+                  f"{r['kernels_total_ms']:.2f} ms per call, step {r.get('step_ms', float('nan')):.2f} ms"]  # fmt: skip
+        lines += kernel_profile.table(kernels, args.top)[:-2]
+        lines += ["", "| ms / call | line |", "|---|---|"] + [f"| {ms:.3f} | {where} |" for where, ms in r["lines_ms"]]
+    return lines
+
+
 def main(args: Args) -> dict:
     rows = []
     for job in jobs(args):
@@ -322,7 +355,7 @@ def main(args: Args) -> dict:
         f"{time.strftime('%Y-%m-%d')}, preset {args.preset}, grid {args.grid}, {args.points} points, "
         f"train batch {args.batch}, inference batch 1{', remat' if args.remat else ''}"
     )
-    print("\n".join([header, *table(args, rows), *stages_table(rows)]))
+    print("\n".join([header, *table(args, rows), *stages_table(rows), *kernels_tables(args, rows)]))
     result = {"header": header, "args": json.loads(json.dumps(dataclasses.asdict(args), default=str)), "rows": rows}
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=1))

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
+from omega_jax import kernel_profile
 from omega_jax.bspline_optimizer import OptimizerConfig
 from omega_jax.occupancy_map import make_map
 from omega_jax.planner import PlannerConfig, plan, plan_batch
@@ -50,6 +51,9 @@ class Args:
     retry: bool = True
     """AGR-Planner's second attempt for failed plans (``PlannerConfig.retry_other_init``)"""
     esdf: bool = True
+    kernels: int = 0
+    """trace each pooled call once with the JAX profiler and print its this many costliest HLO instructions and
+    Python lines (``omega_jax.kernel_profile``; 0: no trace)"""
     output: str = ""
     """optional JSON file for the figures"""
 
@@ -122,10 +126,18 @@ def main(args: Args):
         out["throughput"][b] = {"seconds": t, "plans_per_s": b / t}
         _progress(f"vmap at batch {b}", f"{b / t:.1f} plans/s")
         for p, w in itertools.product(args.pool_sizes if b >= 64 else (), args.harvest_when):
+            inputs = _batch(problems, np.arange(b))
             pooled = jax.jit(_planner(functools.partial(plan_batch, pool_size=p, harvest_when=w or None), cfg))
-            t = _median_time(pooled, *_batch(problems, np.arange(b)), repeats=args.repeats)
-            status_p = np.asarray(pooled(*_batch(problems, np.arange(b))).status)
+            pooled = pooled.lower(*inputs).compile()
+            t = _median_time(pooled, *inputs, repeats=args.repeats)
+            status_p = np.asarray(pooled(*inputs).status)
             name = f"pool_{p}" + (f"_when_{w}" if w else "")
+            if args.kernels:
+                rows = kernel_profile.profile(lambda: jax.block_until_ready(pooled(*inputs)), pooled.as_text(), calls=1)
+                lines = [f"| {ms:.2f} | {where} |" for where, ms in kernel_profile.by_source(rows)[: args.kernels]]
+                print("\n".join([f"# {name} at batch {b}: kernels", *kernel_profile.table(rows, args.kernels),
+                                 "", "| ms | line |", "|---|---|", *lines]), file=sys.stderr, flush=True)  # fmt: skip
+                out[f"kernels_{name}_{b}"] = [dataclasses.asdict(r) for r in rows[: args.kernels]]
             out["throughput"][b][name] = {"seconds": t, "plans_per_s": b / t, "success_rate": float(np.mean(status_p == 0))}
             _progress(f"{name} at batch {b}", f"{b / t:.1f} plans/s, success {np.mean(status_p == 0):.3f}")
     if args.esdf:

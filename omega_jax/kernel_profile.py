@@ -1,0 +1,183 @@
+"""Where a compiled JAX function's device time goes: its kernels, timed by the JAX profiler, named by their
+HLO instruction and the Python line that made it.
+
+    from omega_jax import kernel_profile
+
+    compiled = jax.jit(f).lower(*args).compile()
+    rows = kernel_profile.profile(lambda: compiled(*args), compiled.as_text(), calls=5)
+    print("\\n".join(kernel_profile.table(rows, top=25)))
+
+A GPU trace holds one event per kernel launch on the device's streams; a CPU trace one event per XLA thunk on
+the runtime's threads. Both carry the HLO instruction (``hlo_op``); the compiled HLO text maps an instruction to
+its ``op_name`` and ``source_file:source_line`` metadata. Times are summed per instruction and divided by the
+number of calls traced, so a row is milliseconds per call. Parallel CPU threads add up, so on a CPU the rows can
+exceed the wall time.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import re
+import tempfile
+import warnings
+from pathlib import Path
+
+import jax
+
+__all__ = ["KernelRow", "by_source", "hlo_sources", "profile", "table"]
+
+_INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{([^}]*)\}")
+_FIELD = re.compile(r'(\w+)=("(?:[^"\\]|\\.)*"|\S+)')
+_TABLES = ("FileNames", "FunctionNames", "FileLocations", "StackFrames")
+_LIBRARIES = ("site-packages", "dist-packages")
+
+
+@dataclasses.dataclass(frozen=True)
+class KernelRow:
+    """One HLO instruction's kernels: ms per traced call, launches per call, kernel name(s), JAX's op_name and
+    the Python file:line that made it ("" where the HLO has no such metadata)."""
+
+    hlo_op: str
+    ms_per_call: float
+    launches_per_call: float
+    kernels: str
+    op_name: str
+    where: str
+
+
+def _stack_tables(lines: list[str]) -> dict[str, dict[int, str]]:
+    """The HLO text's stack-frame tables (FileNames, FunctionNames, FileLocations, StackFrames): id -> entry."""
+    tables, current = {}, None
+    for line in lines:
+        if line.strip() in _TABLES:
+            current = tables.setdefault(line.strip(), {})
+        elif current is not None and line.strip():
+            key, _, value = line.strip().partition(" ")
+            if key.isdigit():
+                current[int(key)] = value
+            else:
+                current = None
+        else:
+            current = None
+    return tables
+
+
+def _frame_location(tables: dict[str, dict[int, str]], frame: int) -> str:
+    """"file:line (function)" of the innermost frame of stack ``frame`` outside installed libraries (jax, flax,
+    ...: files under site-packages or dist-packages), else of the innermost frame; "" when unknown."""
+    frames = tables.get("StackFrames", {})
+    chain, seen = [], set()
+    while frame in frames and frame not in seen:
+        seen.add(frame)
+        fields = dict(_FIELD.findall(frames[frame].strip("{}")))
+        location = tables.get("FileLocations", {}).get(int(fields.get("file_location_id", -1)), "")
+        location = dict(_FIELD.findall(location.strip("{}")))
+        file = tables.get("FileNames", {}).get(int(location.get("file_name_id", -1)), "").strip('"')
+        function = tables.get("FunctionNames", {}).get(int(location.get("function_name_id", -1)), "").strip('"')
+        chain.append((file, location.get("line", "?"), function))
+        # the tables write a frame's parent as its id + 1 (0: none), as a module's outermost frame shows
+        frame = int(fields.get("parent_frame_id", 0)) - 1
+    ours = [c for c in chain if c[0] and not any(lib in c[0] for lib in _LIBRARIES)]
+    file, line, function = (ours or chain or [("", "", "")])[0]
+    return f"{Path(file).name}:{line} ({function})" if file else ""
+
+
+def hlo_sources(hlo_text: str) -> dict[str, tuple[str, str]]:
+    """Instruction name -> (op_name, "file:line (function)") from a compiled HLO module's text (instructions
+    without metadata are left out). The op_name is JAX's name stack and primitive, e.g.
+    ``jit(step)/semantic/gather``; the line is the innermost caller outside installed libraries, read from the
+    module's stack-frame tables (or a ``source_file``/``source_line`` pair where XLA writes those instead)."""
+    lines = hlo_text.splitlines()
+    tables, out = _stack_tables(lines), {}
+    for line in lines:
+        match = _INSTRUCTION.match(line)
+        if not match:
+            continue
+        fields = {k: v.strip('"') for k, v in _FIELD.findall(match.group(2))}
+        if "source_file" in fields:
+            where = f"{Path(fields['source_file']).name}:{fields.get('source_line', '?')}"
+        else:
+            where = _frame_location(tables, int(fields.get("stack_frame_id", -1)))
+        out[match.group(1)] = (fields.get("op_name", ""), where)
+    return out
+
+
+def _events(profile: jax.profiler.ProfileData):
+    """(hlo_op, kernel name, self time ns) of each device kernel (GPU streams) or XLA thunk (CPU threads). A CPU
+    thunk that runs others (a while loop runs its body's) counts only the time outside them."""
+    for plane in profile.planes:
+        on_device = plane.name.startswith("/device:")
+        if not (on_device or plane.name == "/host:CPU"):
+            continue
+        for line in plane.lines:
+            if on_device and not line.name.startswith("Stream"):
+                continue  # derived lines (XLA Ops, XLA Modules, ...) would count the same time again
+            events = []
+            for event in line.events:
+                stats = dict(event.stats)
+                if "hlo_op" in stats and not event.name.startswith("end:"):
+                    events.append([event.start_ns, event.end_ns, str(stats["hlo_op"]), event.name, event.duration_ns])
+            events.sort(key=lambda e: (e[0], -e[1]))
+            open_ = []  # the events enclosing the current one, innermost last
+            for event in events:
+                while open_ and open_[-1][1] <= event[0]:
+                    open_.pop()
+                if open_ and event[1] <= open_[-1][1]:
+                    open_[-1][4] -= event[4]
+                open_.append(event)
+            yield from ((op, name, ns) for _, _, op, name, ns in events)
+
+
+def profile(call, hlo_text: str, calls: int = 5) -> list[KernelRow]:
+    """Trace ``calls`` calls of ``call()`` (which must block until its results are ready; warm it up first)
+    and return one row per HLO instruction, the most time first. Raises when the trace holds no kernel."""
+    if calls < 1:
+        raise ValueError(f"calls must be >= 1, got {calls}")
+    with tempfile.TemporaryDirectory() as directory:
+        with jax.profiler.trace(directory):
+            for _ in range(calls):
+                call()
+        files = sorted(Path(directory).rglob("*.xplane.pb"))
+        if not files:
+            raise RuntimeError(f"the profiler wrote no .xplane.pb under {directory}")
+        data = jax.profiler.ProfileData.from_file(str(files[-1]))
+    time_ns, launches, names = collections.Counter(), collections.Counter(), collections.defaultdict(set)
+    with warnings.catch_warnings():  # jaxlib's event stats type warns of a missing __module__ when read
+        warnings.simplefilter("ignore", DeprecationWarning)
+        events = list(_events(data))
+    for op, name, ns in events:
+        time_ns[op] += ns
+        launches[op] += 1
+        names[op].add(name)
+    if not time_ns:
+        found = [(p.name, [line.name for line in p.lines][:6]) for p in data.planes]
+        raise RuntimeError(f"no kernel events with an hlo_op in the trace; planes and lines: {found}")
+    sources = hlo_sources(hlo_text)
+    return [
+        KernelRow(op, ns / calls / 1e6, launches[op] / calls, ", ".join(sorted(names[op]))[:80],
+                  *sources.get(op, ("", "")))
+        for op, ns in time_ns.most_common()
+    ]  # fmt: skip
+
+
+def by_source(rows: list[KernelRow]) -> list[tuple[str, float]]:
+    """(file:line, ms per call) summed over the instructions each Python line made, the most time first;
+    instructions without metadata count under "?"."""
+    total = collections.Counter()
+    for r in rows:
+        total[r.where or "?"] += r.ms_per_call
+    return total.most_common()
+
+
+def table(rows: list[KernelRow], top: int = 25) -> list[str]:
+    """Markdown lines: the ``top`` rows and the rest summed, with each row's share of the total."""
+    total = sum(r.ms_per_call for r in rows) or 1.0
+    lines = ["| ms / call | share | launches | HLO instruction | kernel | op_name | line |", "|---" * 7 + "|"]
+    for r in rows[:top]:
+        lines.append(f"| {r.ms_per_call:.3f} | {100 * r.ms_per_call / total:.1f} % | {r.launches_per_call:g} | "
+                     f"{r.hlo_op} | {r.kernels} | {r.op_name[-70:]} | {r.where} |")  # fmt: skip
+    rest = sum(r.ms_per_call for r in rows[top:])
+    lines.append(f"| {rest:.3f} | {100 * rest / total:.1f} % | | {max(len(rows) - top, 0)} others | | | |")
+    lines.append(f"| {total:.3f} | 100 % | | all kernels | | | |")
+    return lines
