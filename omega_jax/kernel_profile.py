@@ -25,7 +25,7 @@ from pathlib import Path
 
 import jax
 
-__all__ = ["KernelRow", "by_source", "hlo_sources", "profile", "table"]
+__all__ = ["KernelRow", "aggregate", "by_source", "hlo_sources", "profile", "table"]
 
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{([^}]*)\}")
 _FIELD = re.compile(r'(\w+)=("(?:[^"\\]|\\.)*"|\S+)')
@@ -142,18 +142,32 @@ def profile(call, hlo_text: str, calls: int = 5) -> list[KernelRow]:
         if not files:
             raise RuntimeError(f"the profiler wrote no .xplane.pb under {directory}")
         data = jax.profiler.ProfileData.from_file(str(files[-1]))
-    time_ns, launches, names = collections.Counter(), collections.Counter(), collections.defaultdict(set)
     with warnings.catch_warnings():  # jaxlib's event stats type warns of a missing __module__ when read
         warnings.simplefilter("ignore", DeprecationWarning)
         events = list(_events(data))
+    if not events:
+        found = [(p.name, [line.name for line in p.lines][:6]) for p in data.planes]
+        raise RuntimeError(f"no kernel events with an hlo_op in the trace; planes and lines: {found}")
+    return aggregate(events, hlo_sources(hlo_text), calls)
+
+
+def _plain(name: str) -> str:
+    return re.sub(r"[.\-]", "_", name)
+
+
+def aggregate(events, sources: dict[str, tuple[str, str]], calls: int) -> list[KernelRow]:
+    """Rows from (hlo_op, kernel name, ns) events of ``calls`` calls, the most time first. XLA on a GPU runs
+    runs of kernels as one command buffer (a CUDA graph), whose events all carry the buffer's name as hlo_op;
+    such a kernel is counted under the instruction its name comes from (``gemm_fusion_dot_155`` from
+    ``gemm_fusion_dot.155``), where one matches, else under the buffer."""
+    by_plain = {_plain(op): op for op in sources}
+    time_ns, launches, names = collections.Counter(), collections.Counter(), collections.defaultdict(set)
     for op, name, ns in events:
+        if op.startswith("command_buffer"):
+            op = by_plain.get(_plain(name), op)
         time_ns[op] += ns
         launches[op] += 1
         names[op].add(name)
-    if not time_ns:
-        found = [(p.name, [line.name for line in p.lines][:6]) for p in data.planes]
-        raise RuntimeError(f"no kernel events with an hlo_op in the trace; planes and lines: {found}")
-    sources = hlo_sources(hlo_text)
     return [
         KernelRow(op, ns / calls / 1e6, launches[op] / calls, ", ".join(sorted(names[op]))[:80],
                   *sources.get(op, ("", "")))

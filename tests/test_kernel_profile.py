@@ -71,3 +71,16 @@ def test_a_line_inside_a_library_is_named_by_its_innermost_caller_outside():
     sources = kernel_profile.hlo_sources(text)
     squares = [where for op_name, where in sources.values() if op_name.endswith(("/integer_pow", "/square"))]
     assert squares and all(where.startswith("test_kernel_profile.py:") and "(loss_of)" in where for where in squares)
+
+
+def test_aggregate_counts_a_command_buffer_kernel_under_its_instruction():
+    sources = {"gemm_fusion_dot.155": ("jit(f)/dot_general", "m.py:3 (f)"), "copy.2": ("", "")}
+    events = [
+        ("command_buffer_7", "gemm_fusion_dot_155", 3000), ("command_buffer_7", "gemm_fusion_dot_155", 1000),
+        ("command_buffer_7", "Memset 3", 500), ("copy.2", "MemcpyD2D", 200),
+    ]  # fmt: skip
+    rows = {r.hlo_op: r for r in kernel_profile.aggregate(events, sources, calls=2)}
+    assert rows["gemm_fusion_dot.155"].ms_per_call == pytest.approx(2000e-6)
+    assert rows["gemm_fusion_dot.155"].launches_per_call == 1 and rows["gemm_fusion_dot.155"].where == "m.py:3 (f)"
+    assert rows["command_buffer_7"].ms_per_call == pytest.approx(250e-6) and rows["command_buffer_7"].kernels == "Memset 3"
+    assert rows["copy.2"].launches_per_call == 0.5
