@@ -75,6 +75,8 @@ class Args:
     the option are skipped)"""
     top: int = 25
     """rows of the kernels phase's tables"""
+    hlo_dir: Path | None = None
+    """kernels phase: also write each profiled step's compiled HLO text here ({model}_{dtype}.hlo.txt)"""
     seed: int = 0
     json: Path | None = None
 
@@ -175,6 +177,10 @@ def measure_kernels(args: Args, model: training.Model, params, rest, rng) -> dic
     call = lambda: jax.block_until_ready(compiled(params, rest, batch))  # noqa: E731
     seconds, _ = median_seconds(call, args.repeats, args.max_seconds)
     rows = kernel_profile.profile(call, compiled.as_text(), calls=args.repeats)
+    if args.hlo_dir is not None:
+        args.hlo_dir.mkdir(parents=True, exist_ok=True)
+        dtype = getattr(model.config, "compute_dtype", "float32")
+        (args.hlo_dir / f"{model.spec.name}_{dtype}.hlo.txt").write_text(compiled.as_text())
     return row | {
         "step_ms": seconds * 1e3,
         "kernels": [dataclasses.asdict(r) for r in rows[: args.top]],

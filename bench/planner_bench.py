@@ -48,6 +48,8 @@ class Args:
     """``plan_batch``'s harvest_when values timed for each pool (same plans; 0: its default, a quarter of the harvest)"""
     linesearch_steps: int = OptimizerConfig().linesearch_steps
     """the zoom line search's cap of cost evaluations per L-BFGS iteration (``OptimizerConfig.linesearch_steps``)"""
+    vmap: bool = True
+    """time the plain vmap at each batch size (off: the pools only)"""
     retry: bool = True
     """AGR-Planner's second attempt for failed plans (``PlannerConfig.retry_other_init``)"""
     esdf: bool = True
@@ -122,9 +124,11 @@ def main(args: Args):
     _progress("single plan", f"{out['single_ms']:.2f} ms median")
     out["throughput"] = {}
     for b in args.batch_sizes:
-        t = _median_time(batched, *_batch(problems, np.arange(b)), repeats=args.repeats)
-        out["throughput"][b] = {"seconds": t, "plans_per_s": b / t}
-        _progress(f"vmap at batch {b}", f"{b / t:.1f} plans/s")
+        out["throughput"][b] = {}
+        if args.vmap:
+            t = _median_time(batched, *_batch(problems, np.arange(b)), repeats=args.repeats)
+            out["throughput"][b] = {"seconds": t, "plans_per_s": b / t}
+            _progress(f"vmap at batch {b}", f"{b / t:.1f} plans/s")
         for p, w in itertools.product(args.pool_sizes if b >= 64 else (), args.harvest_when):
             inputs = _batch(problems, np.arange(b))
             pooled = jax.jit(_planner(functools.partial(plan_batch, pool_size=p, harvest_when=w or None), cfg))
