@@ -131,18 +131,24 @@ def scatter_max(values: jax.Array, rows: jax.Array, num_rows: int) -> jax.Array:
     """(B, num_rows, C): per row the maximum of values (B, N, C) with rows int (B, N); empty rows 0.
 
     Elements whose row is outside [0, num_rows) are dropped. The gradient goes to each (row, channel)'s winner,
-    the lowest-indexed element among ties.
+    the lowest-indexed element among ties. Compared in float32 (exact: the maximum is one of the values), as
+    a GPU's bfloat16 scatter is a slow compare-and-swap loop; the result has values' dtype.
     """
-    return jax.vmap(lambda v, r: _segment_max(v, r, num_rows))(values, rows)
+    wide = values.astype(jnp.promote_types(values.dtype, jnp.float32))
+    return jax.vmap(lambda v, r: _segment_max(v, r, num_rows))(wide, rows).astype(values.dtype)
 
 
 def scatter_mean(values: jax.Array, rows: jax.Array, num_rows: int) -> jax.Array:
-    """(B, num_rows, C): per row the mean of values (B, N, C) with rows int (B, N); empty rows 0."""
+    """(B, num_rows, C): per row the mean of values (B, N, C) with rows int (B, N); empty rows 0.
+
+    Sums and counts in float32 whatever values' dtype: a bfloat16 count is exact only up to 256, and a GPU's
+    bfloat16 scatter-add took 14 ms of OccMamba's 28 ms bf16 step (H200). The mean has values' dtype."""
+    wide = jnp.promote_types(values.dtype, jnp.float32)
 
     def one(v, r):
-        total = jax.ops.segment_sum(v, r, num_segments=num_rows)
-        count = jax.ops.segment_sum(jnp.ones(r.shape, v.dtype), r, num_segments=num_rows)
-        return total / jnp.maximum(count, 1)[:, None]
+        total = jax.ops.segment_sum(v.astype(wide), r, num_segments=num_rows)
+        count = jax.ops.segment_sum(jnp.ones(r.shape, wide), r, num_segments=num_rows)
+        return (total / jnp.maximum(count, 1)[:, None]).astype(v.dtype)
 
     return jax.vmap(one)(values, rows)
 
@@ -163,6 +169,15 @@ def group_mean(features: jax.Array, voxels: VoxelList, factor: int) -> jax.Array
     return gather_rows(scatter_mean(features, groups, cells), groups)
 
 
+def _search_sorted(keys: jax.Array, queries: jax.Array) -> jax.Array:
+    """``jnp.searchsorted(keys, queries)``, unrolled off the CPU: the default method is a while loop, which on a
+    GPU launches kernels and copies its carry at each of its ~log2(len(keys)) steps (unrolled: ~0.8 ms less
+    kernel time in OccMamba's 14 ms inference, H200); a CPU runs the unrolled one up to 2x slower."""
+    return jax.lax.platform_dependent(
+        keys, queries, cpu=jnp.searchsorted, default=lambda k, q: jnp.searchsorted(k, q, method="scan_unrolled")
+    )
+
+
 def neighbour_rows(voxels: VoxelList, kernel: int = 3) -> jax.Array:
     """int32 (B, cap, kernel^3): the row of each voxel's neighbour at every kernel offset, cap where inactive.
 
@@ -178,7 +193,7 @@ def neighbour_rows(voxels: VoxelList, kernel: int = 3) -> jax.Array:
         nb = coords[:, None, :] + offsets[None, :, :]  # (cap, K, 3)
         inside = mask[:, None] & jnp.all((nb >= 0) & (nb < jnp.asarray(voxels.grid)), axis=-1)
         nb_keys = linear_key(nb, voxels.grid)
-        pos = jnp.clip(jnp.searchsorted(keys, nb_keys), 0, capacity - 1)
+        pos = jnp.clip(_search_sorted(keys, nb_keys), 0, capacity - 1)
         found = inside & (keys[pos] == nb_keys)
         return jnp.where(found, pos, capacity).astype(jnp.int32)
 

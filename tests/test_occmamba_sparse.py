@@ -64,6 +64,21 @@ def test_scatter_max_and_mean_match_numpy(cloud):
                 np.testing.assert_array_equal(vmean[b, r], 0.0)
 
 
+def test_bfloat16_scatters_keep_their_dtype_and_count_beyond_256():
+    """A row of 1,000 bfloat16 elements: the mean within bfloat16 rounding of the float64 mean (a bfloat16
+    count stops at 256 and a bfloat16 sum drifts), the maximum exact."""
+    rng = np.random.default_rng(1)
+    values = jnp.asarray(rng.uniform(1.0, 3.0, (1, 1000, 2)), jnp.bfloat16)
+    rows = jnp.asarray(np.repeat([[0, 1]], 500, axis=0).T.reshape(1, 1000), jnp.int32)
+    mean, vmax = sparse.scatter_mean(values, rows, 3), sparse.scatter_max(values, rows, 3)
+    assert mean.dtype == vmax.dtype == jnp.bfloat16
+    exact = np.asarray(values, np.float64)
+    for r, members in enumerate((exact[0, :500], exact[0, 500:])):
+        np.testing.assert_allclose(np.asarray(mean[0, r], np.float64), members.mean(0), rtol=2**-8)
+        np.testing.assert_array_equal(np.asarray(vmax[0, r], np.float64), members.max(0))
+    np.testing.assert_array_equal(np.asarray(mean[0, 2], np.float64), 0.0)
+
+
 def _autodiff_scatter_max(values, rows, num_rows):
     """JAX's own segment_max gradient (ties share it equally), empty rows 0: the reference."""
     out = jax.vmap(lambda v, r: jax.ops.segment_max(v, r, num_segments=num_rows))(values, rows)
