@@ -185,6 +185,8 @@ def measure_kernels(args: Args, model: training.Model, params, rest, rng) -> dic
         "step_ms": seconds * 1e3,
         "kernels": [dataclasses.asdict(r) for r in rows[: args.top]],
         "kernels_total_ms": sum(r.ms_per_call for r in rows),
+        "idle_total_ms": sum(r.idle_ms_per_call for r in rows),
+        "idle_kernels": [dataclasses.asdict(r) for r in sorted(rows, key=lambda r: -r.idle_ms_per_call)[: args.top]],
         "lines_ms": kernel_profile.by_source(rows)[: args.top],
     }
 
@@ -344,8 +346,11 @@ def kernels_tables(args: Args, rows: list[dict]) -> list[str]:
     for r in (r for r in rows if "kernels" in r):
         kernels = [kernel_profile.KernelRow(**k) for k in r["kernels"]]
         lines += ["", f"{r['model']} eval step, {column_name('infer', r['dtype'])}: kernels "
-                  f"{r['kernels_total_ms']:.2f} ms per call, step {r.get('step_ms', float('nan')):.2f} ms"]  # fmt: skip
+                  f"{r['kernels_total_ms']:.2f} ms per call, stream idle {r['idle_total_ms']:.2f} ms, "
+                  f"step {r['step_ms']:.2f} ms"]  # fmt: skip
         lines += kernel_profile.table(kernels, args.top)[:-2]
+        lines += ["", "The same, the longest idle before first:"]
+        lines += kernel_profile.table([kernel_profile.KernelRow(**k) for k in r["idle_kernels"]], args.top)[:-2]
         lines += ["", "| ms / call | line |", "|---|---|"] + [f"| {ms:.3f} | {where} |" for where, ms in r["lines_ms"]]
     return lines
 

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import jax
 
-__all__ = ["KernelRow", "aggregate", "by_source", "hlo_sources", "profile", "table"]
+__all__ = ["KernelRow", "aggregate", "by_source", "hlo_sources", "line_times", "profile", "table"]
 
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{([^}]*)\}")
 _FIELD = re.compile(r'(\w+)=("(?:[^"\\]|\\.)*"|\S+)')
@@ -35,11 +35,13 @@ _LIBRARIES = ("site-packages", "dist-packages")
 
 @dataclasses.dataclass(frozen=True)
 class KernelRow:
-    """One HLO instruction's kernels: ms per traced call, launches per call, kernel name(s), JAX's op_name and
-    the Python file:line that made it ("" where the HLO has no such metadata)."""
+    """One HLO instruction's kernels: ms per traced call, the stream's idle ms just before them (``line_times``),
+    launches per call, kernel name(s), JAX's op_name and the Python file:line that made it ("" where the HLO
+    has no such metadata)."""
 
     hlo_op: str
     ms_per_call: float
+    idle_ms_per_call: float
     launches_per_call: float
     kernels: str
     op_name: str
@@ -103,9 +105,31 @@ def hlo_sources(hlo_text: str) -> dict[str, tuple[str, str]]:
     return out
 
 
+def line_times(events: list[tuple[int, int, str, str]], on_device: bool) -> list[tuple[str, str, int, int]]:
+    """(hlo_op, kernel name, self ns, idle ns) of one trace line's (start ns, end ns, hlo_op, name) events.
+
+    A CPU thread's thunk that runs others (a while loop runs its body's) counts only its time outside them. On a
+    device stream, idle is the time the stream had nothing to run just before the kernel (since the end of the
+    kernels before it; 0 for the line's first): launch latency, the host's work, waits for the host.
+    """
+    events = sorted(([s, e, op, name, e - s] for s, e, op, name in events), key=lambda e: (e[0], -e[1]))
+    out, open_, busy_until = [], [], None  # open_: the thunks enclosing the current one, innermost last
+    for event in events:
+        start, end, op, name, _ = event
+        idle = 0 if busy_until is None or not on_device else max(start - busy_until, 0)
+        busy_until = end if busy_until is None else max(busy_until, end)
+        if not on_device:
+            while open_ and open_[-1][1] <= start:
+                open_.pop()
+            if open_ and end <= open_[-1][1]:
+                open_[-1][4] -= end - start
+            open_.append(event)
+        out.append(idle)
+    return [(op, name, ns, idle) for (_, _, op, name, ns), idle in zip(events, out)]
+
+
 def _events(profile: jax.profiler.ProfileData):
-    """(hlo_op, kernel name, self time ns) of each device kernel (GPU streams) or XLA thunk (CPU threads). A CPU
-    thunk that runs others (a while loop runs its body's) counts only the time outside them."""
+    """``line_times`` of each device stream (GPU) or runtime thread (CPU) of a trace, all lines together."""
     for plane in profile.planes:
         on_device = plane.name.startswith("/device:")
         if not (on_device or plane.name == "/host:CPU"):
@@ -117,16 +141,8 @@ def _events(profile: jax.profiler.ProfileData):
             for event in line.events:
                 stats = dict(event.stats)
                 if "hlo_op" in stats and not event.name.startswith("end:"):
-                    events.append([event.start_ns, event.end_ns, str(stats["hlo_op"]), event.name, event.duration_ns])
-            events.sort(key=lambda e: (e[0], -e[1]))
-            open_ = []  # the events enclosing the current one, innermost last
-            for event in events:
-                while open_ and open_[-1][1] <= event[0]:
-                    open_.pop()
-                if open_ and event[1] <= open_[-1][1]:
-                    open_[-1][4] -= event[4]
-                open_.append(event)
-            yield from ((op, name, ns) for _, _, op, name, ns in events)
+                    events.append((event.start_ns, event.end_ns, str(stats["hlo_op"]), event.name))
+            yield from line_times(events, on_device)
 
 
 def profile(call, hlo_text: str, calls: int = 5) -> list[KernelRow]:
@@ -156,21 +172,23 @@ def _plain(name: str) -> str:
 
 
 def aggregate(events, sources: dict[str, tuple[str, str]], calls: int) -> list[KernelRow]:
-    """Rows from (hlo_op, kernel name, ns) events of ``calls`` calls, the most time first. XLA on a GPU runs
+    """Rows from (hlo_op, kernel name, ns, idle ns) events of ``calls`` calls, the most time first. XLA on a GPU runs
     runs of kernels as one command buffer (a CUDA graph), whose events all carry the buffer's name as hlo_op;
     such a kernel is counted under the instruction its name comes from (``gemm_fusion_dot_155`` from
     ``gemm_fusion_dot.155``), where one matches, else under the buffer."""
     by_plain = {_plain(op): op for op in sources}
-    time_ns, launches, names = collections.Counter(), collections.Counter(), collections.defaultdict(set)
-    for op, name, ns in events:
+    time_ns, idle_ns, launches = collections.Counter(), collections.Counter(), collections.Counter()
+    names = collections.defaultdict(set)
+    for op, name, ns, idle in events:
         if op.startswith("command_buffer"):
             op = by_plain.get(_plain(name), op)
         time_ns[op] += ns
+        idle_ns[op] += idle
         launches[op] += 1
         names[op].add(name)
     return [
-        KernelRow(op, ns / calls / 1e6, launches[op] / calls, ", ".join(sorted(names[op]))[:80],
-                  *sources.get(op, ("", "")))
+        KernelRow(op, ns / calls / 1e6, idle_ns[op] / calls / 1e6, launches[op] / calls,
+                  ", ".join(sorted(names[op]))[:80], *sources.get(op, ("", "")))
         for op, ns in time_ns.most_common()
     ]  # fmt: skip
 
@@ -185,13 +203,14 @@ def by_source(rows: list[KernelRow]) -> list[tuple[str, float]]:
 
 
 def table(rows: list[KernelRow], top: int = 25) -> list[str]:
-    """Markdown lines: the ``top`` rows and the rest summed, with each row's share of the total."""
+    """Markdown lines: the ``top`` rows and the rest summed, with each row's share of the kernel time."""
     total = sum(r.ms_per_call for r in rows) or 1.0
-    lines = ["| ms / call | share | launches | HLO instruction | kernel | op_name | line |", "|---" * 7 + "|"]
+    lines = ["| ms / call | share | idle ms before | launches | HLO instruction | kernel | op_name | line |",
+             "|---" * 8 + "|"]  # fmt: skip
     for r in rows[:top]:
-        lines.append(f"| {r.ms_per_call:.3f} | {100 * r.ms_per_call / total:.1f} % | {r.launches_per_call:g} | "
-                     f"{r.hlo_op} | {r.kernels} | {r.op_name[-70:]} | {r.where} |")  # fmt: skip
-    rest = sum(r.ms_per_call for r in rows[top:])
-    lines.append(f"| {rest:.3f} | {100 * rest / total:.1f} % | | {max(len(rows) - top, 0)} others | | | |")
-    lines.append(f"| {total:.3f} | 100 % | | all kernels | | | |")
+        lines.append(f"| {r.ms_per_call:.3f} | {100 * r.ms_per_call / total:.1f} % | {r.idle_ms_per_call:.3f} | "
+                     f"{r.launches_per_call:g} | {r.hlo_op} | {r.kernels} | {r.op_name[-70:]} | {r.where} |")  # fmt: skip
+    rest, rest_idle = (sum(getattr(r, k) for r in rows[top:]) for k in ("ms_per_call", "idle_ms_per_call"))
+    lines.append(f"| {rest:.3f} | {100 * rest / total:.1f} % | {rest_idle:.3f} | | {max(len(rows) - top, 0)} others | | | |")
+    lines.append(f"| {total:.3f} | 100 % | {sum(r.idle_ms_per_call for r in rows):.3f} | | all kernels | | | |")
     return lines

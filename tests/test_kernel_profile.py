@@ -76,11 +76,21 @@ def test_a_line_inside_a_library_is_named_by_its_innermost_caller_outside():
 def test_aggregate_counts_a_command_buffer_kernel_under_its_instruction():
     sources = {"gemm_fusion_dot.155": ("jit(f)/dot_general", "m.py:3 (f)"), "copy.2": ("", "")}
     events = [
-        ("command_buffer_7", "gemm_fusion_dot_155", 3000), ("command_buffer_7", "gemm_fusion_dot_155", 1000),
-        ("command_buffer_7", "Memset 3", 500), ("copy.2", "MemcpyD2D", 200),
+        ("command_buffer_7", "gemm_fusion_dot_155", 3000, 10), ("command_buffer_7", "gemm_fusion_dot_155", 1000, 30),
+        ("command_buffer_7", "Memset 3", 500, 0), ("copy.2", "MemcpyD2D", 200, 0),
     ]  # fmt: skip
     rows = {r.hlo_op: r for r in kernel_profile.aggregate(events, sources, calls=2)}
     assert rows["gemm_fusion_dot.155"].ms_per_call == pytest.approx(2000e-6)
+    assert rows["gemm_fusion_dot.155"].idle_ms_per_call == pytest.approx(20e-6)
     assert rows["gemm_fusion_dot.155"].launches_per_call == 1 and rows["gemm_fusion_dot.155"].where == "m.py:3 (f)"
     assert rows["command_buffer_7"].ms_per_call == pytest.approx(250e-6) and rows["command_buffer_7"].kernels == "Memset 3"
     assert rows["copy.2"].launches_per_call == 0.5
+
+
+def test_line_times_nest_cpu_thunks_and_find_a_streams_idle_gaps():
+    # a while loop (0-100) running two body thunks; on a device stream the same intervals overlap nothing
+    events = [(0, 100, "while", "w"), (10, 40, "body", "b"), (50, 90, "body", "b"), (130, 150, "next", "n")]
+    cpu = kernel_profile.line_times(events, on_device=False)
+    assert cpu == [("while", "w", 30, 0), ("body", "b", 30, 0), ("body", "b", 40, 0), ("next", "n", 20, 0)]
+    stream = [(0, 10, "a", "a"), (25, 30, "b", "b"), (28, 40, "c", "c"), (70, 80, "d", "d")]
+    assert [idle for *_, idle in kernel_profile.line_times(stream[::-1], on_device=True)] == [0, 15, 0, 30]
