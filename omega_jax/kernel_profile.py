@@ -9,9 +9,11 @@ HLO instruction and the Python line that made it.
 
 A GPU trace holds one event per kernel launch on the device's streams; a CPU trace one event per XLA thunk on
 the runtime's threads. Both carry the HLO instruction (``hlo_op``); the compiled HLO text maps an instruction to
-its ``op_name`` and ``source_file:source_line`` metadata. Times are summed per instruction and divided by the
-number of calls traced, so a row is milliseconds per call. Parallel CPU threads add up, so on a CPU the rows can
-exceed the wall time.
+its ``op_name`` and, through the module's stack-frame tables, to the innermost Python line outside installed
+libraries. Times are summed per instruction and divided by the number of calls traced, so a row is
+milliseconds per call. On a GPU a row also holds the stream's idle time just before its kernels (the step's
+time that no kernel fills: launches, host work); parallel CPU threads add up, so on a CPU the rows can exceed
+the wall time. On a GPU the JAX profiler needs CUPTI (part of the CUDA plugin's wheels).
 """
 
 from __future__ import annotations
