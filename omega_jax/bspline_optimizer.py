@@ -13,7 +13,8 @@ its knot time, against each mover's predicted position. The final check samples 
 Variables: control points 3..n-1 (the first three encode the start state); ground points keep z on
 the floor (``jnp.where`` on the variable, so their z gradient is exactly zero).
 
-Solver: ``optax.lbfgs`` with its zoom line search, stopped by the LBFGS-Lite criterion |g| < eps max(1, |x|),
+Solver: ``optax.lbfgs`` with its zoom line search (``omega_jax.linesearch``: optax's steps, one cost evaluation per
+iteration under vmap), stopped by the LBFGS-Lite criterion |g| < eps max(1, |x|),
 the iteration cap, or a rebound (a point newly in collision once the curve is smooth enough). Rounds:
 rebound -> new pairs and resume; converged -> check the curve for collisions: hit in the first segment
 fails, another hit restarts with lc' doubled (at most ``max_restarts``), none succeeds. Then time
@@ -33,6 +34,7 @@ import optax
 
 from omega_jax.bspline import derivative_control_points, evaluate_bspline, num_valid, retime_bspline
 from omega_jax.lane_pool import Loop, run
+from omega_jax.linesearch import scale_by_zoom_linesearch
 from omega_jax.movers import dynamic_hits, mover_gaps
 from omega_jax.occupancy_map import OccupancyMap, floor_height, is_occupied
 
@@ -312,8 +314,9 @@ def when(pred: jax.Array, fn, state):
 
 
 def _lbfgs(cfg: OptimizerConfig) -> optax.GradientTransformationExtraArgs:
+    # optax's zoom line search, evaluating the cost once per iteration under vmap (optax's evaluates it twice)
     return optax.lbfgs(memory_size=cfg.lbfgs_memory,
-                       linesearch=optax.scale_by_zoom_linesearch(cfg.linesearch_steps, initial_guess_strategy="one"))
+                       linesearch=scale_by_zoom_linesearch(cfg.linesearch_steps, initial_guess_strategy="one"))
 
 
 @flax.struct.dataclass
