@@ -351,7 +351,7 @@ def kernels_tables(args: Args, rows: list[dict]) -> list[str]:
         lines += kernel_profile.table(kernels, args.top)[:-2]
         lines += ["", "The same, the longest idle before first:"]
         lines += kernel_profile.table([kernel_profile.KernelRow(**k) for k in r["idle_kernels"]], args.top)[:-2]
-        lines += ["", "| ms / call | line |", "|---|---|"] + [f"| {ms:.3f} | {where} |" for where, ms in r["lines_ms"]]
+        lines += ["", *kernel_profile.lines_table(r["lines_ms"], args.top)]
     return lines
 
 

@@ -129,8 +129,8 @@ def main(args: Args):
             t = _median_time(batched, *_batch(problems, np.arange(b)), repeats=args.repeats)
             out["throughput"][b] = {"seconds": t, "plans_per_s": b / t}
             _progress(f"vmap at batch {b}", f"{b / t:.1f} plans/s")
+        inputs = _batch(problems, np.arange(b))
         for p, w in itertools.product(args.pool_sizes if b >= 64 else (), args.harvest_when):
-            inputs = _batch(problems, np.arange(b))
             pooled = jax.jit(_planner(functools.partial(plan_batch, pool_size=p, harvest_when=w or None), cfg))
             pooled = pooled.lower(*inputs).compile()
             t = _median_time(pooled, *inputs, repeats=args.repeats)
@@ -138,9 +138,9 @@ def main(args: Args):
             name = f"pool_{p}" + (f"_when_{w}" if w else "")
             if args.kernels:
                 rows = kernel_profile.profile(lambda: jax.block_until_ready(pooled(*inputs)), pooled.as_text(), calls=1)
-                lines = [f"| {ms:.2f} | {where} |" for where, ms in kernel_profile.by_source(rows)[: args.kernels]]
-                print("\n".join([f"# {name} at batch {b}: kernels", *kernel_profile.table(rows, args.kernels),
-                                 "", "| ms | line |", "|---|---|", *lines]), file=sys.stderr, flush=True)  # fmt: skip
+                lines = kernel_profile.lines_table(kernel_profile.by_source(rows), args.kernels)
+                print("\n".join([f"# {name} at batch {b}: kernels", *kernel_profile.table(rows, args.kernels), "",
+                                 *lines]), file=sys.stderr, flush=True)  # fmt: skip
                 out[f"kernels_{name}_{b}"] = [dataclasses.asdict(r) for r in rows[: args.kernels]]
             out["throughput"][b][name] = {"seconds": t, "plans_per_s": b / t, "success_rate": float(np.mean(status_p == 0))}
             _progress(f"{name} at batch {b}", f"{b / t:.1f} plans/s, success {np.mean(status_p == 0):.3f}")

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import jax
 
-__all__ = ["KernelRow", "aggregate", "by_source", "hlo_sources", "line_times", "profile", "table"]
+__all__ = ["KernelRow", "aggregate", "by_source", "hlo_sources", "line_times", "lines_table", "profile", "table"]
 
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{([^}]*)\}")
 _FIELD = re.compile(r'(\w+)=("(?:[^"\\]|\\.)*"|\S+)')
@@ -202,6 +202,11 @@ def by_source(rows: list[KernelRow]) -> list[tuple[str, float]]:
     for r in rows:
         total[r.where or "?"] += r.ms_per_call
     return total.most_common()
+
+
+def lines_table(lines: list[tuple[str, float]], top: int = 25) -> list[str]:
+    """Markdown lines of ``by_source``'s (file:line, ms per call) pairs, the first ``top``."""
+    return ["| ms / call | line |", "|---|---|"] + [f"| {ms:.3f} | {where} |" for where, ms in lines[:top]]
 
 
 def table(rows: list[KernelRow], top: int = 25) -> list[str]:

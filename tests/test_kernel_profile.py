@@ -94,3 +94,8 @@ def test_line_times_nest_cpu_thunks_and_find_a_streams_idle_gaps():
     assert cpu == [("while", "w", 30, 0), ("body", "b", 30, 0), ("body", "b", 40, 0), ("next", "n", 20, 0)]
     stream = [(0, 10, "a", "a"), (25, 30, "b", "b"), (28, 40, "c", "c"), (70, 80, "d", "d")]
     assert [idle for *_, idle in kernel_profile.line_times(stream[::-1], on_device=True)] == [0, 15, 0, 30]
+
+
+def test_lines_table_lists_the_first_lines():
+    lines = kernel_profile.lines_table([("a.py:3 (f)", 2.0), ("b.py:9 (g)", 1.0)], top=1)
+    assert lines == ["| ms / call | line |", "|---|---|", "| 2.000 | a.py:3 (f) |"]
