@@ -144,11 +144,17 @@ def compiled_with_stats(fn, *example) -> tuple[object, dict]:
     return compiled, stats
 
 
-def measure_infer(args: Args, model: training.Model, params, rest, rng) -> dict:
-    """Eval-step time at batch 1 (a batch without labels: no confusion matrix is computed)."""
+def compiled_eval_call(args: Args, model: training.Model, params, rest, rng) -> tuple[object, object, dict]:
+    """(compiled eval step, a blocking call of it at batch 1, its compile stats); the batch has no labels, so
+    no confusion matrix is computed."""
     batch = synthetic_batch(model.config, args.points, 1, rng, labels=False)
     compiled, row = compiled_with_stats(training.make_eval_step(model), params, rest, batch)
-    call = lambda: jax.block_until_ready(compiled(params, rest, batch))  # noqa: E731
+    return compiled, lambda: jax.block_until_ready(compiled(params, rest, batch)), row
+
+
+def measure_infer(args: Args, model: training.Model, params, rest, rng) -> dict:
+    """Eval-step time at batch 1."""
+    _, call, row = compiled_eval_call(args, model, params, rest, rng)
     seconds, n = median_seconds(call, args.repeats, args.max_seconds)
     return row | {"step_ms": seconds * 1e3, "fps": 1 / seconds, "repeats": n}
 
@@ -172,9 +178,7 @@ def measure_train(args: Args, model: training.Model, params, rest, rng) -> dict:
 def measure_kernels(args: Args, model: training.Model, params, rest, rng) -> dict:
     """The eval step at batch 1 (as ``measure_infer``) traced over ``args.repeats`` calls: the ``args.top``
     most expensive HLO instructions and Python lines, in ms per call."""
-    batch = synthetic_batch(model.config, args.points, 1, rng, labels=False)
-    compiled, row = compiled_with_stats(training.make_eval_step(model), params, rest, batch)
-    call = lambda: jax.block_until_ready(compiled(params, rest, batch))  # noqa: E731
+    compiled, call, row = compiled_eval_call(args, model, params, rest, rng)
     seconds, _ = median_seconds(call, args.repeats, args.max_seconds)
     rows = kernel_profile.profile(call, compiled.as_text(), calls=args.repeats)
     if args.hlo_dir is not None:
