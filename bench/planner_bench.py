@@ -48,8 +48,6 @@ class Args:
     """``plan_batch``'s harvest_when values timed for each pool (same plans; 0: its default, a quarter of the harvest)"""
     linesearch_steps: int = OptimizerConfig().linesearch_steps
     """the zoom line search's cap of cost evaluations per L-BFGS iteration (``OptimizerConfig.linesearch_steps``)"""
-    evaluations_per_step: int = OptimizerConfig().evaluations_per_step
-    """cost evaluations per step of the optimiser's loop (``OptimizerConfig.evaluations_per_step``)"""
     vmap: bool = True
     """time the plain vmap at each batch size (off: the pools only)"""
     retry: bool = True
@@ -110,8 +108,7 @@ def _sweep(single, batched, problems, chunk):
 
 def main(args: Args):
     cfg = PlannerConfig(topo_segments=args.topo_segments, retry_other_init=args.retry,
-                        solver=OptimizerConfig(linesearch_steps=args.linesearch_steps,
-                                                evaluations_per_step=args.evaluations_per_step))
+                        solver=OptimizerConfig(linesearch_steps=args.linesearch_steps))
     problems = random_problems(args.seed, max(args.num_problems, max(args.batch_sizes)))
     sweep_set = dataclasses.replace(problems, **{f.name: getattr(problems, f.name)[: args.num_problems] for f in dataclasses.fields(problems)})
     out = {"device": str(jax.devices()[0]), "jax": jax.__version__, "machine": platform.processor() or platform.machine(), "config": repr(cfg)}

@@ -13,13 +13,13 @@ its knot time, against each mover's predicted position. The final check samples 
 Variables: control points 3..n-1 (the first three encode the start state); ground points keep z on
 the floor (``jnp.where`` on the variable, so their z gradient is exactly zero).
 
-Solver: L-BFGS with optax's zoom line search, stepped one cost evaluation at a time (``omega_jax.lbfgs``: optax's
-iterates), stopped by the LBFGS-Lite criterion |g| < eps max(1, |x|),
+Solver: ``optax.lbfgs`` with its zoom line search (``omega_jax.linesearch``: optax's steps, one cost evaluation per
+iteration under vmap), stopped by the LBFGS-Lite criterion |g| < eps max(1, |x|),
 the iteration cap, or a rebound (a point newly in collision once the curve is smooth enough). Rounds:
 rebound -> new pairs and resume; converged -> check the curve for collisions: hit in the first segment
 fails, another hit restarts with lc' doubled (at most ``max_restarts``), none succeeds. Then time
-re-allocation if the feasibility ratio exceeds 1 + tol. All of it is one ``lax.while_loop`` of cost
-evaluations (see "Solver" below: what that buys under ``vmap``).
+re-allocation if the feasibility ratio exceeds 1 + tol. All of it is one ``lax.while_loop`` of L-BFGS
+iterations (see "Solver" below: what that buys under ``vmap``).
 """
 
 from __future__ import annotations
@@ -30,10 +30,11 @@ from typing import Any, Protocol
 import flax.struct
 import jax
 import jax.numpy as jnp
+import optax
 
 from omega_jax.bspline import derivative_control_points, evaluate_bspline, num_valid, retime_bspline
 from omega_jax.lane_pool import Loop, run
-from omega_jax.lbfgs import LBFGS, LBFGSState
+from omega_jax.linesearch import scale_by_zoom_linesearch
 from omega_jax.movers import dynamic_hits, mover_gaps
 from omega_jax.occupancy_map import OccupancyMap, floor_height, is_occupied
 
@@ -88,13 +89,6 @@ class OptimizerConfig:
     max_iterations: int = 150
     g_epsilon: float = 0.001
     linesearch_steps: int = 12
-    """cost evaluations of one line search at most"""
-    evaluations_per_step: int = 2
-    """cost evaluations a plan may make in one step of the optimiser's loop (at least 1). A line search longer
-    than this goes on in the next step. Under ``vmap`` (and in ``plan_batch``'s lanes) a step lasts as long as
-    its longest line search, up to this many evaluations: fewer keep the lanes from waiting for the few long
-    searches, but every step also ends the iterations of the lanes whose searches ended, for all lanes. At
-    ``linesearch_steps`` or more a step is one L-BFGS iteration of every running plan."""
     refine_iterations: int = 40
     refine_g_epsilon: float = 0.001
     max_rounds: int = 6
@@ -110,11 +104,6 @@ class OptimizerConfig:
     check_fraction: float = 1.0
     """share of the duration the collision checks cover. 1: a success is collision-free to its end. EGO-Planner
     checks only the nearer 2/3, which suits a receding horizon (the closed loop replans before the rest)"""
-
-    def __post_init__(self):
-        for name in ("linesearch_steps", "evaluations_per_step", "lbfgs_memory"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"OptimizerConfig.{name} must be at least 1, got {getattr(self, name)}")
 
 
 @flax.struct.dataclass
@@ -309,13 +298,11 @@ def feasibility_ratio(q: jax.Array, mask: jax.Array, dt: jax.Array, v_max: float
 # ----------------------------------------------------------------------------------------------
 #
 # The rebound rounds, restarts and the refine stage are phases of a single ``lax.while_loop`` whose body
-# is a few cost evaluations (``evaluations_per_step``) of whichever minimisation a plan is in. Nested loops (a loop of rounds around
-# an L-BFGS loop around a line search) give the same result for one plan, but under ``vmap`` each inner
-# loop would run until the slowest plan of the batch ends *its* loop: each round cost the batch's longest
-# round, each L-BFGS iteration the batch's longest line search (7.2 evaluations at 256 plans, where a plan
-# needs 1.5 on average). Here the batch pays the maximum of the totals. (Rounds as nested loops and the
-# finished plans' line searches, see ``_step``, made a batch of 64 benchmark problems do 9x the work of the
-# same plans one by one.)
+# is one L-BFGS iteration of whichever minimisation a plan is in. Nested loops (a loop of rounds around
+# an L-BFGS loop) give the same result for one plan, but under ``vmap`` each round would run until the
+# slowest plan of the batch ends *that round*: the batch paid the sum over rounds of the maxima. Here it
+# pays the maximum of the totals. (That and the finished plans' line searches, see ``_iteration``, made a
+# batch of 64 benchmark problems do 9x the work of the same plans one by one.)
 
 _ROUND, _REFINE, _DONE = 0, 1, 2
 
@@ -326,18 +313,20 @@ def when(pred: jax.Array, fn, state):
     return jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros_like(c[0]), fn(c[1])), (pred, state))[1]
 
 
-def _lbfgs(cfg: OptimizerConfig) -> LBFGS:
-    return LBFGS(memory_size=cfg.lbfgs_memory, linesearch_steps=cfg.linesearch_steps)
+def _lbfgs(cfg: OptimizerConfig) -> optax.GradientTransformationExtraArgs:
+    # optax's zoom line search, evaluating the cost once per iteration under vmap (optax's evaluates it twice)
+    return optax.lbfgs(memory_size=cfg.lbfgs_memory,
+                       linesearch=scale_by_zoom_linesearch(cfg.linesearch_steps, initial_guess_strategy="one"))
 
 
 @flax.struct.dataclass
 class _Loop:
-    """The optimiser's state: the running minimisation (the L-BFGS state lb, whose lb.x is the current
-    curve's variables, and its iteration count it) of the current phase, the phase's problem (the re-timed
-    one in the refine phase), the collision model's data and the ground flags, and the rebound bookkeeping
-    (status: RUNNING while rounds remain)."""
+    """The optimiser's state: the running minimisation (x, opt_state and its iteration count it) of the
+    current phase, the phase's problem (the re-timed one in the refine phase), the collision model's data
+    and the ground flags, and the rebound bookkeeping (status: RUNNING while rounds remain)."""
 
-    lb: LBFGSState
+    x: jax.Array
+    opt_state: Any
     it: jax.Array
     phase: jax.Array
     problem: Problem
@@ -371,16 +360,16 @@ class OptResult:
     restarts: jax.Array
 
 
-def _restart_lbfgs(s: _Loop, x: jax.Array, opt: LBFGS) -> _Loop:
-    return s.replace(lb=opt.init(x), it=jnp.int32(0))
+def _restart_lbfgs(s: _Loop, x: jax.Array, opt) -> _Loop:
+    return s.replace(x=x, opt_state=opt.init(x), it=jnp.int32(0))
 
 
 def _end_round(cfg, term, m, opt, start_vel, start_acc, s: _Loop, rebound: jax.Array) -> _Loop:
     """A rebound round ended (``rebound``: a new collision stopped it; else it converged or hit the cap):
     new pairs and another round, a restart, or the verdict, then the refine phase or the end."""
     problem, rows = s.problem, s.problem.free
-    q = assemble(s.lb.x, problem, s.ground)
-    s = s.replace(rounds=s.rounds + 1)
+    q = assemble(s.x, problem, s.ground)
+    s = s.replace(x=q, rounds=s.rounds + 1)
 
     def after_rebound(s):
         data, ground = term.on_rebound(s.data, m, q, rows, s.ground)
@@ -411,7 +400,7 @@ def _end_round(cfg, term, m, opt, start_vel, start_acc, s: _Loop, rebound: jax.A
 def _start_refine(cfg, opt, start_vel, start_acc, s: _Loop) -> _Loop:
     """Time re-allocation: stretch dt by the feasibility ratio and re-fit; the refine phase then polishes
     the curve with the fitness cost against the re-timed reference."""
-    q, problem = s.lb.x, s.problem
+    q, problem = s.x, s.problem
     stretch = jnp.maximum(feasibility_ratio(q, problem.mask, problem.dt, cfg.v_max, cfg.a_max), 1.0)
     q_new, mask, dt = retime_bspline(q, problem.mask, problem.dt, stretch, start_vel, start_acc)
     reference, _, _ = evaluate_bspline(q_new, mask, dt, jnp.arange(q.shape[0]) * dt)
@@ -420,57 +409,41 @@ def _start_refine(cfg, opt, start_vel, start_acc, s: _Loop) -> _Loop:
     return _restart_lbfgs(s.replace(problem=refined), q_new, opt)
 
 
-def _step(cfg, term, m, opt: LBFGS, start_vel, start_acc, s: _Loop) -> _Loop:
-    """Cost evaluations of the current phase's minimisation: one at its iterate when a minimisation starts,
-    else its line search's trials until the search accepts a step or ``evaluations_per_step`` were made; at
-    an accepted step an iteration ends (``_iterate``)."""
+def _iteration(cfg, term, m, opt, start_vel, start_acc, s: _Loop) -> _Loop:
+    """One L-BFGS iteration (optax, zoom line search) of the current phase; a minimisation ends at the
+    LBFGS-Lite criterion |g| < eps max(1, |x|), at its iteration cap, or (rounds only) at a rebound: a
+    point newly in collision once the curve is smooth enough."""
     refine, active = s.phase == _REFINE, s.phase != _DONE
 
     def fun(x):
         terms = cost_terms(x, s.problem, s.ground, cfg, term, s.data, m, refine)
-        # A finished plan (vmap runs it with the rest) sees a flat cost: nothing it does matters.
+        # A finished plan (vmap runs it with the rest) sees a flat cost, so its line search ends at once.
         return jnp.where(active, _weighted(terms, cfg, jnp.where(refine, 0.0, s.lambda_collision)), 0.0)
 
-    def evaluate(c):
-        lb, moved, n = c
-        value, grad = jax.value_and_grad(fun)(opt.ask(lb))
-        lb, ended = opt.tell(lb, value, grad)
-        return lb, moved | ended, n + 1
-
-    # One evaluation, then more while the line search runs, up to evaluations_per_step.
-    more = lambda c: (c[2] == 0) | (c[0].searching & (c[2] < cfg.evaluations_per_step))  # noqa: E731
-    lb, moved, _ = jax.lax.while_loop(more, evaluate, (s.lb, jnp.asarray(False), jnp.int32(0)))
-    known = active & ~lb.searching  # the iterate's cost is known: it started or moved
-    return _iterate(cfg, term, m, opt, start_vel, start_acc, s.replace(lb=lb), known=known, moved=moved, previous=s.lb.x)
-
-
-def _iterate(cfg, term, m, opt: LBFGS, start_vel, start_acc, s: _Loop, *, known, moved, previous) -> _Loop:
-    """Where the iterate's cost and gradient are ``known`` (a minimisation's start, or ``moved`` there from
-    ``previous`` by an L-BFGS iteration): the minimisation ends at the LBFGS-Lite criterion |g| < eps max(1,
-    |x|), at its iteration cap, or (rounds only) at a rebound (a point newly in collision once the curve is
-    smooth enough); else the next iteration's line search starts. Elsewhere nothing changes.
-
-    Every decision is masked by ``known`` rather than the whole under a ``when``: under vmap a plan whose
-    search still runs (or that has finished) would otherwise read as converged or at its cap and make every
-    plan of the batch pay for an end of round."""
-    refine = s.phase == _REFINE
-    finite = jnp.all(jnp.isfinite(s.lb.x))
-    x = jnp.where(finite, s.lb.x, previous)
+    # optax.value_and_grad_from_state recomputes through a cond, which vmap turns into every iteration.
+    stored = (optax.tree.get(s.opt_state, "value"), optax.tree.get(s.opt_state, "grad"))
+    value, grad = when(~jnp.isfinite(stored[0]), lambda _: jax.value_and_grad(fun)(s.x), stored)
+    value, grad = jnp.where(active, value, 0.0), jnp.where(active, grad, 0.0)
     eps = jnp.where(refine, cfg.refine_g_epsilon, cfg.g_epsilon)
-    converged = jnp.sqrt(jnp.sum(s.lb.grad**2)) < eps * jnp.maximum(1.0, jnp.sqrt(jnp.sum(x**2)))
+    converged = jnp.sqrt(jnp.sum(grad**2)) < eps * jnp.maximum(1.0, jnp.sqrt(jnp.sum(s.x**2)))
+    updates, opt_state = opt.update(grad, s.opt_state, s.x, value=value, grad=grad, value_fn=fun)
+    x = optax.apply_updates(s.x, updates)
+    finite = jnp.all(jnp.isfinite(x))
+    x = jnp.where(converged | ~finite, s.x, x)
+
     q = assemble(x, s.problem, s.ground)
     smooth_enough = smoothness_cost(q, s.problem.mask) / jnp.maximum(num_valid(s.problem.mask) - 6, 1) < 0.1
     rebound = ~refine & (s.it > 3) & smooth_enough & jnp.any(term.new_hits(s.data, m, q, s.problem.free))
-    it = s.it + moved
-    finished = known & (converged | ~finite | rebound | (it >= jnp.where(refine, cfg.refine_iterations, cfg.max_iterations)))
-    s = s.replace(lb=s.lb.replace(x=x), it=it, iterations=s.iterations + moved)
+    it = s.it + 1
+    # A finished plan's flat cost reads as converged: without ``active`` its lane would ask for a round's end every
+    # iteration, and under vmap that makes every plan pay for it (vmap discards a finished lane's results anyway).
+    finished = active & (converged | ~finite | rebound | (it >= jnp.where(refine, cfg.refine_iterations, cfg.max_iterations)))
+    s = s.replace(x=x, opt_state=opt_state, it=it, iterations=s.iterations + 1)
     s = when(finished & ~refine, lambda s: _end_round(cfg, term, m, opt, start_vel, start_acc, s, rebound), s)
     # Out of budget: a round ends unconverged; a refine phase ends with its verdict already given.
-    over = known & (s.phase != _DONE) & (s.iterations >= cfg.max_total_iterations)
+    over = (s.phase != _DONE) & (s.iterations >= cfg.max_total_iterations)
     s = s.replace(status=jnp.where(over & (s.status == RUNNING), FAILED, s.status).astype(jnp.int32))
-    s = when((finished & refine) | over, lambda s: s.replace(lb=s.lb.replace(x=assemble(s.lb.x, s.problem, s.ground)),
-                                                             phase=jnp.int32(_DONE)), s)  # fmt: skip
-    return when(known & ~finished & ~over, lambda s: s.replace(lb=opt.start_search(s.lb)), s)
+    return when((finished & refine) | over, lambda s: s.replace(x=assemble(s.x, s.problem, s.ground), phase=jnp.int32(_DONE)), s)
 
 
 @flax.struct.dataclass
@@ -487,14 +460,14 @@ class OptInput:
 
 
 def optimizer_loop(term: CollisionTerm, cfg: OptimizerConfig) -> Loop:
-    """``optimize`` as a ``lane_pool.Loop`` over ``OptInput`` (``_step``: a line search's trials, at most
-    ``evaluations_per_step``, per step): for pooled batches."""
+    """``optimize`` as a ``lane_pool.Loop`` over ``OptInput`` (one L-BFGS iteration per step): for pooled batches."""
     opt = _lbfgs(cfg)
 
     def init(x: OptInput) -> _Loop:
         x0 = assemble(x.problem.base, x.problem, x.ground)
         return _Loop(
-            lb=opt.init(x0),
+            x=x0,
+            opt_state=opt.init(x0),
             it=jnp.int32(0),
             phase=jnp.int32(_ROUND),
             problem=x.problem,
@@ -509,11 +482,11 @@ def optimizer_loop(term: CollisionTerm, cfg: OptimizerConfig) -> Loop:
         )
 
     def body(x: OptInput, s: _Loop) -> _Loop:
-        return _step(cfg, term, x.m, opt, x.start_vel, x.start_acc, s)
+        return _iteration(cfg, term, x.m, opt, x.start_vel, x.start_acc, s)
 
     def finish(x: OptInput, s: _Loop) -> OptResult:
         m, problem = x.m, x.problem
-        q, mask, dt = s.lb.x, s.problem.mask, s.problem.dt
+        q, mask, dt = s.x, s.problem.mask, s.problem.dt
         final = problem.replace(base=q, mask=mask, dt=dt)
         hit, _ = check_trajectory(m, q, mask, dt, cfg.check_samples, cfg.check_fraction, problem.movers)
         kappa, triple = ground_curvatures(q, mask, s.ground)
