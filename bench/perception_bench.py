@@ -146,17 +146,23 @@ def compiled_with_stats(fn, *example) -> tuple[object, dict]:
 
 def compiled_eval_call(args: Args, model: training.Model, params, rest, rng) -> tuple[object, object, dict]:
     """(compiled eval step, a blocking call of it at batch 1, its compile stats); the batch has no labels, so
-    no confusion matrix is computed."""
+    no confusion matrix is computed. The weights go in as plain dicts (``training.plain``), as a deployment
+    would pass them: they dispatch faster than ``nnx.State``."""
     batch = synthetic_batch(model.config, args.points, 1, rng, labels=False)
+    params, rest = training.plain(params), training.plain(rest)
     compiled, row = compiled_with_stats(training.make_eval_step(model), params, rest, batch)
     return compiled, lambda: jax.block_until_ready(compiled(params, rest, batch)), row
 
 
 def measure_infer(args: Args, model: training.Model, params, rest, rng) -> dict:
-    """Eval-step time at batch 1."""
+    """Eval-step time at batch 1, and the host time a call spends flattening the weights as ``nnx.State`` and
+    as the plain dicts it is given (``flatten_ms``)."""
     _, call, row = compiled_eval_call(args, model, params, rest, rng)
     seconds, n = median_seconds(call, args.repeats, args.max_seconds)
-    return row | {"step_ms": seconds * 1e3, "fps": 1 / seconds, "repeats": n}
+    flatten = {}
+    for name, trees in (("state", (params, rest)), ("plain", (training.plain(params), training.plain(rest)))):
+        flatten[name] = median_seconds(lambda t=trees: jax.tree.flatten(t), 200, args.max_seconds)[0] * 1e3
+    return row | {"step_ms": seconds * 1e3, "fps": 1 / seconds, "repeats": n, "flatten_ms": flatten}
 
 
 def measure_train(args: Args, model: training.Model, params, rest, rng) -> dict:

@@ -712,7 +712,8 @@ def param_counts(config: OccMambaConfig) -> dict[str, int]:
 def make_predict(config: OccMambaConfig, *, mixed_precision: bool = False):
     """A jitted ``predict(state, batch) -> uint8 (B, X, Y, Z)`` class ids (argmax of the float32 logits).
 
-    state: ``nnx.state`` of an ``OccMamba(config)`` (any mode; inference always runs in eval mode). batch: a
+    state: ``nnx.state`` of an ``OccMamba(config)`` (any mode; inference always runs in eval mode) or its
+    ``nnx.to_pure_dict`` (the same result; plain dicts dispatch faster, see ``training.plain``). batch: a
     mapping with points, point_mask and occupancy (other keys are ignored). ``mixed_precision`` runs the
     convolutions and linears in bfloat16 (parameters stay float32; Mamba scans, statistics, softmax in float32).
     """

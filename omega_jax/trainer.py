@@ -117,6 +117,7 @@ def _eval_batches(session: Session, frames) -> grain.MapDataset:
 def evaluate(session: Session, params, rest, split: str = "valid", eval_step=None) -> np.ndarray:
     """int64 (C, C) confusion of the network over every frame of ``split`` (rows = prediction)."""
     eval_step = eval_step or training.make_eval_step(session.model)
+    params, rest = training.plain(params), training.plain(rest)
     confusion = np.zeros((session.model.config.num_classes,) * 2, np.int64)
     for batch in _eval_batches(session, session.frames(split)):
         confusion += np.asarray(eval_step(params, rest, training.model_batch(batch))[1])
@@ -141,6 +142,7 @@ def predict_split(session: Session, params, rest, split: str, out: Path) -> int:
     """Writes ``out/sequences/XX/predictions/NNNNNN.label`` (raw ids) for every voxel frame of ``split`` and
     checks the folder with the submission validator; returns the number of files."""
     eval_step = training.make_eval_step(session.model)
+    params, rest = training.plain(params), training.plain(rest)
     frames = session.frames(split, frame_stride=1)
     for batch in tqdm(_eval_batches(session, frames), desc=f"predict {split}", unit="batch"):
         ids = np.asarray(eval_step(params, rest, training.model_batch(batch))[0])

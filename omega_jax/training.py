@@ -40,6 +40,7 @@ __all__ = [
     "init_state",
     "make_train_step",
     "make_eval_step",
+    "plain",
     "model_batch",
     "model_config",
     "scores_row",
@@ -242,10 +243,21 @@ def make_train_step(model: Model, tx: optax.GradientTransformation,
     return step
 
 
+def plain(state):
+    """``state`` (an ``nnx.State``, or nested dicts of arrays already) as nested dicts of arrays.
+
+    A jitted function flattens its arguments on every call: an ``nnx.State`` through Python pytree nodes (its
+    mappings and ``Variable`` leaves), dicts in C++. For the paper preset's 397 arrays that is 0.73 against
+    0.22 ms per call on a 2-core CPU host, which is latency at batch-1 inference. ``nnx.merge`` takes either.
+    """
+    return nnx.to_pure_dict(state) if isinstance(state, nnx.State) else state
+
+
 def make_eval_step(model: Model) -> Callable[[Any, Any, dict], tuple[jax.Array, jax.Array]]:
     """A jitted ``eval_step(params, rest, batch) -> (class ids uint8 (B, X, Y, Z), confusion int32 (C, C))``.
 
-    Eval mode (running statistics, no dropout). The confusion is against ``batch['label']`` (255 ignored) and is
+    Eval mode (running statistics, no dropout). params / rest: ``nnx.State`` or their :func:`plain` dicts (the
+    same results; dicts dispatch faster). The confusion is against ``batch['label']`` (255 ignored) and is
     zeros when the batch has no labels (the test split).
     """
     num_classes = model.config.num_classes

@@ -314,6 +314,7 @@ def test_tiny_predict(tiny):
     assert ids.shape == (BATCH, *GRID) and ids.dtype == jnp.uint8
     assert int(ids.max()) < 20
     np.testing.assert_array_equal(predict(state, tiny["batch"]), ids)  # eval mode: no dropout
+    np.testing.assert_array_equal(predict(nnx.to_pure_dict(state), tiny["batch"]), ids)
     # Inference uses the running statistics, so moving them changes the prediction.
     shifted = jax.tree.map(lambda v: v + 5.0, nnx.state(tiny["model"], nnx.BatchStat))
     assert not np.array_equal(predict(nnx.merge_state(state, shifted), tiny["batch"]), ids)

@@ -127,8 +127,15 @@ def test_export_round_trip(trained, tmp_path):
     frames = session.frames("valid")
     batch = training.model_batch(data.load_sample(frames[0], session.label_config, config.data))
     batch = {k: v[None] for k, v in batch.items()}
-    ids, _ = training.make_eval_step(session.model)(session.params, session.rest, batch)
+    eval_step = training.make_eval_step(session.model)
+    ids, _ = eval_step(session.params, session.rest, batch)
     np.testing.assert_array_equal(run(batch["points"], batch["point_mask"], batch["occupancy"]), ids)
+    # The plain-dict arguments (the fast dispatch) are the same weights: same leaves, same prediction.
+    params = training.plain(session.params)
+    assert type(params) is dict and training.plain(params) is params
+    for a, b in zip(jax.tree.leaves(session.params), jax.tree.leaves(params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(eval_step(params, training.plain(session.rest), batch)[0], ids)
 
 
 def test_eval_and_predict_command_lines(trained, capsys, tmp_path):
