@@ -46,6 +46,8 @@ class Args:
     """lane pools for ``plan_batch`` (pooled throughput beside the vmap's, at each batch size >= 64; none: skip)"""
     harvest_when: tuple[int, ...] = (0,)
     """``plan_batch``'s harvest_when values timed for each pool (same plans; 0: its default, a quarter of the harvest)"""
+    rare_when: tuple[int, ...] = (1,)
+    """``plan_batch``'s rare_when values (the optimiser's round ends wait for this many lanes) timed for each pool"""
     linesearch_steps: int = OptimizerConfig().linesearch_steps
     """the zoom line search's cap of cost evaluations per L-BFGS iteration (``OptimizerConfig.linesearch_steps``)"""
     vmap: bool = True
@@ -65,14 +67,22 @@ def _progress(what, value):
     print(f"planner_bench: {what}: {value}", file=sys.stderr, flush=True)
 
 
-def _median_time(fn, *args, repeats):
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+def _median_times(fns: dict, *args, repeats: int) -> dict:
+    """Median seconds per call of each function on the same inputs, after one warm-up call each; the calls are
+    interleaved (one of each per round), so a machine's slow spell falls on every variant alike."""
+    times = {name: [] for name in fns}
+    for fn in fns.values():
         jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times[name].append(time.perf_counter() - t0)
+    return {name: float(np.median(t)) for name, t in times.items()}
+
+
+def _median_time(fn, *args, repeats):
+    return _median_times({"fn": fn}, *args, repeats=repeats)["fn"]
 
 
 def _latency(fn, problems, n, repeats, key):
@@ -130,12 +140,14 @@ def main(args: Args):
             out["throughput"][b] = {"seconds": t, "plans_per_s": b / t}
             _progress(f"vmap at batch {b}", f"{b / t:.1f} plans/s")
         inputs = _batch(problems, np.arange(b))
-        for p, w in itertools.product(args.pool_sizes if b >= 64 else (), args.harvest_when):
-            pooled = jax.jit(_planner(functools.partial(plan_batch, pool_size=p, harvest_when=w or None), cfg))
-            pooled = pooled.lower(*inputs).compile()
-            t = _median_time(pooled, *inputs, repeats=args.repeats)
-            status_p = np.asarray(pooled(*inputs).status)
-            name = f"pool_{p}" + (f"_when_{w}" if w else "")
+        variants = {}
+        for p, w, r in itertools.product(args.pool_sizes if b >= 64 else (), args.harvest_when, args.rare_when):
+            pooled = jax.jit(_planner(functools.partial(plan_batch, pool_size=p, harvest_when=w or None, rare_when=r), cfg))
+            name = f"pool_{p}" + (f"_when_{w}" if w else "") + (f"_rare_{r}" if r != 1 else "")
+            variants[name] = pooled.lower(*inputs).compile()
+        seconds = _median_times(variants, *inputs, repeats=args.repeats)
+        for name, pooled in variants.items():
+            t, status_p = seconds[name], np.asarray(pooled(*inputs).status)
             if args.kernels:
                 rows = kernel_profile.profile(lambda: jax.block_until_ready(pooled(*inputs)), pooled.as_text(), calls=1)
                 lines = kernel_profile.lines_table(kernel_profile.by_source(rows), args.kernels)

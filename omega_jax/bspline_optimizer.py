@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import optax
 
 from omega_jax.bspline import derivative_control_points, evaluate_bspline, num_valid, retime_bspline
-from omega_jax.lane_pool import Loop, run
+from omega_jax.lane_pool import Loop, run, when
 from omega_jax.linesearch import scale_by_zoom_linesearch
 from omega_jax.movers import dynamic_hits, mover_gaps
 from omega_jax.occupancy_map import OccupancyMap, floor_height, is_occupied
@@ -303,14 +303,15 @@ def feasibility_ratio(q: jax.Array, mask: jax.Array, dt: jax.Array, v_max: float
 # slowest plan of the batch ends *that round*: the batch paid the sum over rounds of the maxima. Here it
 # pays the maximum of the totals. (That and the finished plans' line searches, see ``_iteration``, made a
 # batch of 64 benchmark problems do 9x the work of the same plans one by one.)
+#
+# A round's end (new pairs, the collision check, a restart, time re-allocation) is the loop's *rare* step
+# (``lane_pool.Loop``): an iteration that ends a round only marks it ``pending``. Under ``vmap`` the rare step
+# then runs at once (in every iteration where some plan needs it: with many plans, nearly all of them); in a
+# lane pool the lanes with a pending end wait until enough of them do. The rare step also evaluates the cost
+# and gradient at the new round's start, which the next iteration's line search begins from, so an iteration
+# evaluates the cost only in its line search.
 
 _ROUND, _REFINE, _DONE = 0, 1, 2
-
-
-def when(pred: jax.Array, fn, state):
-    """``fn(state)`` where ``pred``, else ``state``. Like ``lax.cond`` for one plan, but under ``vmap``
-    ``fn`` runs only when some plan of the batch needs it (a batched ``cond`` runs both branches always)."""
-    return jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros_like(c[0]), fn(c[1])), (pred, state))[1]
 
 
 def _lbfgs(cfg: OptimizerConfig) -> optax.GradientTransformationExtraArgs:
@@ -323,7 +324,8 @@ def _lbfgs(cfg: OptimizerConfig) -> optax.GradientTransformationExtraArgs:
 class _Loop:
     """The optimiser's state: the running minimisation (x, opt_state and its iteration count it) of the
     current phase, the phase's problem (the re-timed one in the refine phase), the collision model's data
-    and the ground flags, and the rebound bookkeeping (status: RUNNING while rounds remain)."""
+    and the ground flags, and the rebound bookkeeping (status: RUNNING while rounds remain); pending: the
+    round has ended and waits for its end (the rare step), pending_rebound: it ended at a rebound."""
 
     x: jax.Array
     opt_state: Any
@@ -338,6 +340,8 @@ class _Loop:
     restarts: jax.Array
     iterations: jax.Array
     status: jax.Array
+    pending: jax.Array
+    pending_rebound: jax.Array
 
 
 @flax.struct.dataclass
@@ -409,10 +413,8 @@ def _start_refine(cfg, opt, start_vel, start_acc, s: _Loop) -> _Loop:
     return _restart_lbfgs(s.replace(problem=refined), q_new, opt)
 
 
-def _iteration(cfg, term, m, opt, start_vel, start_acc, s: _Loop) -> _Loop:
-    """One L-BFGS iteration (optax, zoom line search) of the current phase; a minimisation ends at the
-    LBFGS-Lite criterion |g| < eps max(1, |x|), at its iteration cap, or (rounds only) at a rebound: a
-    point newly in collision once the curve is smooth enough."""
+def _objective(cfg, term, m, s: _Loop):
+    """The current phase's weighted cost as a function of the free control points."""
     refine, active = s.phase == _REFINE, s.phase != _DONE
 
     def fun(x):
@@ -420,10 +422,33 @@ def _iteration(cfg, term, m, opt, start_vel, start_acc, s: _Loop) -> _Loop:
         # A finished plan (vmap runs it with the rest) sees a flat cost, so its line search ends at once.
         return jnp.where(active, _weighted(terms, cfg, jnp.where(refine, 0.0, s.lambda_collision)), 0.0)
 
-    # optax.value_and_grad_from_state recomputes through a cond, which vmap turns into every iteration.
-    stored = (optax.tree.get(s.opt_state, "value"), optax.tree.get(s.opt_state, "grad"))
-    value, grad = when(~jnp.isfinite(stored[0]), lambda _: jax.value_and_grad(fun)(s.x), stored)
-    value, grad = jnp.where(active, value, 0.0), jnp.where(active, grad, 0.0)
+    return fun
+
+
+def _evaluated(cfg, term, m, s: _Loop) -> _Loop:
+    """``s`` with the cost and gradient at ``s.x`` stored in the L-BFGS state: where a (re)started minimisation's
+    first line search begins (optax's value_and_grad_from_state would compute them through a cond, which vmap
+    runs in every iteration)."""
+    value, grad = jax.value_and_grad(_objective(cfg, term, m, s))(s.x)
+    return s.replace(opt_state=optax.tree.set(s.opt_state, value=value, grad=grad))
+
+
+def _close(cfg, s: _Loop, refined: jax.Array) -> _Loop:
+    """After an iteration without a pending round end, or after a round's end: a plan out of its iteration budget
+    ends (a round unconverged; a refine phase with its verdict already given), and so does a ``refined`` one."""
+    over = ~s.pending & (s.phase != _DONE) & (s.iterations >= cfg.max_total_iterations)
+    s = s.replace(status=jnp.where(over & (s.status == RUNNING), FAILED, s.status).astype(jnp.int32))
+    return when(refined | over, lambda s: s.replace(x=assemble(s.x, s.problem, s.ground), phase=jnp.int32(_DONE)), s)
+
+
+def _iteration(cfg, term, m, opt, s: _Loop) -> _Loop:
+    """One L-BFGS iteration (optax, zoom line search) of the current phase; a minimisation ends at the
+    LBFGS-Lite criterion |g| < eps max(1, |x|), at its iteration cap, or (rounds only) at a rebound: a
+    point newly in collision once the curve is smooth enough. A round that ends is left ``pending``."""
+    refine, active = s.phase == _REFINE, s.phase != _DONE
+    fun = _objective(cfg, term, m, s)
+    value = jnp.where(active, optax.tree.get(s.opt_state, "value"), 0.0)
+    grad = jnp.where(active, optax.tree.get(s.opt_state, "grad"), 0.0)
     eps = jnp.where(refine, cfg.refine_g_epsilon, cfg.g_epsilon)
     converged = jnp.sqrt(jnp.sum(grad**2)) < eps * jnp.maximum(1.0, jnp.sqrt(jnp.sum(s.x**2)))
     updates, opt_state = opt.update(grad, s.opt_state, s.x, value=value, grad=grad, value_fn=fun)
@@ -438,12 +463,16 @@ def _iteration(cfg, term, m, opt, start_vel, start_acc, s: _Loop) -> _Loop:
     # A finished plan's flat cost reads as converged: without ``active`` its lane would ask for a round's end every
     # iteration, and under vmap that makes every plan pay for it (vmap discards a finished lane's results anyway).
     finished = active & (converged | ~finite | rebound | (it >= jnp.where(refine, cfg.refine_iterations, cfg.max_iterations)))
-    s = s.replace(x=x, opt_state=opt_state, it=it, iterations=s.iterations + 1)
-    s = when(finished & ~refine, lambda s: _end_round(cfg, term, m, opt, start_vel, start_acc, s, rebound), s)
-    # Out of budget: a round ends unconverged; a refine phase ends with its verdict already given.
-    over = (s.phase != _DONE) & (s.iterations >= cfg.max_total_iterations)
-    s = s.replace(status=jnp.where(over & (s.status == RUNNING), FAILED, s.status).astype(jnp.int32))
-    return when((finished & refine) | over, lambda s: s.replace(x=assemble(s.x, s.problem, s.ground), phase=jnp.int32(_DONE)), s)
+    s = s.replace(x=x, opt_state=opt_state, it=it, iterations=s.iterations + 1, pending=finished & ~refine,
+                  pending_rebound=rebound)
+    return _close(cfg, s, finished & refine)
+
+
+def _round_end(cfg, term, m, opt, start_vel, start_acc, s: _Loop) -> _Loop:
+    """The rare step: the pending round's end, the budget check, and the cost and gradient where the plan goes on."""
+    s = _end_round(cfg, term, m, opt, start_vel, start_acc, s, s.pending_rebound).replace(pending=jnp.bool_(False))
+    s = _close(cfg, s, jnp.bool_(False))
+    return when(s.phase != _DONE, lambda s: _evaluated(cfg, term, m, s), s)
 
 
 @flax.struct.dataclass
@@ -465,7 +494,7 @@ def optimizer_loop(term: CollisionTerm, cfg: OptimizerConfig) -> Loop:
 
     def init(x: OptInput) -> _Loop:
         x0 = assemble(x.problem.base, x.problem, x.ground)
-        return _Loop(
+        s = _Loop(
             x=x0,
             opt_state=opt.init(x0),
             it=jnp.int32(0),
@@ -479,10 +508,16 @@ def optimizer_loop(term: CollisionTerm, cfg: OptimizerConfig) -> Loop:
             restarts=jnp.int32(0),
             iterations=jnp.int32(0),
             status=jnp.int32(RUNNING),
+            pending=jnp.bool_(False),
+            pending_rebound=jnp.bool_(False),
         )
+        return _evaluated(cfg, term, x.m, s)
 
     def body(x: OptInput, s: _Loop) -> _Loop:
-        return _iteration(cfg, term, x.m, opt, x.start_vel, x.start_acc, s)
+        return _iteration(cfg, term, x.m, opt, s)
+
+    def rare(x: OptInput, s: _Loop) -> _Loop:
+        return _round_end(cfg, term, x.m, opt, x.start_vel, x.start_acc, s)
 
     def finish(x: OptInput, s: _Loop) -> OptResult:
         m, problem = x.m, x.problem
@@ -511,7 +546,8 @@ def optimizer_loop(term: CollisionTerm, cfg: OptimizerConfig) -> Loop:
             restarts=s.restarts,
         )
 
-    return Loop(init=init, cond=lambda x, s: s.phase != _DONE, body=body, finish=finish)
+    return Loop(init=init, cond=lambda x, s: s.phase != _DONE, body=body, finish=finish, rare=rare,
+                wants_rare=lambda x, s: s.pending)
 
 
 def optimize(term: CollisionTerm, data, m: OccupancyMap, problem: Problem, ground, cfg: OptimizerConfig, start_vel, start_acc) -> OptResult:

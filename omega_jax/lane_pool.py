@@ -5,6 +5,11 @@ lengths cost N lanes x the longest run. Here ``pool_size`` lanes step together a
 is handed the next item, so N runs cost about N x the mean run / pool_size steps of the pool, plus the tail of
 the last runs. Every item goes through the same ``init``, ``body`` calls and ``finish`` as under ``run``.
 
+A loop may also have a *rare* step: one that a run needs now and then after a ``body`` call (the optimiser's end
+of a rebound round). Under ``vmap`` of ``run`` it runs, for every lane, in each step where any lane needs it; in a
+pool, lanes that need it wait (their ``body`` is not called) until ``rare_when`` of them do, so it runs far less
+often, each time for many lanes.
+
 The planner's two loops (the kinodynamic search and the B-spline optimiser) are ``Loop`` s; ``planner.plan_batch``
 runs them pooled.
 """
@@ -17,23 +22,42 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Loop", "run", "run_pooled"]
+__all__ = ["Loop", "run", "run_pooled", "when"]
 
 
 @dataclasses.dataclass(frozen=True)
 class Loop:
-    """One run per item x: ``s = init(x)``; ``while cond(x, s): s = body(x, s)``; the result is ``finish(x, s)``.
-    The four functions see one item (no batch axis) and must be vmap-able."""
+    """One run per item x: ``s = init(x)``; ``while cond(x, s): s = body(x, s)`` and then ``s = rare(x, s)`` if
+    ``wants_rare(x, s)``; the result is ``finish(x, s)``. The functions see one item (no batch axis) and must be
+    vmap-able. ``rare`` and ``wants_rare`` come together or not at all; ``wants_rare`` is false after ``init``
+    and after ``rare``."""
 
     init: Callable[[Any], Any]
     cond: Callable[[Any, Any], jax.Array]
     body: Callable[[Any, Any], Any]
     finish: Callable[[Any, Any], Any]
+    rare: Callable[[Any, Any], Any] | None = None
+    wants_rare: Callable[[Any, Any], jax.Array] | None = None
+
+    def __post_init__(self):
+        if (self.rare is None) != (self.wants_rare is None):
+            raise ValueError("Loop: rare and wants_rare come together (both functions or both None)")
+
+
+def when(pred: jax.Array, fn, state):
+    """``fn(state)`` where ``pred``, else ``state``. Like ``lax.cond`` for one run, but under ``vmap``
+    ``fn`` runs only when some lane of the batch needs it (a batched ``cond`` runs both branches always)."""
+    return jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros_like(c[0]), fn(c[1])), (pred, state))[1]
+
+
+def _step(loop: Loop, x, s):
+    s = loop.body(x, s)
+    return s if loop.rare is None else when(loop.wants_rare(x, s), lambda s: loop.rare(x, s), s)
 
 
 def run(loop: Loop, x):
     """The result of one item's run (jit-able; under ``vmap`` it is the plain batched while loop)."""
-    s = jax.lax.while_loop(lambda s: loop.cond(x, s), lambda s: loop.body(x, s), loop.init(x))
+    s = jax.lax.while_loop(lambda s: loop.cond(x, s), lambda s: _step(loop, x, s), loop.init(x))
     return loop.finish(x, s)
 
 
@@ -49,12 +73,14 @@ def _put(tree, index, values):
 @dataclasses.dataclass(frozen=True)
 class _Pool:
     """Static sizes: n items, p lanes, k lanes harvested (finished and refilled) per step at most, harvests
-    only once w lanes have ended (or none is still running)."""
+    only once w lanes have ended (or none is still running), the rare step only once r lanes of a full pool
+    want it (that fraction of the lanes still running)."""
 
     n: int
     p: int
     k: int
     w: int
+    r: int
 
 
 def _harvest(loop: Loop, pool: _Pool, xs, count, carry, done):
@@ -75,8 +101,19 @@ def _harvest(loop: Loop, pool: _Pool, xs, count, carry, done):
     return lane_x, lane_s, lane_item, next_item + jnp.sum(refill), out
 
 
+def _where(lanes: jax.Array, new, old):
+    """Per lane (leading axis), ``new`` where ``lanes`` else ``old``."""
+    return jax.tree.map(lambda a, b: jnp.where(lanes.reshape(lanes.shape + (1,) * (a.ndim - 1)), a, b), new, old)
+
+
+def _wanting(loop: Loop, lane_x, lane_s) -> jax.Array:
+    if loop.rare is None:
+        return jnp.zeros(jax.tree.leaves(lane_s)[0].shape[0], bool)
+    return jax.vmap(loop.wants_rare)(lane_x, lane_s)
+
+
 def run_pooled(loop: Loop, xs, *, pool_size: int, count=None, harvest: int | None = None,
-               harvest_when: int | None = None):
+               harvest_when: int | None = None, rare_when: int = 1):
     """``results[i] = run(loop, xs[i])`` for the first ``count`` items of ``xs`` (leading axis N), through
     ``pool_size`` lanes (jit-able). Results past ``count`` (default N; it may be traced) are zeros.
 
@@ -88,13 +125,17 @@ def run_pooled(loop: Loop, xs, *, pool_size: int, count=None, harvest: int | Non
     ``finish`` / ``init`` less often at the price of idle lanes (on an H200, 4,096 plans through 1,024 lanes:
     2,313 plans/s harvesting whenever a lane ended, 2,634 at 32, the default); every item's result is the same
     whatever it is.
+    rare_when: the loop's ``rare`` step runs only in the steps where at least this many lanes want it, or, once
+    fewer lanes are running (ended ones not counted), that fraction of them; those lanes wait idle until then.
+    The same trade, and again the results do not change.
     """
-    if harvest_when is not None and harvest_when < 1:
-        raise ValueError(f"harvest_when must be >= 1 or None, got {harvest_when}")
+    for name, value in (("harvest_when", harvest_when), ("rare_when", rare_when)):
+        if value is not None and value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
     n = jax.tree.leaves(xs)[0].shape[0]
     p = max(1, min(pool_size, n))
     k = max(1, min(harvest or p // 8, p))
-    pool = _Pool(n=n, p=p, k=k, w=min(harvest_when or max(1, k // 4), p))
+    pool = _Pool(n=n, p=p, k=k, w=min(harvest_when or max(1, k // 4), p), r=min(rare_when, p))
     count = jnp.asarray(n if count is None else count, jnp.int32)
     first = jnp.arange(p)
     lane_x = _take(xs, first)
@@ -106,12 +147,19 @@ def run_pooled(loop: Loop, xs, *, pool_size: int, count=None, harvest: int | Non
 
     def step(carry):
         lane_x, lane_s, lane_item, next_item, out = carry
-        running = (lane_item >= 0) & jax.vmap(loop.cond)(lane_x, lane_s)
-        stepped = jax.vmap(loop.body)(lane_x, lane_s)
-        lane_s = jax.tree.map(lambda a, b: jnp.where(running.reshape((p,) + (1,) * (a.ndim - 1)), a, b), stepped, lane_s)
-        still = jax.vmap(loop.cond)(lane_x, lane_s)
-        done = (lane_item >= 0) & ~still
-        ready = (jnp.sum(done) >= pool.w) | (jnp.any(done) & ~jnp.any((lane_item >= 0) & still))
+        live = lane_item >= 0
+        running = live & jax.vmap(loop.cond)(lane_x, lane_s) & ~_wanting(loop, lane_x, lane_s)
+        lane_s = _where(running, jax.vmap(loop.body)(lane_x, lane_s), lane_s)
+        if loop.rare is not None:
+            wanting = live & _wanting(loop, lane_x, lane_s)
+            busy = live & jax.vmap(loop.cond)(lane_x, lane_s) & ~wanting
+            # The quorum is r of a full pool, scaled down as lanes stop running: in the tail, a lane waiting
+            # for lanes that will never come would lengthen the whole run.
+            go = jnp.any(wanting) & (jnp.sum(wanting) * pool.p >= pool.r * (jnp.sum(busy) + jnp.sum(wanting)))
+            lane_s = jax.lax.cond(go, lambda s: _where(wanting, jax.vmap(loop.rare)(lane_x, s), s), lambda s: s, lane_s)
+        still = jax.vmap(loop.cond)(lane_x, lane_s) | _wanting(loop, lane_x, lane_s)
+        done = live & ~still
+        ready = (jnp.sum(done) >= pool.w) | (jnp.any(done) & ~jnp.any(live & still))
         carry = (lane_x, lane_s, lane_item, next_item, out)
         return jax.lax.cond(ready, lambda c: _harvest(loop, pool, xs, count, c, done), lambda c: c, carry)
 

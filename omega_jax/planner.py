@@ -41,7 +41,7 @@ from omega_jax.anchor_pairs import (
     segment_labels,
 )
 from omega_jax.bspline import evaluate_bspline, fit_bspline
-from omega_jax.bspline_optimizer import CostTerms, OptimizerConfig, OptInput, OptResult, Problem, optimizer_loop, when
+from omega_jax.bspline_optimizer import CostTerms, OptimizerConfig, OptInput, OptResult, Problem, optimizer_loop
 from omega_jax.kinodynamic_astar import REACHED, KinoAstarConfig, KinoPath, SearchInput, search_input, search_loop
 from omega_jax.occupancy_map import OccupancyMap, floor_height, height_above_floor, is_occupied, make_map, voxel_index
 
@@ -402,7 +402,7 @@ def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, 
 
     chosen = attempt(cfg.init_from_guide)
     if cfg.retry_other_init:
-        chosen = when(_needs_retry(st, path, chosen), lambda a: _after_retry(a, attempt(not cfg.init_from_guide)), chosen)
+        chosen = lane_pool.when(_needs_retry(st, path, chosen), lambda a: _after_retry(a, attempt(not cfg.init_from_guide)), chosen)
     return _plan_result(m, st, path, chosen, cfg)
 
 
@@ -421,7 +421,7 @@ def _run_some(loop: lane_pool.Loop, xs, which: jax.Array, **pool):
 def plan_batch_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, goal, config: PlannerConfig,
                               movers: jax.Array | None = None, goal_vel: jax.Array | None = None, *,
                               pool_size: int = 1024, harvest: int | None = None, harvest_when: int | None = None,
-                              active: jax.Array | None = None) -> PlanResult:
+                              rare_when: int = 1, active: jax.Array | None = None) -> PlanResult:
     """``vmap(plan_with_collision)`` over a leading batch axis B of every input, with the search and the
     optimiser run through pools of ``pool_size`` lanes (``lane_pool.run_pooled``): a lane whose search or
     optimisation has ended takes the next one, and only failed plans are optimised again. The batch's time then
@@ -430,10 +430,11 @@ def plan_batch_with_collision(term, m: OccupancyMap, start_pos, start_vel, start
     the failed plans' optimisations run.
 
     active (B,) bool or None (all): only these plans are searched and optimised; the others' results are zeros
-    (a closed loop's worlds that need no new plan this tick cost the pools nothing). harvest, harvest_when: as
-    ``lane_pool.run_pooled``'s (they change the time, never the results)."""
+    (a closed loop's worlds that need no new plan this tick cost the pools nothing). harvest, harvest_when,
+    rare_when: as ``lane_pool.run_pooled``'s (they change the time, never the results); the optimiser's rare step
+    is a rebound round's end."""
     cfg = config
-    pool = dict(pool_size=pool_size, harvest=harvest, harvest_when=harvest_when)
+    pool = dict(pool_size=pool_size, harvest=harvest, harvest_when=harvest_when, rare_when=rare_when)
     movers = None if movers is None else jnp.asarray(movers, jnp.float32)
     st = jax.vmap(_start)(m, start_pos, start_vel, start_acc, goal, goal_vel)
     b = st.status.shape[0]
@@ -505,7 +506,7 @@ def batch_maps(occupancy, origin, resolution, config: PlannerConfig) -> Occupanc
 
 def plan_batch(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal, config: PlannerConfig = PlannerConfig(),
                movers=None, goal_vel=None, *, pool_size: int = 1024, harvest: int | None = None,
-               harvest_when: int | None = None, active: jax.Array | None = None) -> PlanResult:
+               harvest_when: int | None = None, rare_when: int = 1, active: jax.Array | None = None) -> PlanResult:
     """``vmap(plan)`` over a leading batch axis B of every input (occupancy (B, X, Y, Z), origin (B, 3), resolution
     (B,), ...), through lane pools (``plan_batch_with_collision``, which says what ``active`` does): for large
     batches of plans whose lengths differ."""
@@ -513,4 +514,5 @@ def plan_batch(occupancy, origin, resolution, start_pos, start_vel, start_acc, g
     m = batch_maps(occupancy, origin, resolution, cfg)
     start_pos, start_vel, start_acc, goal = (jnp.asarray(a, jnp.float32) for a in (start_pos, start_vel, start_acc, goal))
     return plan_batch_with_collision(pair_term(cfg), m, start_pos, start_vel, start_acc, goal, cfg, movers, goal_vel,
-                                     pool_size=pool_size, harvest=harvest, harvest_when=harvest_when, active=active)
+                                     pool_size=pool_size, harvest=harvest, harvest_when=harvest_when,
+                                     rare_when=rare_when, active=active)

@@ -131,11 +131,11 @@ def plan_esdf(occupancy, origin, resolution, start_pos, start_vel, start_acc, go
 def plan_esdf_batch(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal,
                     config: PlannerConfig = PlannerConfig(), movers=None, goal_vel=None, d0: float = 0.4, *,
                     pool_size: int = 1024, harvest: int | None = None, harvest_when: int | None = None,
-                    active: jax.Array | None = None) -> PlanResult:
+                    rare_when: int = 1, active: jax.Array | None = None) -> PlanResult:
     """``vmap(plan_esdf)`` through lane pools, as ``planner.plan_batch`` is ``vmap(plan)``."""
     config = _tabv(config)
     m = batch_maps(occupancy, origin, resolution, config)
     start_pos, start_vel, start_acc, goal = (jnp.asarray(a, jnp.float32) for a in (start_pos, start_vel, start_acc, goal))
     return plan_batch_with_collision(EsdfCollision(d0=d0), m, start_pos, start_vel, start_acc, goal, config, movers,
                                      goal_vel, pool_size=pool_size, harvest=harvest, harvest_when=harvest_when,
-                                     active=active)
+                                     rare_when=rare_when, active=active)

@@ -16,7 +16,6 @@ from omega_jax.bspline_optimizer import (
     fitness_cost,
     smoothness_cost,
     terminal_cost,
-    when,
 )
 from omega_jax.occupancy_map import OccupancyMap
 from omega_jax.planner import PairCollision, PairData
@@ -110,21 +109,3 @@ def test_total_cost_finite_on_straight_and_degenerate_curves():
             value, grad = jax.value_and_grad(total)(q)
             assert np.isfinite(float(value)) and np.all(np.isfinite(np.asarray(grad)))
         assert float(curvature_cost(straight, jnp.asarray(MASK), ground, 0.1)) == 0.0
-
-
-def test_when_is_a_cond_that_vmap_skips_when_no_lane_needs_it():
-    calls = []
-
-    def double(x):
-        jax.debug.callback(lambda: calls.append(1))
-        return 2 * x + 1
-
-    x = jnp.arange(4.0)
-    batched = jax.jit(jax.vmap(lambda p, v: when(p, double, v)))
-    np.testing.assert_array_equal(batched(jnp.array([True, False, True, False]), x), [1.0, 1.0, 5.0, 3.0])
-    assert calls
-    calls.clear()
-    np.testing.assert_array_equal(batched(jnp.zeros(4, bool), x), x)
-    jax.effects_barrier()
-    assert not calls
-    assert float(when(True, double, 3.0)) == 7.0 and float(when(False, double, 3.0)) == 3.0

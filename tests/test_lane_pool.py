@@ -18,6 +18,19 @@ def _collatz_loop():
     )
 
 
+def _collatz_with_rare_loop():
+    """The Collatz loop whose odd steps are rare: an odd n is only marked, and the rare step does 3n + 1 (and
+    counts itself in the path sum's weight, so a rare step run twice or skipped changes the result)."""
+    return lane_pool.Loop(
+        init=lambda x: (x["n"], jnp.int32(0), jnp.float32(0.0), jnp.bool_(False)),
+        cond=lambda x, s: s[0] > 1,
+        body=lambda x, s: (jnp.where(s[0] % 2 == 0, s[0] // 2, s[0]), s[1] + 1, s[2] + x["w"] * s[0], s[0] % 2 == 1),
+        finish=lambda x, s: {"steps": s[1], "total": s[2], "id": x["id"]},
+        rare=lambda x, s: (3 * s[0] + 1, s[1], s[2] + 0.5 * x["w"], jnp.bool_(False)),
+        wants_rare=lambda x, s: s[3],
+    )
+
+
 def _reference(loop, xs, n):
     """One plain jitted while loop per item."""
     return [jax.jit(lambda x: lane_pool.run(loop, x))(jax.tree.map(lambda a: a[i], xs)) for i in range(n)]
@@ -43,8 +56,59 @@ def test_pooled_runs_equal_separate_runs(pool, harvest, count, when):
     assert not np.any(np.asarray(pooled["steps"][count:])) and not np.any(np.asarray(pooled["id"][count:]))
 
 
-def test_harvest_when_below_one_is_refused():
+@pytest.mark.parametrize(("pool", "harvest", "when", "rare"), [
+    (8, 1, 1, 1), (8, 3, 2, 3), (16, None, None, 8), (16, 4, 3, 40), (57, None, 1, 20), (1, None, 1, 2),
+])
+def test_pooled_runs_with_a_rare_step_equal_separate_runs(pool, harvest, when, rare):
+    # Lanes that want the rare step wait (body not called) until ``rare`` of them do, or no other lane is stepping.
+    loop = _collatz_with_rare_loop()
+    n = jnp.asarray(np.random.default_rng(1).permutation(np.arange(1, 58)), jnp.int32)
+    xs = {"n": n, "w": jnp.linspace(0.5, 1.5, 57, dtype=jnp.float32), "id": jnp.arange(57)}
+    pooled = jax.jit(lambda xs: lane_pool.run_pooled(loop, xs, pool_size=pool, harvest=harvest, harvest_when=when,
+                                                     rare_when=rare))(xs)
+    ref = _reference(loop, xs, 57)
+    plain = _reference(_collatz_loop(), xs, 57)
+    for i, (r, p) in enumerate(zip(ref, plain)):
+        assert int(pooled["steps"][i]) == int(r["steps"]) and int(pooled["id"][i]) == i
+        assert float(pooled["total"][i]) == pytest.approx(float(r["total"]), rel=1e-6)
+        # The reference itself: the plain loop's orbit, and the rare step ran once per odd number on it.
+        k, odd = int(n[i]), 0
+        while k > 1:
+            odd, k = odd + k % 2, 3 * k + 1 if k % 2 else k // 2
+        assert int(r["steps"]) == int(p["steps"])
+        assert float(r["total"]) == pytest.approx(float(p["total"]) + 0.5 * float(xs["w"][i]) * odd, rel=1e-6)
+    # Under vmap, the rare step runs in the steps where any lane wants it: the same results again.
+    batched = jax.jit(jax.vmap(lambda x: lane_pool.run(loop, x)))(xs)
+    jax.tree.map(np.testing.assert_array_equal, batched, jax.tree.map(lambda *a: np.stack(a), *ref))
+
+
+def test_when_is_a_cond_that_vmap_skips_when_no_lane_needs_it():
+    calls = []
+
+    def double(x):
+        jax.debug.callback(lambda: calls.append(1))
+        return 2 * x + 1
+
+    x = jnp.arange(4.0)
+    batched = jax.jit(jax.vmap(lambda p, v: lane_pool.when(p, double, v)))
+    np.testing.assert_array_equal(batched(jnp.array([True, False, True, False]), x), [1.0, 1.0, 5.0, 3.0])
+    assert calls
+    calls.clear()
+    np.testing.assert_array_equal(batched(jnp.zeros(4, bool), x), x)
+    jax.effects_barrier()
+    assert not calls
+    assert float(lane_pool.when(True, double, 3.0)) == 7.0 and float(lane_pool.when(False, double, 3.0)) == 3.0
+
+
+@pytest.mark.parametrize("keyword", ["harvest_when", "rare_when"])
+def test_waits_below_one_are_refused(keyword):
     loop = _collatz_loop()
     xs = {"n": jnp.arange(1, 5), "w": jnp.ones(4), "id": jnp.arange(4)}
-    with pytest.raises(ValueError, match="harvest_when"):
-        lane_pool.run_pooled(loop, xs, pool_size=2, harvest_when=0)
+    with pytest.raises(ValueError, match=keyword):
+        lane_pool.run_pooled(loop, xs, pool_size=2, **{keyword: 0})
+
+
+def test_a_rare_step_needs_its_predicate():
+    with pytest.raises(ValueError, match="rare and wants_rare"):
+        lane_pool.Loop(init=lambda x: x, cond=lambda x, s: False, body=lambda x, s: s, finish=lambda x, s: s,
+                       rare=lambda x, s: s)
