@@ -46,8 +46,9 @@ class Args:
     """lane pools for ``plan_batch`` (pooled throughput beside the vmap's, at each batch size >= 64; none: skip)"""
     harvest_when: tuple[int, ...] = (0,)
     """``plan_batch``'s harvest_when values timed for each pool (same plans; 0: its default, a quarter of the harvest)"""
-    rare_when: tuple[int, ...] = (1,)
-    """``plan_batch``'s rare_when values (the optimiser's round ends wait for this many lanes) timed for each pool"""
+    rare_when: tuple[int, ...] = (0,)
+    """``plan_batch``'s rare_when values (the optimiser's round ends wait for this many lanes) timed for each pool
+    (0: its default, a sixteenth of the pool)"""
     linesearch_steps: int = OptimizerConfig().linesearch_steps
     """the zoom line search's cap of cost evaluations per L-BFGS iteration (``OptimizerConfig.linesearch_steps``)"""
     vmap: bool = True
@@ -142,8 +143,9 @@ def main(args: Args):
         inputs = _batch(problems, np.arange(b))
         variants = {}
         for p, w, r in itertools.product(args.pool_sizes if b >= 64 else (), args.harvest_when, args.rare_when):
-            pooled = jax.jit(_planner(functools.partial(plan_batch, pool_size=p, harvest_when=w or None, rare_when=r), cfg))
-            name = f"pool_{p}" + (f"_when_{w}" if w else "") + (f"_rare_{r}" if r != 1 else "")
+            options = dict(pool_size=p, harvest_when=w or None, rare_when=r or None)
+            pooled = jax.jit(_planner(functools.partial(plan_batch, **options), cfg))
+            name = f"pool_{p}" + (f"_when_{w}" if w else "") + (f"_rare_{r}" if r else "")
             variants[name] = pooled.lower(*inputs).compile()
         seconds = _median_times(variants, *inputs, repeats=args.repeats)
         for name, pooled in variants.items():

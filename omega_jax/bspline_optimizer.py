@@ -305,13 +305,17 @@ def feasibility_ratio(q: jax.Array, mask: jax.Array, dt: jax.Array, v_max: float
 # batch of 64 benchmark problems do 9x the work of the same plans one by one.)
 #
 # A round's end (new pairs, the collision check, a restart, time re-allocation) is the loop's *rare* step
-# (``lane_pool.Loop``): an iteration that ends a round only marks it ``pending``. Under ``vmap`` the rare step
+# (``lane_pool.Loop``): an iteration that ends a round only marks it ``due``. Under ``vmap`` the rare step
 # then runs at once (in every iteration where some plan needs it: with many plans, nearly all of them); in a
-# lane pool the lanes with a pending end wait until enough of them do. The rare step also evaluates the cost
-# and gradient at the new round's start, which the next iteration's line search begins from, so an iteration
-# evaluates the cost only in its line search.
+# lane pool the lanes with a due step wait until enough of them do. The rare step also evaluates the cost
+# and gradient where the next minimisation starts (a plan's first one too), which its first line search begins
+# from, so an iteration evaluates the cost only in its line search; and the evaluation runs at the width of the
+# pool, not at the width of a harvest's ``init`` (XLA rounds the last bit differently at other widths).
 
 _ROUND, _REFINE, _DONE = 0, 1, 2
+# What a plan's rare step has to do: nothing; evaluate where a minimisation starts; end a round, which
+# converged or hit its cap, or which a rebound stopped (and then evaluate).
+_DUE_NONE, _DUE_START, _DUE_END, _DUE_REBOUND = 0, 1, 2, 3
 
 
 def _lbfgs(cfg: OptimizerConfig) -> optax.GradientTransformationExtraArgs:
@@ -324,8 +328,8 @@ def _lbfgs(cfg: OptimizerConfig) -> optax.GradientTransformationExtraArgs:
 class _Loop:
     """The optimiser's state: the running minimisation (x, opt_state and its iteration count it) of the
     current phase, the phase's problem (the re-timed one in the refine phase), the collision model's data
-    and the ground flags, and the rebound bookkeeping (status: RUNNING while rounds remain); pending: the
-    round has ended and waits for its end (the rare step), pending_rebound: it ended at a rebound."""
+    and the ground flags, the rebound bookkeeping (status: RUNNING while rounds remain), and what the rare step
+    has to do (due: one of the _DUE codes)."""
 
     x: jax.Array
     opt_state: Any
@@ -340,8 +344,7 @@ class _Loop:
     restarts: jax.Array
     iterations: jax.Array
     status: jax.Array
-    pending: jax.Array
-    pending_rebound: jax.Array
+    due: jax.Array
 
 
 @flax.struct.dataclass
@@ -434,9 +437,9 @@ def _evaluated(cfg, term, m, s: _Loop) -> _Loop:
 
 
 def _close(cfg, s: _Loop, refined: jax.Array) -> _Loop:
-    """After an iteration without a pending round end, or after a round's end: a plan out of its iteration budget
-    ends (a round unconverged; a refine phase with its verdict already given), and so does a ``refined`` one."""
-    over = ~s.pending & (s.phase != _DONE) & (s.iterations >= cfg.max_total_iterations)
+    """After an iteration that leaves no round's end due, or after a round's end: a plan out of its iteration
+    budget ends (a round unconverged; a refine phase with its verdict already given), and so does a ``refined`` one."""
+    over = (s.due == _DUE_NONE) & (s.phase != _DONE) & (s.iterations >= cfg.max_total_iterations)
     s = s.replace(status=jnp.where(over & (s.status == RUNNING), FAILED, s.status).astype(jnp.int32))
     return when(refined | over, lambda s: s.replace(x=assemble(s.x, s.problem, s.ground), phase=jnp.int32(_DONE)), s)
 
@@ -444,7 +447,7 @@ def _close(cfg, s: _Loop, refined: jax.Array) -> _Loop:
 def _iteration(cfg, term, m, opt, s: _Loop) -> _Loop:
     """One L-BFGS iteration (optax, zoom line search) of the current phase; a minimisation ends at the
     LBFGS-Lite criterion |g| < eps max(1, |x|), at its iteration cap, or (rounds only) at a rebound: a
-    point newly in collision once the curve is smooth enough. A round that ends is left ``pending``."""
+    point newly in collision once the curve is smooth enough. A round that ends is left ``due``."""
     refine, active = s.phase == _REFINE, s.phase != _DONE
     fun = _objective(cfg, term, m, s)
     value = jnp.where(active, optax.tree.get(s.opt_state, "value"), 0.0)
@@ -463,14 +466,16 @@ def _iteration(cfg, term, m, opt, s: _Loop) -> _Loop:
     # A finished plan's flat cost reads as converged: without ``active`` its lane would ask for a round's end every
     # iteration, and under vmap that makes every plan pay for it (vmap discards a finished lane's results anyway).
     finished = active & (converged | ~finite | rebound | (it >= jnp.where(refine, cfg.refine_iterations, cfg.max_iterations)))
-    s = s.replace(x=x, opt_state=opt_state, it=it, iterations=s.iterations + 1, pending=finished & ~refine,
-                  pending_rebound=rebound)
+    due = jnp.where(finished & ~refine, jnp.where(rebound, _DUE_REBOUND, _DUE_END), _DUE_NONE).astype(jnp.int32)
+    s = s.replace(x=x, opt_state=opt_state, it=it, iterations=s.iterations + 1, due=due)
     return _close(cfg, s, finished & refine)
 
 
 def _round_end(cfg, term, m, opt, start_vel, start_acc, s: _Loop) -> _Loop:
-    """The rare step: the pending round's end, the budget check, and the cost and gradient where the plan goes on."""
-    s = _end_round(cfg, term, m, opt, start_vel, start_acc, s, s.pending_rebound).replace(pending=jnp.bool_(False))
+    """The rare step: the due round's end and the budget check, then the cost and gradient where the plan goes on."""
+    ended, rebound = s.due >= _DUE_END, s.due == _DUE_REBOUND
+    s = when(ended, lambda s: _end_round(cfg, term, m, opt, start_vel, start_acc, s, rebound), s)
+    s = s.replace(due=jnp.int32(_DUE_NONE))
     s = _close(cfg, s, jnp.bool_(False))
     return when(s.phase != _DONE, lambda s: _evaluated(cfg, term, m, s), s)
 
@@ -494,7 +499,7 @@ def optimizer_loop(term: CollisionTerm, cfg: OptimizerConfig) -> Loop:
 
     def init(x: OptInput) -> _Loop:
         x0 = assemble(x.problem.base, x.problem, x.ground)
-        s = _Loop(
+        return _Loop(
             x=x0,
             opt_state=opt.init(x0),
             it=jnp.int32(0),
@@ -508,10 +513,8 @@ def optimizer_loop(term: CollisionTerm, cfg: OptimizerConfig) -> Loop:
             restarts=jnp.int32(0),
             iterations=jnp.int32(0),
             status=jnp.int32(RUNNING),
-            pending=jnp.bool_(False),
-            pending_rebound=jnp.bool_(False),
+            due=jnp.int32(_DUE_START),
         )
-        return _evaluated(cfg, term, x.m, s)
 
     def body(x: OptInput, s: _Loop) -> _Loop:
         return _iteration(cfg, term, x.m, opt, s)
@@ -547,7 +550,7 @@ def optimizer_loop(term: CollisionTerm, cfg: OptimizerConfig) -> Loop:
         )
 
     return Loop(init=init, cond=lambda x, s: s.phase != _DONE, body=body, finish=finish, rare=rare,
-                wants_rare=lambda x, s: s.pending)
+                wants_rare=lambda x, s: s.due != _DUE_NONE)
 
 
 def optimize(term: CollisionTerm, data, m: OccupancyMap, problem: Problem, ground, cfg: OptimizerConfig, start_vel, start_acc) -> OptResult:

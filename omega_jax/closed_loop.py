@@ -90,7 +90,7 @@ class LoopConfig:
     with pools of this many lanes instead (``plan_batch`` is then unused): only the worlds that replan are
     searched and optimised, and a lane whose plan ended takes the next, so a tick costs about the mean plan, not
     the slowest (for GPUs; on a CPU one plan after another is faster). Plans equal the ``plan_batch`` 0 vmap's
-    to the bit when the pool is as wide as the worlds.
+    when the pool is as wide as the worlds, up to XLA's last-bit rounding, which differs between the programs.
     ground_cut: returns below this height are the floor; self_clear: predicted voxels closer than this to the
     robot are dropped (the robot stands there, and a prediction on it would block every plan's start; 0.9 m
     covers the 4-voxel inflation cube's diagonal). perceive_airborne: fuse the network's predictions from scans

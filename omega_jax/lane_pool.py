@@ -27,10 +27,10 @@ __all__ = ["Loop", "run", "run_pooled", "when"]
 
 @dataclasses.dataclass(frozen=True)
 class Loop:
-    """One run per item x: ``s = init(x)``; ``while cond(x, s): s = body(x, s)`` and then ``s = rare(x, s)`` if
-    ``wants_rare(x, s)``; the result is ``finish(x, s)``. The functions see one item (no batch axis) and must be
-    vmap-able. ``rare`` and ``wants_rare`` come together or not at all; ``wants_rare`` is false after ``init``
-    and after ``rare``."""
+    """One run per item x: ``s = init(x)``; ``while cond(x, s): s = body(x, s)``, where after ``init`` and after
+    each ``body`` call comes ``s = rare(x, s)`` if ``wants_rare(x, s)``; the result is ``finish(x, s)``. The
+    functions see one item (no batch axis) and must be vmap-able. ``rare`` and ``wants_rare`` come together or not
+    at all; ``wants_rare`` is false after ``rare``."""
 
     init: Callable[[Any], Any]
     cond: Callable[[Any, Any], jax.Array]
@@ -50,14 +50,17 @@ def when(pred: jax.Array, fn, state):
     return jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros_like(c[0]), fn(c[1])), (pred, state))[1]
 
 
-def _step(loop: Loop, x, s):
-    s = loop.body(x, s)
+def _settle(loop: Loop, x, s):
     return s if loop.rare is None else when(loop.wants_rare(x, s), lambda s: loop.rare(x, s), s)
 
 
 def run(loop: Loop, x):
     """The result of one item's run (jit-able; under ``vmap`` it is the plain batched while loop)."""
-    s = jax.lax.while_loop(lambda s: loop.cond(x, s), lambda s: _step(loop, x, s), loop.init(x))
+
+    def step(s):
+        return _settle(loop, x, loop.body(x, s))
+
+    s = jax.lax.while_loop(lambda s: loop.cond(x, s), step, _settle(loop, x, loop.init(x)))
     return loop.finish(x, s)
 
 
@@ -113,7 +116,7 @@ def _wanting(loop: Loop, lane_x, lane_s) -> jax.Array:
 
 
 def run_pooled(loop: Loop, xs, *, pool_size: int, count=None, harvest: int | None = None,
-               harvest_when: int | None = None, rare_when: int = 1):
+               harvest_when: int | None = None, rare_when: int | None = None):
     """``results[i] = run(loop, xs[i])`` for the first ``count`` items of ``xs`` (leading axis N), through
     ``pool_size`` lanes (jit-able). Results past ``count`` (default N; it may be traced) are zeros.
 
@@ -125,9 +128,10 @@ def run_pooled(loop: Loop, xs, *, pool_size: int, count=None, harvest: int | Non
     ``finish`` / ``init`` less often at the price of idle lanes (on an H200, 4,096 plans through 1,024 lanes:
     2,313 plans/s harvesting whenever a lane ended, 2,634 at 32, the default); every item's result is the same
     whatever it is.
-    rare_when: the loop's ``rare`` step runs only in the steps where at least this many lanes want it, or, once
-    fewer lanes are running (ended ones not counted), that fraction of them; those lanes wait idle until then.
-    The same trade, and again the results do not change.
+    rare_when: the loop's ``rare`` step runs only in the steps where at least this many lanes want it (default
+    a sixteenth of the pool), or, once fewer lanes are running (ended ones not counted), that fraction of them;
+    those lanes wait idle until then. The same trade, and again the results do not change (on the CPU, 1,024
+    plans through 512 lanes: 28.3 / 31.8 plans/s at 1, 31.2 / 33.6 at 32, the default).
     """
     for name, value in (("harvest_when", harvest_when), ("rare_when", rare_when)):
         if value is not None and value < 1:
@@ -135,7 +139,7 @@ def run_pooled(loop: Loop, xs, *, pool_size: int, count=None, harvest: int | Non
     n = jax.tree.leaves(xs)[0].shape[0]
     p = max(1, min(pool_size, n))
     k = max(1, min(harvest or p // 8, p))
-    pool = _Pool(n=n, p=p, k=k, w=min(harvest_when or max(1, k // 4), p), r=min(rare_when, p))
+    pool = _Pool(n=n, p=p, k=k, w=min(harvest_when or max(1, k // 4), p), r=min(rare_when or max(1, p // 16), p))
     count = jnp.asarray(n if count is None else count, jnp.int32)
     first = jnp.arange(p)
     lane_x = _take(xs, first)

@@ -421,12 +421,13 @@ def _run_some(loop: lane_pool.Loop, xs, which: jax.Array, **pool):
 def plan_batch_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, goal, config: PlannerConfig,
                               movers: jax.Array | None = None, goal_vel: jax.Array | None = None, *,
                               pool_size: int = 1024, harvest: int | None = None, harvest_when: int | None = None,
-                              rare_when: int = 1, active: jax.Array | None = None) -> PlanResult:
+                              rare_when: int | None = None, active: jax.Array | None = None) -> PlanResult:
     """``vmap(plan_with_collision)`` over a leading batch axis B of every input, with the search and the
     optimiser run through pools of ``pool_size`` lanes (``lane_pool.run_pooled``): a lane whose search or
     optimisation has ended takes the next one, and only failed plans are optimised again. The batch's time then
-    follows the mean plan, not the slowest. The vmap's results to the bit at equal width (XLA rounds the last bit
-    differently at other widths). The second attempt's inputs are built for every plan, a small vmapped cost; only
+    follows the mean plan, not the slowest. The vmap's results at equal width (to the bit on the tests' problems;
+    XLA rounds the last bit differently at other widths, and may in other programs: a closed-loop problem's search
+    cost differed by 2e-6 between ``jit(vmap(plan))`` and this, in the code before and after ef636db). The second attempt's inputs are built for every plan, a small vmapped cost; only
     the failed plans' optimisations run.
 
     active (B,) bool or None (all): only these plans are searched and optimised; the others' results are zeros
@@ -506,7 +507,8 @@ def batch_maps(occupancy, origin, resolution, config: PlannerConfig) -> Occupanc
 
 def plan_batch(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal, config: PlannerConfig = PlannerConfig(),
                movers=None, goal_vel=None, *, pool_size: int = 1024, harvest: int | None = None,
-               harvest_when: int | None = None, rare_when: int = 1, active: jax.Array | None = None) -> PlanResult:
+               harvest_when: int | None = None, rare_when: int | None = None,
+               active: jax.Array | None = None) -> PlanResult:
     """``vmap(plan)`` over a leading batch axis B of every input (occupancy (B, X, Y, Z), origin (B, 3), resolution
     (B,), ...), through lane pools (``plan_batch_with_collision``, which says what ``active`` does): for large
     batches of plans whose lengths differ."""

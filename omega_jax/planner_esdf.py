@@ -131,7 +131,7 @@ def plan_esdf(occupancy, origin, resolution, start_pos, start_vel, start_acc, go
 def plan_esdf_batch(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal,
                     config: PlannerConfig = PlannerConfig(), movers=None, goal_vel=None, d0: float = 0.4, *,
                     pool_size: int = 1024, harvest: int | None = None, harvest_when: int | None = None,
-                    rare_when: int = 1, active: jax.Array | None = None) -> PlanResult:
+                    rare_when: int | None = None, active: jax.Array | None = None) -> PlanResult:
     """``vmap(plan_esdf)`` through lane pools, as ``planner.plan_batch`` is ``vmap(plan)``."""
     config = _tabv(config)
     m = batch_maps(occupancy, origin, resolution, config)

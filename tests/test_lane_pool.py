@@ -19,14 +19,22 @@ def _collatz_loop():
 
 
 def _collatz_with_rare_loop():
-    """The Collatz loop whose odd steps are rare: an odd n is only marked, and the rare step does 3n + 1 (and
-    counts itself in the path sum's weight, so a rare step run twice or skipped changes the result)."""
+    """The Collatz loop with its odd steps (3n + 1) as the rare step, wanted wherever n is odd and above 1, after
+    ``init`` too: the body only halves. Run right, it is the plain loop step for step; a rare step run twice or
+    skipped, or a body step on an odd n, changes the count or the sum."""
+    def wants(n):
+        return (n % 2 == 1) & (n > 1)
+
+    def halve(x, s):
+        halved = s[0] // 2, s[1] + 1, s[2] + x["w"] * s[0], wants(s[0] // 2)
+        return jax.tree.map(lambda a, b: jnp.where(s[0] % 2 == 0, a, b), halved, (s[0], s[1] - 1000, s[2], s[3]))
+
     return lane_pool.Loop(
-        init=lambda x: (x["n"], jnp.int32(0), jnp.float32(0.0), jnp.bool_(False)),
+        init=lambda x: (x["n"], jnp.int32(0), jnp.float32(0.0), wants(x["n"])),
         cond=lambda x, s: s[0] > 1,
-        body=lambda x, s: (jnp.where(s[0] % 2 == 0, s[0] // 2, s[0]), s[1] + 1, s[2] + x["w"] * s[0], s[0] % 2 == 1),
+        body=halve,
         finish=lambda x, s: {"steps": s[1], "total": s[2], "id": x["id"]},
-        rare=lambda x, s: (3 * s[0] + 1, s[1], s[2] + 0.5 * x["w"], jnp.bool_(False)),
+        rare=lambda x, s: (3 * s[0] + 1, s[1] + 1, s[2] + x["w"] * s[0], jnp.bool_(False)),
         wants_rare=lambda x, s: s[3],
     )
 
@@ -71,12 +79,9 @@ def test_pooled_runs_with_a_rare_step_equal_separate_runs(pool, harvest, when, r
     for i, (r, p) in enumerate(zip(ref, plain)):
         assert int(pooled["steps"][i]) == int(r["steps"]) and int(pooled["id"][i]) == i
         assert float(pooled["total"][i]) == pytest.approx(float(r["total"]), rel=1e-6)
-        # The reference itself: the plain loop's orbit, and the rare step ran once per odd number on it.
-        k, odd = int(n[i]), 0
-        while k > 1:
-            odd, k = odd + k % 2, 3 * k + 1 if k % 2 else k // 2
+        # The reference itself is the plain loop, step for step (a body call on an odd n would cost 1,000 steps).
         assert int(r["steps"]) == int(p["steps"])
-        assert float(r["total"]) == pytest.approx(float(p["total"]) + 0.5 * float(xs["w"][i]) * odd, rel=1e-6)
+        assert float(r["total"]) == pytest.approx(float(p["total"]), rel=1e-6)
     # Under vmap, the rare step runs in the steps where any lane wants it: the same results again.
     batched = jax.jit(jax.vmap(lambda x: lane_pool.run(loop, x)))(xs)
     jax.tree.map(np.testing.assert_array_equal, batched, jax.tree.map(lambda *a: np.stack(a), *ref))
