@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import tyro
 
-from omega_jax import ssm, ssm_pallas
+from omega_jax import kernel_profile, ssm, ssm_pallas
 
 D_STATE = 16
 
@@ -73,6 +73,7 @@ VARIANTS = {
             "first": dict(sub=8, block_d=32, num_warps=4),
             "c128": dict(chunk=128), "c512": dict(chunk=512), "s2": dict(sub=2), "s8": dict(sub=8),
             "bd32": dict(block_d=32), "bd128": dict(block_d=128), "w1": dict(num_warps=1), "w4": dict(num_warps=4),
+            "bd32_w1": dict(block_d=32, num_warps=1), "bd128_w4": dict(block_d=128, num_warps=4),
         }.items()
     },
 }
@@ -89,6 +90,9 @@ class Args:
     """Skip running a variant whose XLA temporaries exceed this fraction of device memory (RAM on CPU)."""
     max_seconds: float = 60.0
     """Skip the remaining repeats (and forward+backward) of a variant once one call takes longer."""
+    profile: int = 0
+    """Trace each variant's forward+backward with the JAX profiler and print its ``profile`` most expensive
+    kernels (0: no trace; a GPU needs CUPTI)."""
     json: Path | None = None
 
 
@@ -180,6 +184,10 @@ def bench_variant(case: Case, variant: str, args: Args, budget: int, bandwidth: 
         row[f"{label}_ms"] = timed(compiled, data, args.repeats, args.max_seconds) * 1e3
         floor = fwd_bytes if label == "fwd" else train_bytes
         row[f"{label}_floor_frac"] = floor / bandwidth / (row[f"{label}_ms"] / 1e3)
+        if args.profile and label == "fwdbwd":
+            call = lambda: jax.block_until_ready(compiled(*data))  # noqa: E731
+            kernels = kernel_profile.profile(call, compiled.as_text(), calls=args.repeats)
+            row["fwdbwd_kernels"] = [dataclasses.asdict(k) for k in kernels[: args.profile]]
     return row
 
 
@@ -233,6 +241,9 @@ def main(args: Args) -> None:
                 + (f" {errors}" if errors else ""),
                 flush=True,
             )
+            if "fwdbwd_kernels" in row:
+                kernels = [kernel_profile.KernelRow(**k) for k in row["fwdbwd_kernels"]]
+                print("\n".join(["", *kernel_profile.table(kernels, args.profile), ""]), flush=True)
         del data
     if args.json:
         args.json.write_text(json.dumps(dict(header=header, rows=rows), indent=1))

@@ -30,6 +30,9 @@ from jax.experimental import pallas as pl
 __all__ = ["KernelConfig", "selective_scan_pallas"]
 
 f32 = jnp.float32
+# The decays exp(delta A) are the kernels' one per-(token, channel, state) transcendental: computed as
+# exp2(delta A log2 e) they are one ex2.approx each on the GPU, where exp is libdevice's range-reduced expf.
+LOG2E = 1.4426950408889634
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,6 +91,11 @@ def _load_sub_block(cfg: KernelConfig, j, k, bias, refs: dict):
     return tokens
 
 
+def _decay(d, A2):
+    """exp(delta A) for (block_d,) delta' and A2 = A log2 e of shape (block_d, d_state)."""
+    return jnp.exp2(d[:, None] * A2)
+
+
 def _silu_parts(z):
     sz = _sigmoid(z)
     return z * sz, sz
@@ -102,12 +110,13 @@ def _chunk_summary_kernel(cfg, u_ref, delta_ref, bias_ref, A_ref, B_ref, h_end_r
     """Forward phase 1: the chunk's end state from a zero start, and its sum of delta'."""
     k = pl.program_id(2)
     A, bias = A_ref[...].astype(f32), bias_ref[...].astype(f32)
+    A2 = A * LOG2E
 
     def body(j, carry):
         h, dsum = carry
         for tok in _load_sub_block(cfg, j, k, bias, dict(u=u_ref, delta=delta_ref, B=B_ref)):
             d = tok["delta"]
-            h = jnp.exp(d[:, None] * A) * h + (d * tok["u"])[:, None] * tok["B"][None, :]
+            h = _decay(d, A2) * h + (d * tok["u"])[:, None] * tok["B"][None, :]
             dsum = dsum + d
         return h, dsum
 
@@ -122,6 +131,7 @@ def _output_kernel(cfg, save_states, u_ref, delta_ref, bias_ref, A_ref, B_ref, C
     """Forward phase 3: rescan from the chunk's start state, write y; optionally the state every ``sub`` tokens."""
     k = pl.program_id(2)
     A, bias, Dv = A_ref[...].astype(f32), bias_ref[...].astype(f32), D_ref[...].astype(f32)
+    A2 = A * LOG2E
     refs = dict(u=u_ref, delta=delta_ref, B=B_ref, C=C_ref, **(dict(z=z_ref) if cfg.has_z else {}))
 
     def body(j, h):
@@ -129,7 +139,7 @@ def _output_kernel(cfg, save_states, u_ref, delta_ref, bias_ref, A_ref, B_ref, C
             states_ref[0][j, :, :] = h
         for tok in _load_sub_block(cfg, j, k, bias, refs):
             d, u = tok["delta"], tok["u"]
-            h = jnp.exp(d[:, None] * A) * h + (d * u)[:, None] * tok["B"][None, :]
+            h = _decay(d, A2) * h + (d * u)[:, None] * tok["B"][None, :]
             y = jnp.sum(h * tok["C"][None, :], axis=1) + Dv * u
             if cfg.has_z:
                 y = y * _silu_parts(tok["z"])[0]
@@ -143,6 +153,7 @@ def _reverse_summary_kernel(cfg, dout_ref, z_ref, C_ref, delta_ref, bias_ref, A_
     """Backward phase 1: run g_t = C_t dy_t + a_{t+1} g_{t+1} from zero; q = a_first g_first."""
     k = pl.program_id(2)
     A, bias = A_ref[...].astype(f32), bias_ref[...].astype(f32)
+    A2 = A * LOG2E
     n_sub = cfg.chunk // cfg.sub
     refs = dict(dout=dout_ref, delta=delta_ref, C=C_ref, **(dict(z=z_ref) if cfg.has_z else {}))
 
@@ -150,7 +161,7 @@ def _reverse_summary_kernel(cfg, dout_ref, z_ref, C_ref, delta_ref, bias_ref, A_
         for tok in reversed(_load_sub_block(cfg, n_sub - 1 - i, k, bias, refs)):
             dy = tok["dout"] * _silu_parts(tok["z"])[0] if cfg.has_z else tok["dout"]
             g = tok["C"][None, :] * dy[:, None] + carry
-            carry = jnp.exp(tok["delta"][:, None] * A) * g
+            carry = _decay(tok["delta"], A2) * g
         return carry
 
     q_ref[...] = jax.lax.fori_loop(0, n_sub, body, jnp.zeros(A.shape, f32))
@@ -161,6 +172,7 @@ def _gradient_kernel(cfg, u_ref, delta_ref, bias_ref, A_ref, B_ref, C_ref, D_ref
     """Backward phase 3: every gradient of the chunk, ``sub`` tokens at a time from the last."""
     k = pl.program_id(2)
     A, bias, Dv = A_ref[...].astype(f32), bias_ref[...].astype(f32), D_ref[...].astype(f32)
+    A2 = A * LOG2E
     n_sub = cfg.chunk // cfg.sub
     refs = dict(u=u_ref, delta=delta_ref, B=B_ref, C=C_ref, dout=dout_ref, **(dict(z=z_ref) if cfg.has_z else {}))
 
@@ -172,7 +184,7 @@ def _gradient_kernel(cfg, u_ref, delta_ref, bias_ref, A_ref, B_ref, C_ref, D_ref
         h = [states_ref[j, :, :]]
         for tok in tokens:
             d = tok["delta"]
-            tok["a"] = jnp.exp(d[:, None] * A)
+            tok["a"] = _decay(d, A2)
             h.append(tok["a"] * h[-1] + (d * tok["u"])[:, None] * tok["B"][None, :])
         for s in reversed(range(cfg.sub)):
             tok = tokens[s]
