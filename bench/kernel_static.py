@@ -46,6 +46,7 @@ class Args:
     sub: int = 4
     block_d: int = 64
     num_warps: int = 2
+    chunk_carry: ssm_pallas.ChunkCarry = "associative"
     sm: int = 90
     """compute capability as major * 10 + minor (90: H100 / H200)"""
 
@@ -69,7 +70,8 @@ def triton_modules(args: Args) -> list[str]:
     rows = jnp.zeros((1, args.length, args.d_state))
     vec = jnp.zeros((args.d_inner,))
     data = (seq, seq, -jnp.ones((args.d_inner, args.d_state)), rows, rows, vec, seq, vec)
-    tiling = dict(chunk=args.chunk, sub=args.sub, block_d=args.block_d, num_warps=args.num_warps)
+    tiling = dict(chunk=args.chunk, sub=args.sub, block_d=args.block_d, num_warps=args.num_warps,
+                  chunk_carry=args.chunk_carry)
 
     def loss(*a):
         return jnp.vdot(ssm_pallas.selective_scan_pallas(*a, delta_softplus=True, interpret=False, **tiling), a[0])
@@ -135,8 +137,9 @@ def compile_module(ttir: str, args: Args, directory: Path) -> dict:
 
 
 def main(args: Args) -> None:
-    print(f"# kernel_static: sm_{args.sm}, L={args.length}, D={args.d_inner}, N={args.d_state}, chunk {args.chunk}, "
-          f"sub {args.sub}, block_d {args.block_d}, {args.num_warps} warps; loop = one iteration ({args.sub} tokens)")  # fmt: skip
+    print(f"# kernel_static: sm_{args.sm}, L={args.length}, D={args.d_inner}, N={args.d_state}, "
+          f"chunk {args.chunk}, sub {args.sub}, block_d {args.block_d}, {args.num_warps} warps, "
+          f"{args.chunk_carry} carry; loop = one iteration ({args.sub} tokens)")  # fmt: skip
     print("| kernel | registers | spill bytes | loop instructions | " + " | ".join(LOOP_OPS) + " |")
     print("|---" * (4 + len(LOOP_OPS)) + "|")
     with tempfile.TemporaryDirectory() as directory:

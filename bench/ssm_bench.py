@@ -74,6 +74,7 @@ VARIANTS = {
             "c128": dict(chunk=128), "c512": dict(chunk=512), "s2": dict(sub=2), "s8": dict(sub=8),
             "bd32": dict(block_d=32), "bd128": dict(block_d=128), "w1": dict(num_warps=1), "w4": dict(num_warps=4),
             "bd32_w1": dict(block_d=32, num_warps=1), "bd128_w4": dict(block_d=128, num_warps=4),
+            "seqcarry": dict(chunk_carry="sequential"),
         }.items()
     },
 }

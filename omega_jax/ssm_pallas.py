@@ -7,11 +7,12 @@ time (the inner steps unrolled so their loads issue together). Chunks run in par
 phases, the chunked form of the scan (design/ssm.md 1.3-1.4):
 
   forward   1. each chunk scans from a zero state -> its end state and sum of delta'
-            2. a tiny associative scan over the chunks (plain JAX) -> every chunk's start state
+            2. the state carried across the chunks (an associative scan in JAX, or one program per
+               channel block looping over them: ``chunk_carry``) -> every chunk's start state
             3. each chunk rescans from its true start state and writes y (D skip and SiLU(z) gate
                fused); under differentiation it also saves the state every ``sub`` tokens
   backward  1. each chunk runs the reverse recurrence g_t = C_t dy_t + a_{t+1} g_{t+1} from zero
-            2. a reverse associative scan over the chunks -> the gradient entering each chunk
+            2. the same carry from the last chunk -> the gradient entering each chunk
             3. each chunk, ``sub`` tokens at a time from the last, recomputes its states from the
                saved ones, runs the reverse recurrence and forms every gradient; reductions over
                channels (dB, dC) and over time (dA, dD, d delta_bias) are written as per-program
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +32,7 @@ from jax.experimental import pallas as pl
 __all__ = ["KernelConfig", "selective_scan_pallas"]
 
 f32 = jnp.float32
+ChunkCarry = Literal["associative", "sequential"]
 # The decays exp(delta A) are the kernels' one per-(token, channel, state) transcendental: computed as
 # exp2(delta A log2 e) they are one ex2.approx each on the GPU, where exp is libdevice's range-reduced expf.
 LOG2E = 1.4426950408889634
@@ -47,6 +50,7 @@ class KernelConfig:
     has_z: bool
     interpret: bool
     num_warps: int = 2
+    chunk_carry: ChunkCarry = "associative"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -221,6 +225,51 @@ def _gradient_kernel(cfg, u_ref, delta_ref, bias_ref, A_ref, B_ref, C_ref, D_ref
     dbias_ref[...] = dbias
 
 
+def _chunk_carry_kernel(cfg, unroll, reverse, decay_ref, add_ref, init_ref, carried_ref, final_ref):
+    """Phase 2 of both passes: the carry across the chunks of one (batch, channel block), in chunk order
+    (reverse: from the last). carried[k] = the carry entering chunk k, then carry = decay[k] carry + add[k]:
+    forward, add = each chunk's end state from zero and carried = its start state; backward, add = q and
+    carried = the gradient entering each chunk from after it. ``unroll`` chunks per step, loaded together."""
+    n_chunks = decay_ref.shape[0]
+
+    def body(i, carry):
+        ks = [i * unroll + s for s in range(unroll)]
+        if reverse:
+            ks = [n_chunks - 1 - k for k in ks]
+        rows = [(decay_ref[k, :, :], add_ref[k, :, :]) for k in ks]
+        for k, (decay, add) in zip(ks, rows):
+            carried_ref[k, :, :] = carry
+            carry = decay * carry + add
+        return carry
+
+    final_ref[...] = jax.lax.fori_loop(0, n_chunks // unroll, body, init_ref[...])
+
+
+def _combine(earlier, later):
+    a_e, b_e = earlier
+    a_l, b_l = later
+    return a_l * a_e, a_l * b_e + b_l
+
+
+def _across_chunks(cfg: KernelConfig, decay, add, init, reverse: bool):
+    """Phase 2 over (batch, chunks, d_inner, d_state) arrays: (carried, final carry) as ``_chunk_carry_kernel``
+    describes, by that kernel (``chunk_carry="sequential"``) or by an associative scan over the chunks in JAX."""
+    init = init.astype(f32)
+    if cfg.chunk_carry == "associative":
+        flip = (lambda x: x[:, ::-1]) if reverse else (lambda x: x)
+        a_cum, b_cum = jax.lax.associative_scan(_combine, (flip(decay), flip(add)), axis=1)
+        ends = a_cum * init[:, None] + b_cum
+        return flip(jnp.concatenate([init[:, None], ends[:, :-1]], axis=1)), ends[:, -1]
+    batch, K, d_inner, N = decay.shape
+    chunks = pl.BlockSpec((None, K, cfg.block_d, N), lambda b, j: (b, 0, j, 0))
+    state = pl.BlockSpec((None, cfg.block_d, N), lambda b, j: (b, j, 0))
+    return _launch(
+        functools.partial(_chunk_carry_kernel, cfg, _pow2_at_most(K, 4), reverse), cfg, (batch, d_inner // cfg.block_d),
+        (decay, add, init), (chunks, chunks, state),
+        (jax.ShapeDtypeStruct(decay.shape, f32), jax.ShapeDtypeStruct(init.shape, f32)), (chunks, state),
+    )
+
+
 # ----------------------------------------------------------------------------------------------
 # Launch helpers
 # ----------------------------------------------------------------------------------------------
@@ -253,12 +302,6 @@ def _launch(kernel, cfg: KernelConfig, grid, inputs, in_specs, out_shapes, out_s
     )(*inputs)
 
 
-def _combine(earlier, later):
-    a_e, b_e = earlier
-    a_l, b_l = later
-    return a_l * a_e, a_l * b_e + b_l
-
-
 def _shapes(cfg: KernelConfig, u, A):
     batch, padded, d_inner = u.shape
     return batch, padded, d_inner, A.shape[1], padded // cfg.chunk, d_inner // cfg.block_d
@@ -274,9 +317,7 @@ def _forward(cfg: KernelConfig, save_states: bool, u, delta, A, B, C, D, z, bias
         (sp.chunk_state, sp.chunk_vec),
     )
     decay = jnp.exp(A.astype(f32) * dsum[..., None])  # prod of a_t over each chunk
-    a_cum, h_cum = jax.lax.associative_scan(_combine, (decay, h_end), axis=1)
-    ends = a_cum * h0[:, None] + h_cum
-    starts = jnp.concatenate([h0[:, None], ends[:, :-1]], axis=1)
+    starts, h_last = _across_chunks(cfg, decay, h_end, h0, reverse=False)
     out_shapes = [jax.ShapeDtypeStruct(u.shape, u.dtype)]
     out_specs = [sp.seq]
     if save_states:
@@ -289,7 +330,7 @@ def _forward(cfg: KernelConfig, save_states: bool, u, delta, A, B, C, D, z, bias
         tuple(out_shapes), tuple(out_specs),
     )
     states = outs[1] if save_states else None
-    return outs[0], ends[:, -1], states, decay
+    return outs[0], h_last, states, decay
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
@@ -313,10 +354,8 @@ def _fused_scan_bwd(cfg, residuals, cotangents):
         (dout, z, C, delta, bias, A), (sp.seq, sp.seq, sp.rows, sp.seq, sp.vec, sp.A),
         jax.ShapeDtypeStruct((batch, K, d_inner, N), f32), sp.chunk_state,
     )
-    # Reverse scan over chunks: G_{k-1} = decay_k G_k + q_k, starting from G_{K-1} = dh_last.
-    a_cum, q_cum = jax.lax.associative_scan(_combine, (decay[:, ::-1], q[:, ::-1]), axis=1)
-    g_before = (a_cum * dh_last.astype(f32)[:, None] + q_cum)[:, ::-1]  # [k] = G_{k-1}
-    g_in = jnp.concatenate([g_before[:, 1:], dh_last.astype(f32)[:, None]], axis=1)
+    # From the last chunk: G_{k-1} = decay_k G_k + q_k from G_{K-1} = dh_last; g_in[k] = G_k.
+    g_in, dh0 = _across_chunks(cfg, decay, q, dh_last, reverse=True)
     seq_out = jax.ShapeDtypeStruct(u.shape, u.dtype)
     out_shapes = [
         seq_out, jax.ShapeDtypeStruct(delta.shape, delta.dtype),
@@ -338,7 +377,7 @@ def _fused_scan_bwd(cfg, residuals, cotangents):
     dz = outs[7] if cfg.has_z else jnp.zeros_like(z)
     return (
         du, ddelta, dA.sum((0, 1)).astype(A.dtype), dB.sum(1).astype(B.dtype), dC.sum(1).astype(C.dtype),
-        dD.sum((0, 1)).astype(D.dtype), dz, dbias.sum((0, 1)).astype(bias.dtype), g_before[:, 0].astype(h0.dtype),
+        dD.sum((0, 1)).astype(D.dtype), dz, dbias.sum((0, 1)).astype(bias.dtype), dh0.astype(h0.dtype),
     )
 
 
@@ -360,17 +399,25 @@ def _next_pow2(n: int) -> int:
 def selective_scan_pallas(
     u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False, *,
     initial_state=None, return_last_state=False, chunk: int = 256, sub: int = 4, block_d: int = 64,
-    num_warps: int = 2, interpret: bool | None = None,
+    num_warps: int = 2, chunk_carry: ChunkCarry = "associative", interpret: bool | None = None,
 ):
     """The fused kernel behind ``selective_scan(..., impl="pallas")``; shapes as there.
 
     ``chunk`` tokens per program, ``sub`` tokens unrolled per step (and the spacing of the states
     saved for the backward), ``block_d`` channels per program; all powers of two, adjusted down to
-    the problem. The defaults are the fastest tiling of a sweep at 65,536 x 512 on an H200
-    (BENCHMARKS.md). ``interpret`` defaults to True off GPU (Pallas interpret mode, for tests on CPU).
+    the problem. ``chunk_carry`` picks how phase 2 carries the state across the chunks: ``"associative"``,
+    a ``jax.lax.associative_scan`` over them, or ``"sequential"``, one Pallas program per channel block
+    looping over them (a single launch where the scan is dozens of small XLA kernels; not yet timed on a
+    GPU, ``ssm_bench.py``'s ``pallas_seqcarry``). The defaults are the fastest tiling of a sweep at
+    65,536 x 512 on an H200 (BENCHMARKS.md). ``interpret`` defaults to True off GPU (Pallas interpret
+    mode, for tests on CPU).
     """
     batch, length, d_inner = u.shape
     d_state = A.shape[1]
+    if chunk_carry not in ("associative", "sequential"):
+        raise ValueError(
+            f"selective_scan_pallas: chunk_carry must be 'associative' or 'sequential', got {chunk_carry!r}"
+        )
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     sub = min(_next_pow2(sub), _next_pow2(length))
@@ -378,6 +425,7 @@ def selective_scan_pallas(
     cfg = KernelConfig(
         length=length, chunk=chunk, sub=sub, block_d=_pow2_at_most(d_inner, block_d),
         softplus=bool(delta_softplus), has_z=z is not None, interpret=interpret, num_warps=num_warps,
+        chunk_carry=chunk_carry,
     )
     acc = jnp.promote_types(u.dtype, f32)
     n_pad = _next_pow2(d_state) - d_state  # Triton blocks are powers of two

@@ -50,6 +50,32 @@ def test_gradients_match_reference(batch, length, d_inner, d_state, tiling):
         assert rel_err(g, r) <= 1e-5, name
 
 
+@pytest.mark.parametrize("length,chunk", [(128, 16), (77, 16)])  # 8 chunks (carried 4 at a time); 5, one at a time
+def test_chunk_carries_agree(length, chunk):
+    inputs = make_inputs(length + 2, 2, length, 8, 4)
+    args = tuple(inputs[k] for k in GRAD_ARGS)
+    weights = jax.random.normal(jax.random.PRNGKey(5), inputs["u"].shape)
+    argnums = tuple(range(len(GRAD_ARGS)))
+    ref = jax.jit(jax.grad(scan_loss(ssm.selective_scan_ref, weights), argnums))(*args)
+    kw = select(inputs, OPTIONS + ("initial_state",))
+    y_ref, h_ref = scan_ref(**kw, delta_softplus=True, return_last_state=True)
+    for carry in ("associative", "sequential"):
+        tiling = dict(chunk=chunk, sub=4, block_d=4, chunk_carry=carry)
+        y, h = jax.jit(functools.partial(ssm_pallas.selective_scan_pallas, delta_softplus=True, return_last_state=True,
+                                         **tiling))(**kw)  # fmt: skip
+        assert rel_err(y, y_ref) <= 1e-5 and rel_err(h, h_ref) <= 1e-5, carry
+        kernel = functools.partial(ssm_pallas.selective_scan_pallas, **tiling)
+        grads = jax.jit(jax.grad(scan_loss(kernel, weights), argnums))(*args)
+        for name, g, r in zip(GRAD_ARGS, grads, ref):
+            assert rel_err(g, r) <= 1e-5, (carry, name)
+
+
+def test_an_unknown_chunk_carry_is_refused():
+    kw = select(make_inputs(14, 1, 16, 4, 4), ())
+    with pytest.raises(ValueError, match="chunk_carry"):
+        ssm_pallas.selective_scan_pallas(**kw, chunk_carry="parallel")
+
+
 def test_gradients_without_optional_inputs():
     inputs = make_inputs(11, 1, 30, 8, 4)
     kw = select(inputs, ())
