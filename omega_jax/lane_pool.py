@@ -130,8 +130,9 @@ def run_pooled(loop: Loop, xs, *, pool_size: int, count=None, harvest: int | Non
     whatever it is.
     rare_when: the loop's ``rare`` step runs only in the steps where at least this many lanes want it (default
     a sixteenth of the pool), or, once fewer lanes are running (ended ones not counted), that fraction of them;
-    those lanes wait idle until then. The same trade, and again the results do not change (on the CPU, 1,024
-    plans through 512 lanes: 28.3 / 31.8 plans/s at 1, 31.2 / 33.6 at 32, the default).
+    those lanes wait idle until then. The same trade, and again the results do not change (on an H100, 4,096
+    plans through 1,024 lanes: 2,352 plans/s at 1, 2,513 at 64, the default; on the CPU, 1,024 plans through
+    512 lanes: 20.7 at 1, 23.5 at 32).
     """
     for name, value in (("harvest_when", harvest_when), ("rare_when", rare_when)):
         if value is not None and value < 1:

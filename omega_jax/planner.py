@@ -427,8 +427,8 @@ def plan_batch_with_collision(term, m: OccupancyMap, start_pos, start_vel, start
     optimisation has ended takes the next one, and only failed plans are optimised again. The batch's time then
     follows the mean plan, not the slowest. The vmap's results at equal width (to the bit on the tests' problems;
     XLA rounds the last bit differently at other widths, and may in other programs: a closed-loop problem's search
-    cost differed by 2e-6 between ``jit(vmap(plan))`` and this, in the code before and after ef636db). The second attempt's inputs are built for every plan, a small vmapped cost; only
-    the failed plans' optimisations run.
+    cost differed by 2e-6 between ``jit(vmap(plan))`` and this). The second attempt's inputs are built for
+    every plan, a small vmapped cost; only the failed plans' optimisations run.
 
     active (B,) bool or None (all): only these plans are searched and optimised; the others' results are zeros
     (a closed loop's worlds that need no new plan this tick cost the pools nothing). harvest, harvest_when,
