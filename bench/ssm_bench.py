@@ -75,6 +75,9 @@ VARIANTS = {
             "bd32": dict(block_d=32), "bd128": dict(block_d=128), "w1": dict(num_warps=1), "w4": dict(num_warps=4),
             "bd32_w1": dict(block_d=32, num_warps=1), "bd128_w4": dict(block_d=128, num_warps=4),
             "seqcarry": dict(chunk_carry="sequential"),
+            # The backward's gradient kernel tiled on its own, the forward kernels at the defaults.
+            "g32_w1": dict(grad_block_d=32, grad_num_warps=1),
+            "seqcarry_g32_w1": dict(chunk_carry="sequential", grad_block_d=32, grad_num_warps=1),
         }.items()
     },
 }

@@ -51,6 +51,8 @@ class KernelConfig:
     interpret: bool
     num_warps: int = 2
     chunk_carry: ChunkCarry = "associative"
+    grad_block_d: int = 64
+    grad_num_warps: int = 2
 
 
 # ----------------------------------------------------------------------------------------------
@@ -356,6 +358,10 @@ def _fused_scan_bwd(cfg, residuals, cotangents):
     )
     # From the last chunk: G_{k-1} = decay_k G_k + q_k from G_{K-1} = dh_last; g_in[k] = G_k.
     g_in, dh0 = _across_chunks(cfg, decay, q, dh_last, reverse=True)
+    # The gradient kernel holds the most per-channel values, so it has its own tiling.
+    gcfg = dataclasses.replace(cfg, block_d=cfg.grad_block_d, num_warps=cfg.grad_num_warps)
+    nD = d_inner // gcfg.block_d
+    sp, grid = _Specs(gcfg, N), (batch, nD, K)
     seq_out = jax.ShapeDtypeStruct(u.shape, u.dtype)
     out_shapes = [
         seq_out, jax.ShapeDtypeStruct(delta.shape, delta.dtype),
@@ -368,7 +374,7 @@ def _fused_scan_bwd(cfg, residuals, cotangents):
         out_shapes.append(jax.ShapeDtypeStruct(z.shape, z.dtype))
         out_specs.append(sp.seq)
     outs = _launch(
-        functools.partial(_gradient_kernel, cfg), cfg, grid,
+        functools.partial(_gradient_kernel, gcfg), gcfg, grid,
         (u, delta, bias, A, B, C, D, z, dout, states, g_in),
         (sp.seq, sp.seq, sp.vec, sp.A, sp.rows, sp.rows, sp.vec, sp.seq, sp.seq, sp.sub_states, sp.chunk_state),
         tuple(out_shapes), tuple(out_specs),
@@ -399,13 +405,15 @@ def _next_pow2(n: int) -> int:
 def selective_scan_pallas(
     u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False, *,
     initial_state=None, return_last_state=False, chunk: int = 256, sub: int = 4, block_d: int = 64,
-    num_warps: int = 2, chunk_carry: ChunkCarry = "associative", interpret: bool | None = None,
+    num_warps: int = 2, chunk_carry: ChunkCarry = "associative", grad_block_d: int | None = None,
+    grad_num_warps: int | None = None, interpret: bool | None = None,
 ):
     """The fused kernel behind ``selective_scan(..., impl="pallas")``; shapes as there.
 
     ``chunk`` tokens per program, ``sub`` tokens unrolled per step (and the spacing of the states
     saved for the backward), ``block_d`` channels per program; all powers of two, adjusted down to
-    the problem. ``chunk_carry`` picks how phase 2 carries the state across the chunks: ``"associative"``,
+    the problem. ``grad_block_d`` and ``grad_num_warps`` tile the backward's gradient kernel (default:
+    as ``block_d`` and ``num_warps``). ``chunk_carry`` picks how phase 2 carries the state across the chunks: ``"associative"``,
     a ``jax.lax.associative_scan`` over them, or ``"sequential"``, one Pallas program per channel block
     looping over them (a single launch where the scan is dozens of small XLA kernels; not yet timed on a
     GPU, ``ssm_bench.py``'s ``pallas_seqcarry``). The defaults are the fastest tiling of a sweep at
@@ -425,7 +433,8 @@ def selective_scan_pallas(
     cfg = KernelConfig(
         length=length, chunk=chunk, sub=sub, block_d=_pow2_at_most(d_inner, block_d),
         softplus=bool(delta_softplus), has_z=z is not None, interpret=interpret, num_warps=num_warps,
-        chunk_carry=chunk_carry,
+        chunk_carry=chunk_carry, grad_block_d=_pow2_at_most(d_inner, grad_block_d or block_d),
+        grad_num_warps=grad_num_warps or num_warps,
     )
     acc = jnp.promote_types(u.dtype, f32)
     n_pad = _next_pow2(d_state) - d_state  # Triton blocks are powers of two

@@ -36,7 +36,14 @@ def test_values_match_reference(batch, length, d_inner, d_state, tiling):
         assert rel_err(y, np_ref) <= 1e-5 and rel_err(h, np_h) <= 1e-5
 
 
-@pytest.mark.parametrize("batch,length,d_inner,d_state,tiling", TILINGS[:2])
+# The gradient kernel tiled apart from the forward: wider channel blocks than the forward's, and narrower.
+GRAD_TILINGS = TILINGS[:2] + [
+    (2, 64, 8, 4, dict(chunk=16, sub=4, block_d=4, grad_block_d=8, grad_num_warps=1)),
+    (1, 40, 16, 4, dict(chunk=16, sub=4, block_d=16, grad_block_d=4)),
+]
+
+
+@pytest.mark.parametrize("batch,length,d_inner,d_state,tiling", GRAD_TILINGS)
 def test_gradients_match_reference(batch, length, d_inner, d_state, tiling):
     inputs = make_inputs(length + 1, batch, length, d_inner, d_state)
     args = tuple(inputs[k] for k in GRAD_ARGS)
