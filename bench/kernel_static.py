@@ -47,6 +47,10 @@ class Args:
     block_d: int = 64
     num_warps: int = 2
     chunk_carry: ssm_pallas.ChunkCarry = "associative"
+    grad_block_d: int | None = None
+    """the gradient kernel's channel block (default: block_d)"""
+    grad_num_warps: int | None = None
+    """the gradient kernel's warps (default: num_warps)"""
     sm: int = 90
     """compute capability as major * 10 + minor (90: H100 / H200)"""
 
@@ -71,7 +75,7 @@ def triton_modules(args: Args) -> list[str]:
     vec = jnp.zeros((args.d_inner,))
     data = (seq, seq, -jnp.ones((args.d_inner, args.d_state)), rows, rows, vec, seq, vec)
     tiling = dict(chunk=args.chunk, sub=args.sub, block_d=args.block_d, num_warps=args.num_warps,
-                  chunk_carry=args.chunk_carry)
+                  chunk_carry=args.chunk_carry, grad_block_d=args.grad_block_d, grad_num_warps=args.grad_num_warps)
 
     def loss(*a):
         return jnp.vdot(ssm_pallas.selective_scan_pallas(*a, delta_softplus=True, interpret=False, **tiling), a[0])
@@ -114,8 +118,9 @@ def compile_module(ttir: str, args: Args, directory: Path) -> dict:
     name = re.search(r"module @(\w+)", ttir).group(1)
     source = directory / f"{name}.ttir"
     source.write_text(ttir)
+    warps = args.grad_num_warps if name == "_gradient_kernel" and args.grad_num_warps else args.num_warps
     kernel = triton.compile(str(source), target=GPUTarget("cuda", args.sm, 32),
-                            options=dict(num_warps=args.num_warps, num_stages=1))  # fmt: skip
+                            options=dict(num_warps=warps, num_stages=1))  # fmt: skip
     ptx = kernel.asm["ptx"]
     (directory / f"{name}.ptx").write_text(ptx)
     arch = f"sm_{args.sm}a" if args.sm >= 90 else f"sm_{args.sm}"
@@ -139,7 +144,8 @@ def compile_module(ttir: str, args: Args, directory: Path) -> dict:
 def main(args: Args) -> None:
     print(f"# kernel_static: sm_{args.sm}, L={args.length}, D={args.d_inner}, N={args.d_state}, "
           f"chunk {args.chunk}, sub {args.sub}, block_d {args.block_d}, {args.num_warps} warps, "
-          f"{args.chunk_carry} carry; loop = one iteration ({args.sub} tokens)")  # fmt: skip
+          f"{args.chunk_carry} carry, gradient kernel block_d {args.grad_block_d or args.block_d}, "
+          f"{args.grad_num_warps or args.num_warps} warps; loop = one iteration ({args.sub} tokens)")  # fmt: skip
     print("| kernel | registers | spill bytes | loop instructions | " + " | ".join(LOOP_OPS) + " |")
     print("|---" * (4 + len(LOOP_OPS)) + "|")
     with tempfile.TemporaryDirectory() as directory:
