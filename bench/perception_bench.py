@@ -17,6 +17,7 @@ For each network of ``omega_jax.models.MODELS`` on synthetic random inputs of th
   need not add up to it.
 - kernels: the whole eval step at batch 1 traced by the JAX profiler (``kernel_profile``): the device time of
   each HLO instruction with the Python line that made it, and the time per line (``--top`` rows of each).
+- train_kernels: the same for the train step at ``--batch`` (the train dtypes, ``--remat`` as the train phase).
 
 Each (network, phase, dtype) runs in a fresh spawned process, so ``peak_bytes_in_use`` of
 ``jax.devices()[0].memory_stats()`` is that measurement's own peak (None on CPU, which keeps no statistics) and
@@ -30,6 +31,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import functools
 import json
 import multiprocessing
 import platform
@@ -47,7 +49,7 @@ from flax import nnx
 
 from omega_jax import data, kernel_profile, models, occmamba, sparse, training
 
-Phase = Literal["infer", "train", "stages", "kernels"]
+Phase = Literal["infer", "train", "stages", "kernels", "train_kernels"]
 DType = Literal["float32", "bfloat16"]
 
 
@@ -74,9 +76,9 @@ class Args:
     """recompute the stages' activations in the backward pass (OccMambaConfig.remat; networks without
     the option are skipped)"""
     top: int = 25
-    """rows of the kernels phase's tables"""
+    """rows of the kernels phases' tables"""
     hlo_dir: Path | None = None
-    """kernels phase: also write each profiled step's compiled HLO text here ({model}_{dtype}.hlo.txt)"""
+    """kernels phases: also write each profiled step's compiled HLO text here ({model}_{phase}_{dtype}.hlo.txt)"""
     seed: int = 0
     json: Path | None = None
 
@@ -165,8 +167,9 @@ def measure_infer(args: Args, model: training.Model, params, rest, rng) -> dict:
     return row | {"step_ms": seconds * 1e3, "fps": 1 / seconds, "repeats": n, "flatten_ms": flatten}
 
 
-def measure_train(args: Args, model: training.Model, params, rest, rng) -> dict:
-    """Train-step time at ``args.batch``; the state is donated, so each call takes the previous call's state."""
+def compiled_train_call(args: Args, model: training.Model, params, rest, rng) -> tuple[object, object, dict]:
+    """(compiled train step at ``args.batch``, a blocking call of it, its compile stats); the state is donated,
+    so each call takes the previous call's state."""
     tx = training.make_optimizer(training.OptimConfig(), steps_per_epoch=1)
     state = training.init_state(params, rest, tx, args.seed)
     batch = synthetic_batch(model.config, args.points, args.batch, rng, labels=True)
@@ -177,20 +180,28 @@ def measure_train(args: Args, model: training.Model, params, rest, rng) -> dict:
         state, metrics = compiled(state, batch)
         jax.block_until_ready((state, metrics))
 
+    return compiled, call, row
+
+
+def measure_train(args: Args, model: training.Model, params, rest, rng) -> dict:
+    """Train-step time at ``args.batch``."""
+    _, call, row = compiled_train_call(args, model, params, rest, rng)
     seconds, n = median_seconds(call, args.repeats, args.max_seconds)
     return row | {"step_ms": seconds * 1e3, "samples_per_s": args.batch / seconds, "repeats": n}
 
 
-def measure_kernels(args: Args, model: training.Model, params, rest, rng) -> dict:
-    """The eval step at batch 1 (as ``measure_infer``) traced over ``args.repeats`` calls: the ``args.top``
-    most expensive HLO instructions and Python lines, in ms per call."""
-    compiled, call, row = compiled_eval_call(args, model, params, rest, rng)
+def measure_kernels(args: Args, model: training.Model, params, rest, rng, train: bool = False) -> dict:
+    """The eval step at batch 1 (as ``measure_infer``), or with ``train`` the train step (as
+    ``measure_train``), traced over ``args.repeats`` calls: the ``args.top`` most expensive HLO instructions
+    and Python lines, in ms per call."""
+    compiled, call, row = (compiled_train_call if train else compiled_eval_call)(args, model, params, rest, rng)
     seconds, _ = median_seconds(call, args.repeats, args.max_seconds)
     rows = kernel_profile.profile(call, compiled.as_text(), calls=args.repeats)
     if args.hlo_dir is not None:
         args.hlo_dir.mkdir(parents=True, exist_ok=True)
         dtype = getattr(model.config, "compute_dtype", "float32")
-        (args.hlo_dir / f"{model.spec.name}_{dtype}.hlo.txt").write_text(compiled.as_text())
+        phase = "train" if train else "eval"
+        (args.hlo_dir / f"{model.spec.name}_{phase}_{dtype}.hlo.txt").write_text(compiled.as_text())
     return row | {
         "step_ms": seconds * 1e3,
         "kernels": [dataclasses.asdict(r) for r in rows[: args.top]],
@@ -263,7 +274,8 @@ def measure(args: Args, job: Job) -> dict:
     """One measurement in this (fresh) process: the row of ``job`` with the process's peak device memory."""
     spec, config = models.get_spec(job.model), net_config(args, job.model, job.dtype)
     model, params, rest = training.build_model(spec, config, args.seed)
-    phase = {"infer": measure_infer, "train": measure_train, "stages": measure_stages, "kernels": measure_kernels}[job.phase]
+    phase = {"infer": measure_infer, "train": measure_train, "stages": measure_stages, "kernels": measure_kernels,
+             "train_kernels": functools.partial(measure_kernels, train=True)}[job.phase]  # fmt: skip
     row = phase(args, model, params, rest, np.random.default_rng(args.seed))
     stats = jax.devices()[0].memory_stats()
     peak = stats.get("peak_bytes_in_use") if stats else None
@@ -290,7 +302,7 @@ def run_isolated(args: Args, job: Job) -> dict:
 
 def jobs(args: Args) -> list[Job]:
     dtypes = {"infer": args.infer_dtypes, "train": args.train_dtypes, "stages": args.infer_dtypes,
-              "kernels": args.infer_dtypes}  # fmt: skip
+              "kernels": args.infer_dtypes, "train_kernels": args.train_dtypes}  # fmt: skip
     return [Job(m, p, d) for m in args.models for p in args.phases for d in dtypes[p]]
 
 
@@ -355,7 +367,9 @@ def kernels_tables(args: Args, rows: list[dict]) -> list[str]:
     lines = []
     for r in (r for r in rows if "kernels" in r):
         kernels = [kernel_profile.KernelRow(**k) for k in r["kernels"]]
-        lines += ["", f"{r['model']} eval step, {column_name('infer', r['dtype'])}: kernels "
+        step = "train step" if r["phase"] == "train_kernels" else "eval step"
+        phase = "train" if r["phase"] == "train_kernels" else "infer"
+        lines += ["", f"{r['model']} {step}, {column_name(phase, r['dtype'])}: kernels "
                   f"{r['kernels_total_ms']:.2f} ms per call, stream idle {r['idle_total_ms']:.2f} ms, "
                   f"step {r['step_ms']:.2f} ms"]  # fmt: skip
         lines += kernel_profile.table(kernels, args.top)[:-2]
