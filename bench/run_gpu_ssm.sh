@@ -24,7 +24,7 @@ for phase in $phases; do
         2>&1 | tee "$out/ssm_tune.md" ;;
     split)
       XLA_FLAGS=--xla_gpu_enable_command_buffer= python3 bench/ssm_bench.py --cases bev65k --profile 12 \
-        --json "$out/ssm_split.json" --variants pallas pallas_seqcarry pallas_g32_w1 pallas_g32 pallas_g16 pallas_gw4 pallas_seqcarry_g32_w1 2>&1 | tee "$out/ssm_split.md" ;;
+        --json "$out/ssm_split.json" --variants pallas pallas_seqcarry pallas_g32_w1 pallas_g32 pallas_g16 pallas_g16_w1 pallas_gw4 pallas_seqcarry_g32_w1 2>&1 | tee "$out/ssm_split.md" ;;
     table)
       python3 bench/ssm_bench.py --max-seconds 5 --json "$out/ssm_gpu.json" --variants \
         sequential full chunked1024 chunked4096 pallas pallas_seqcarry 2>&1 | tee "$out/ssm_gpu.md" ;;

@@ -77,7 +77,8 @@ VARIANTS = {
             "seqcarry": dict(chunk_carry="sequential"),
             # The backward's gradient kernel tiled on its own, the forward kernels at the defaults.
             "g32_w1": dict(grad_block_d=32, grad_num_warps=1), "g32": dict(grad_block_d=32),
-            "g16": dict(grad_block_d=16), "gw4": dict(grad_num_warps=4),
+            "g16": dict(grad_block_d=16), "g16_w1": dict(grad_block_d=16, grad_num_warps=1),
+            "gw4": dict(grad_num_warps=4),
             "seqcarry_g32_w1": dict(chunk_carry="sequential", grad_block_d=32, grad_num_warps=1),
         }.items()
     },
