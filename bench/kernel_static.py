@@ -46,11 +46,9 @@ class Args:
     sub: int = 4
     block_d: int = 64
     num_warps: int = 2
-    chunk_carry: ssm_pallas.ChunkCarry = "associative"
-    grad_block_d: int | None = None
-    """the gradient kernel's channel block (default: block_d)"""
-    grad_num_warps: int | None = None
-    """the gradient kernel's warps (default: num_warps)"""
+    grad_block_d: int = 32
+    grad_num_warps: int = 1
+    chunk_carry: ssm_pallas.ChunkCarry = "auto"
     sm: int = 90
     """compute capability as major * 10 + minor (90: H100 / H200)"""
 
@@ -118,7 +116,7 @@ def compile_module(ttir: str, args: Args, directory: Path) -> dict:
     name = re.search(r"module @(\w+)", ttir).group(1)
     source = directory / f"{name}.ttir"
     source.write_text(ttir)
-    warps = args.grad_num_warps if name == "_gradient_kernel" and args.grad_num_warps else args.num_warps
+    warps = args.grad_num_warps if name == "_gradient_kernel" else args.num_warps
     kernel = triton.compile(str(source), target=GPUTarget("cuda", args.sm, 32),
                             options=dict(num_warps=warps, num_stages=1))  # fmt: skip
     ptx = kernel.asm["ptx"]
@@ -144,8 +142,8 @@ def compile_module(ttir: str, args: Args, directory: Path) -> dict:
 def main(args: Args) -> None:
     print(f"# kernel_static: sm_{args.sm}, L={args.length}, D={args.d_inner}, N={args.d_state}, "
           f"chunk {args.chunk}, sub {args.sub}, block_d {args.block_d}, {args.num_warps} warps, "
-          f"{args.chunk_carry} carry, gradient kernel block_d {args.grad_block_d or args.block_d}, "
-          f"{args.grad_num_warps or args.num_warps} warps; loop = one iteration ({args.sub} tokens)")  # fmt: skip
+          f"{args.chunk_carry} carry, gradient kernel block_d {args.grad_block_d}, {args.grad_num_warps} warps; "
+          f"loop = one iteration ({args.sub} tokens)")  # fmt: skip
     print("| kernel | registers | spill bytes | loop instructions | " + " | ".join(LOOP_OPS) + " |")
     print("|---" * (4 + len(LOOP_OPS)) + "|")
     with tempfile.TemporaryDirectory() as directory:

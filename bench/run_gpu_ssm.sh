@@ -20,13 +20,13 @@ for phase in $phases; do
     tune)
       python3 bench/ssm_bench.py --cases bev65k --json "$out/ssm_tune.json" --variants \
         full chunked4096 pallas pallas_first pallas_c128 pallas_c512 pallas_s2 pallas_s8 pallas_bd32 pallas_bd128 \
-        pallas_w1 pallas_w4 pallas_bd32_w1 pallas_bd128_w4 pallas_seqcarry pallas_g32_w1 pallas_seqcarry_g32_w1 \
+        pallas_w1 pallas_w4 pallas_bd32_w1 pallas_bd128_w4 pallas_seqcarry pallas_assoccarry pallas_g64_w2 pallas_g32_w2 pallas_g16_w1 \
         2>&1 | tee "$out/ssm_tune.md" ;;
     split)
       XLA_FLAGS=--xla_gpu_enable_command_buffer= python3 bench/ssm_bench.py --cases bev65k --profile 12 \
-        --json "$out/ssm_split.json" --variants pallas pallas_seqcarry pallas_g32_w1 pallas_g32 pallas_g16 pallas_g16_w1 pallas_gw4 pallas_seqcarry_g32_w1 2>&1 | tee "$out/ssm_split.md" ;;
+        --json "$out/ssm_split.json" --variants pallas pallas_seqcarry pallas_assoccarry pallas_g64_w2 pallas_g16_w1 2>&1 | tee "$out/ssm_split.md" ;;
     table)
       python3 bench/ssm_bench.py --max-seconds 5 --json "$out/ssm_gpu.json" --variants \
-        sequential full chunked1024 chunked4096 pallas pallas_seqcarry 2>&1 | tee "$out/ssm_gpu.md" ;;
+        sequential full chunked1024 chunked4096 pallas pallas_seqcarry pallas_assoccarry 2>&1 | tee "$out/ssm_gpu.md" ;;
   esac
 done

@@ -65,7 +65,8 @@ VARIANTS = {
     "chunked_seq1024": _portable("chunked_sequential", chunk_size=1024),
     "auto": _portable("auto"),
     "pallas": _portable("pallas"),
-    # Tilings of the fused kernel (defaults: chunk 256, sub 4, block_d 64, 2 warps).
+    # Tilings of the fused kernel (defaults: chunk 256, sub 4, block_d 64, 2 warps; the gradient kernel 32
+    # channels, 1 warp; the carry across chunks "auto").
     **{
         f"pallas_{name}": functools.partial(ssm_pallas.selective_scan_pallas, **kw)
         for name, kw in {
@@ -74,12 +75,11 @@ VARIANTS = {
             "c128": dict(chunk=128), "c512": dict(chunk=512), "s2": dict(sub=2), "s8": dict(sub=8),
             "bd32": dict(block_d=32), "bd128": dict(block_d=128), "w1": dict(num_warps=1), "w4": dict(num_warps=4),
             "bd32_w1": dict(block_d=32, num_warps=1), "bd128_w4": dict(block_d=128, num_warps=4),
-            "seqcarry": dict(chunk_carry="sequential"),
-            # The backward's gradient kernel tiled on its own, the forward kernels at the defaults.
-            "g32_w1": dict(grad_block_d=32, grad_num_warps=1), "g32": dict(grad_block_d=32),
-            "g16": dict(grad_block_d=16), "g16_w1": dict(grad_block_d=16, grad_num_warps=1),
-            "gw4": dict(grad_num_warps=4),
-            "seqcarry_g32_w1": dict(chunk_carry="sequential", grad_block_d=32, grad_num_warps=1),
+            "seqcarry": dict(chunk_carry="sequential"), "assoccarry": dict(chunk_carry="associative"),
+            # The backward's gradient kernel tiled on its own (default 32 channels, 1 warp; 64 / 2 before).
+            "g64_w2": dict(grad_block_d=64, grad_num_warps=2), "g32_w2": dict(grad_num_warps=2),
+            "g16_w1": dict(grad_block_d=16), "g16_w2": dict(grad_block_d=16, grad_num_warps=2),
+            "g64_w4": dict(grad_block_d=64, grad_num_warps=4),
         }.items()
     },
 }

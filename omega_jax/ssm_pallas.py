@@ -14,7 +14,8 @@ phases, the chunked form of the scan (design/ssm.md 1.3-1.4):
   backward  1. each chunk runs the reverse recurrence g_t = C_t dy_t + a_{t+1} g_{t+1} from zero
             2. the same carry from the last chunk -> the gradient entering each chunk
             3. each chunk, ``sub`` tokens at a time from the last, recomputes its states from the
-               saved ones, runs the reverse recurrence and forms every gradient; reductions over
+               saved ones, runs the reverse recurrence and forms every gradient (its programs tiled
+               over channels on their own: ``grad_block_d``, ``grad_num_warps``); reductions over
                channels (dB, dC) and over time (dA, dD, d delta_bias) are written as per-program
                partial sums and added in JAX, so results are deterministic (no atomics).
 """
@@ -29,10 +30,14 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
-__all__ = ["KernelConfig", "selective_scan_pallas"]
+__all__ = ["SEQUENTIAL_CARRY_MAX_CHUNKS", "KernelConfig", "selective_scan_pallas"]
 
 f32 = jnp.float32
-ChunkCarry = Literal["associative", "sequential"]
+ChunkCarry = Literal["auto", "associative", "sequential"]
+# "auto" carries sequentially up to this many chunks. Measured on an H100 (BENCHMARKS.md): at 256 chunks the
+# sequential carry removed ~0.9 ms of stream idle per forward+backward; at 1,024 the two were even; at 8,192
+# (in 4 programs) the sequential one was 6-18 % slower.
+SEQUENTIAL_CARRY_MAX_CHUNKS = 512
 # The decays exp(delta A) are the kernels' one per-(token, channel, state) transcendental: computed as
 # exp2(delta A log2 e) they are one ex2.approx each on the GPU, where exp is libdevice's range-reduced expf.
 LOG2E = 1.4426950408889634
@@ -40,7 +45,8 @@ LOG2E = 1.4426950408889634
 
 @dataclasses.dataclass(frozen=True)
 class KernelConfig:
-    """Static shape of the kernels. ``length`` is the true sequence length (the input is padded to whole chunks)."""
+    """Static shape of the kernels. ``length`` is the true sequence length (the input is padded to whole chunks);
+    ``chunk_carry`` is resolved ("associative" or "sequential")."""
 
     length: int
     chunk: int
@@ -51,8 +57,8 @@ class KernelConfig:
     interpret: bool
     num_warps: int = 2
     chunk_carry: ChunkCarry = "associative"
-    grad_block_d: int = 64
-    grad_num_warps: int = 2
+    grad_block_d: int = 32
+    grad_num_warps: int = 1
 
 
 # ----------------------------------------------------------------------------------------------
@@ -405,36 +411,38 @@ def _next_pow2(n: int) -> int:
 def selective_scan_pallas(
     u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False, *,
     initial_state=None, return_last_state=False, chunk: int = 256, sub: int = 4, block_d: int = 64,
-    num_warps: int = 2, chunk_carry: ChunkCarry = "associative", grad_block_d: int | None = None,
-    grad_num_warps: int | None = None, interpret: bool | None = None,
+    num_warps: int = 2, grad_block_d: int = 32, grad_num_warps: int = 1, chunk_carry: ChunkCarry = "auto",
+    interpret: bool | None = None,
 ):
     """The fused kernel behind ``selective_scan(..., impl="pallas")``; shapes as there.
 
     ``chunk`` tokens per program, ``sub`` tokens unrolled per step (and the spacing of the states
     saved for the backward), ``block_d`` channels per program; all powers of two, adjusted down to
-    the problem. ``grad_block_d`` and ``grad_num_warps`` tile the backward's gradient kernel (default:
-    as ``block_d`` and ``num_warps``). ``chunk_carry`` picks how phase 2 carries the state across the chunks: ``"associative"``,
-    a ``jax.lax.associative_scan`` over them, or ``"sequential"``, one Pallas program per channel block
-    looping over them (a single launch where the scan is dozens of small XLA kernels; not yet timed on a
-    GPU, ``ssm_bench.py``'s ``pallas_seqcarry``). The defaults are the fastest tiling of a sweep at
-    65,536 x 512 on an H200 (BENCHMARKS.md). ``interpret`` defaults to True off GPU (Pallas interpret
-    mode, for tests on CPU).
+    the problem. ``grad_block_d`` and ``grad_num_warps`` tile the backward's gradient kernel on its own:
+    it holds the most values per channel, and at 32 channels in one warp (no sums across warps) it ran
+    10 % faster than at the forward's tiling on an H100. ``chunk_carry`` picks how phase 2 carries the state across the chunks:
+    ``"associative"``, a ``jax.lax.associative_scan`` over them (dozens of small XLA kernels), or
+    ``"sequential"``, one Pallas program per channel block looping over them (one launch, but only
+    batch x d_inner / block_d programs); ``"auto"`` is sequential up to ``SEQUENTIAL_CARRY_MAX_CHUNKS``
+    chunks. The defaults are the fastest of sweeps at 65,536 x 512 on an H200 and an H100
+    (BENCHMARKS.md). ``interpret`` defaults to True off GPU (Pallas interpret mode, for tests on CPU).
     """
     batch, length, d_inner = u.shape
     d_state = A.shape[1]
-    if chunk_carry not in ("associative", "sequential"):
+    if chunk_carry not in ("auto", "associative", "sequential"):
         raise ValueError(
-            f"selective_scan_pallas: chunk_carry must be 'associative' or 'sequential', got {chunk_carry!r}"
+            f"selective_scan_pallas: chunk_carry must be 'auto', 'associative' or 'sequential', got {chunk_carry!r}"
         )
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     sub = min(_next_pow2(sub), _next_pow2(length))
     chunk = max(sub, min(_next_pow2(chunk), _next_pow2(length)))
+    if chunk_carry == "auto":
+        chunk_carry = "sequential" if -(-length // chunk) <= SEQUENTIAL_CARRY_MAX_CHUNKS else "associative"
     cfg = KernelConfig(
         length=length, chunk=chunk, sub=sub, block_d=_pow2_at_most(d_inner, block_d),
         softplus=bool(delta_softplus), has_z=z is not None, interpret=interpret, num_warps=num_warps,
-        chunk_carry=chunk_carry, grad_block_d=_pow2_at_most(d_inner, grad_block_d or block_d),
-        grad_num_warps=grad_num_warps or num_warps,
+        chunk_carry=chunk_carry, grad_block_d=_pow2_at_most(d_inner, grad_block_d), grad_num_warps=grad_num_warps,
     )
     acc = jnp.promote_types(u.dtype, f32)
     n_pad = _next_pow2(d_state) - d_state  # Triton blocks are powers of two

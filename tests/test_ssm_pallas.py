@@ -77,6 +77,20 @@ def test_chunk_carries_agree(length, chunk):
             assert rel_err(g, r) <= 1e-5, (carry, name)
 
 
+def test_auto_carries_sequentially_over_few_chunks(monkeypatch):
+    kw = select(make_inputs(15, 1, 64, 8, 4), ())  # 4 chunks of 16
+    fn = functools.partial(ssm_pallas.selective_scan_pallas, chunk=16, block_d=4)
+
+    def kernels(**extra):  # the forward's Pallas launches: 3 with the sequential carry's, else 2
+        return str(jax.make_jaxpr(functools.partial(fn, **extra))(**kw)).count("pallas_call")
+
+    assert kernels(chunk_carry="sequential") == 3 and kernels(chunk_carry="associative") == 2
+    assert kernels() == 3
+    monkeypatch.setattr(ssm_pallas, "SEQUENTIAL_CARRY_MAX_CHUNKS", 3)
+    assert kernels() == 2
+    np.testing.assert_array_equal(fn(**kw), fn(**kw, chunk_carry="associative"))
+
+
 def test_an_unknown_chunk_carry_is_refused():
     kw = select(make_inputs(14, 1, 16, 4, 4), ())
     with pytest.raises(ValueError, match="chunk_carry"):
