@@ -420,8 +420,9 @@ def selective_scan_pallas(
     saved for the backward), ``block_d`` channels per program; all powers of two, adjusted down to
     the problem. ``grad_block_d`` and ``grad_num_warps`` tile the backward's gradient kernel on its own:
     it holds the most values per channel, and at 32 channels in one warp (no sums across warps) it ran
-    10 % faster than at the forward's tiling on an H100. ``chunk_carry`` picks how phase 2 carries the state across the chunks:
-    ``"associative"``, a ``jax.lax.associative_scan`` over them (dozens of small XLA kernels), or
+    10 % faster than at the forward's tiling on an H100. ``chunk_carry`` picks how phase 2 carries the
+    state across the chunks: ``"associative"``, a ``jax.lax.associative_scan`` over them (dozens of
+    small XLA kernels), or
     ``"sequential"``, one Pallas program per channel block looping over them (one launch, but only
     batch x d_inner / block_d programs); ``"auto"`` is sequential up to ``SEQUENTIAL_CARRY_MAX_CHUNKS``
     chunks. The defaults are the fastest of sweeps at 65,536 x 512 on an H200 and an H100

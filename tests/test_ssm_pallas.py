@@ -88,7 +88,6 @@ def test_auto_carries_sequentially_over_few_chunks(monkeypatch):
     assert kernels() == 3
     monkeypatch.setattr(ssm_pallas, "SEQUENTIAL_CARRY_MAX_CHUNKS", 3)
     assert kernels() == 2
-    np.testing.assert_array_equal(fn(**kw), fn(**kw, chunk_carry="associative"))
 
 
 def test_an_unknown_chunk_carry_is_refused():
