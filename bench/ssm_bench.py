@@ -71,7 +71,7 @@ VARIANTS = {
         f"pallas_{name}": functools.partial(ssm_pallas.selective_scan_pallas, **kw)
         for name, kw in {
             # The first sweep (H200, BENCHMARKS.md) ran from chunk 256, sub 8, block_d 32, 4 warps.
-            "first": dict(sub=8, block_d=32, num_warps=4),
+            "first": dict(sub=8, block_d=32, num_warps=4, grad_block_d=32, grad_num_warps=4),
             "c128": dict(chunk=128), "c512": dict(chunk=512), "s2": dict(sub=2), "s8": dict(sub=8),
             "bd32": dict(block_d=32), "bd128": dict(block_d=128), "w1": dict(num_warps=1), "w4": dict(num_warps=4),
             "bd32_w1": dict(block_d=32, num_warps=1), "bd128_w4": dict(block_d=128, num_warps=4),

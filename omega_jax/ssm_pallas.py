@@ -55,10 +55,10 @@ class KernelConfig:
     softplus: bool
     has_z: bool
     interpret: bool
-    num_warps: int = 2
-    chunk_carry: ChunkCarry = "associative"
-    grad_block_d: int = 32
-    grad_num_warps: int = 1
+    num_warps: int
+    chunk_carry: ChunkCarry
+    grad_block_d: int
+    grad_num_warps: int
 
 
 # ----------------------------------------------------------------------------------------------
