@@ -4,24 +4,29 @@ The default run is small (a few worlds of the ``static`` and ``dynamic`` kinds, 
 perception) and prints the results table; ``--protocol paper`` is the paper's 200 trials (100 static + 100
 dynamic, fixed seeds) with the four methods of its ablation: OMEGA (OccMamba + AGR-Planner), AGR-Planner without
 perception, the ESDF planner with OccMamba and without. Outputs (``--out``): results.md / .csv / .json, trials.json,
-trajectories.npz and the PNG figures. Planning time is the planner's own latency, measured after the rollouts by
+trajectories.npz, the PNG figures and, with ``--videos``, GIF videos of chosen trials. Planning time is the planner's own latency, measured after the rollouts by
 separate timed calls on the recorded planning problems, batched as in the loop.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import platform
 import sys
 import time
 from pathlib import Path
 from typing import Literal
 
-import jax
-import numpy as np
-import tyro
+# Videos render offscreen; mujoco picks its GL back end when first imported, and GLFW needs a display.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
-from omega_jax import closed_loop, compile_cache, models, parallel, perception, rollout_report, sim, worlds
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import tyro  # noqa: E402
+
+from omega_jax import (closed_loop, compile_cache, models, parallel, perception, rollout_report, sim,  # noqa: E402
+                       video, worlds)
 
 METHODS = {  # name -> (planner, uses perception)
     "omega": ("agr", True),
@@ -59,6 +64,8 @@ class Args:
     devices: int | None = None  # split the worlds over this many devices (default: all visible)
     out: Path = Path("runs/rollout")
     plots: bool = True
+    videos: tuple[int, ...] = ()  # trial indices (per method and world kind) to render as GIF videos
+    video_size: tuple[int, int] = (320, 240)  # pixels (width, height)
     progress: bool = True
 
 
@@ -95,6 +102,16 @@ def check_args(args: Args) -> tuple[tuple[str, ...], str | None]:
         parallel.make_mesh(args.devices)
     except ValueError as err:
         raise SystemExit(str(err)) from err
+    if args.videos:
+        trials = args.trials or PROTOCOLS[args.protocol][0]
+        outside = [i for i in args.videos if not 0 <= i < trials]
+        if outside:
+            raise SystemExit(f"--videos: trial indices {outside} outside 0..{trials - 1}")
+        try:  # before the rollouts, so that a machine that cannot render loses no results
+            video.VideoConfig(*args.video_size)
+            video.check_renderer()
+        except (ValueError, RuntimeError) as err:
+            raise SystemExit(f"--videos: {err}") from err
     uses_net = any(METHODS[m][1] for m in names)
     return tuple(names), (args.perception if uses_net else None)
 
@@ -162,7 +179,7 @@ def run_kind(args: Args, kind: str, methods: tuple[str, ...], net, mesh) -> tupl
                 n = min(args.latency_problems, trials) if cfg.plan_batch and not cfg.plan_pool else trials
                 latency = closed_loop.planning_latency(cfg, jax.tree.map(lambda a: a[:n], ws.problem))
             records += rollout_report.trial_records(label, kind, seeds, closed_loop.trial_metrics(ws), latency)
-            traces[(label, kind)] = (trace, ws, layouts)
+            traces[(label, kind)] = (trace, ws, layouts, loop)
             timing["wall_s"] += sum(w for _, w in chunks)
             timing["world_sim_s"] += trials * sum(s for s, _ in chunks)
             timing["steady_wall_s"] += sum(w for _, w in chunks[1:])
@@ -170,36 +187,63 @@ def run_kind(args: Args, kind: str, methods: tuple[str, ...], net, mesh) -> tupl
     return records, traces, timing
 
 
+def _ticks_run(trace: closed_loop.Trace, w: int) -> int:
+    """Ticks of world w up to and including the one its trial ended in."""
+    running = trace.outcome[:, w] == closed_loop.RUNNING
+    return len(running) if running.all() else int(np.argmin(running)) + 1
+
+
+def _file_name(text: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in text).strip("_")
+
+
 def write_figures(out: Path, rows, records, traces) -> list[Path]:
     """The PNG figures: summary, moving time, trajectories (first two trials per method and kind), local maps."""
     paths = [rollout_report.plot_summary(rows, out / "success_energy.png"),
              rollout_report.plot_moving_time(records, out / "moving_time.png")]
     panels = []
-    for (label, kind), (trace, ws, layouts) in traces.items():
+    for (label, kind), (trace, ws, layouts, _) in traces.items():
         world = worlds.world_config(kind)
         for w in range(min(2, trace.pos.shape[1])):
             layout = {k: np.asarray(v[w]) for k, v in vars(layouts).items()}
-            ticks = trace.outcome[:, w] == closed_loop.RUNNING
-            last = int(np.argmin(ticks)) + 1 if not ticks.all() else len(ticks)
+            last = _ticks_run(trace, w)
             outcome = closed_loop.OUTCOMES[int(np.asarray(ws.outcome)[w])]
             panels.append({"title": f"{label} / {kind} #{w}: {outcome}", "world": world, "layout": layout,
                            "pos": np.concatenate([layout["start"][None], trace.pos[:last, w]]),
                            "airborne": np.concatenate([[False], trace.airborne[:last, w]]),
                            "start": layout["start"], "goal": layout["goal"]})
     paths.append(rollout_report.plot_trajectories(panels, out / "trajectories.png"))
-    for (label, kind), (trace, ws, _) in traces.items():
+    for (label, kind), (trace, ws, _, _) in traces.items():
         m = jax.tree.map(lambda a: np.asarray(a[0]), ws.map)
-        name = "".join(c if c.isalnum() else "_" for c in f"{label}_{kind}").strip("_")
         paths.append(rollout_report.plot_local_map(m.logodds, m.observed, m.origin, closed_loop.MAP.resolution,
-                                                   out / f"local_map_{name}.png", np.asarray(ws.sim.data.qpos[0, :3]),
-                                                   f"{label} / {kind} #0 at the end"))
+                                                   out / f"local_map_{_file_name(f'{label}_{kind}')}.png",
+                                                   np.asarray(ws.sim.data.qpos[0, :3]), f"{label} / {kind} #0 at the end"))
+    return paths
+
+
+def write_videos(out: Path, traces, trials: tuple[int, ...], cfg: video.VideoConfig) -> list[Path]:
+    """A GIF per chosen trial, method and world kind, in real time (one frame per sensor tick)."""
+    paths = []
+    for (label, kind), (trace, ws, layouts, loop) in traces.items():
+        tick_dt = loop.config.tick_dt
+        for w in trials:
+            n = _ticks_run(trace, w)
+            times = tick_dt * np.arange(1, n + 1)
+            outcome = closed_loop.OUTCOMES[int(np.asarray(ws.outcome)[w])]
+            captions = [f"{label} / {kind} #{w}  {t:4.1f} s  {'air' if air else 'ground'}"
+                        for t, air in zip(times, trace.airborne[:n, w])]
+            captions[-1] += f"  {outcome}"
+            frames = video.trial_frames(loop.sim, jax.tree.map(lambda a: a[w], layouts), trace.pos[:n, w],
+                                        trace.quat[:n, w], trace.airborne[:n, w], times, cfg, captions)
+            paths.append(video.write_gif(frames, out / f"video_{_file_name(f'{label}_{kind}')}_{w}.gif", 1 / tick_dt))
     return paths
 
 
 def save_traces(path: Path, traces) -> Path:
     arrays = {}
-    for (label, kind), (trace, _, _) in traces.items():
+    for (label, kind), (trace, _, _, _) in traces.items():
         arrays[f"{label}|{kind}|pos"] = trace.pos
+        arrays[f"{label}|{kind}|quat"] = trace.quat
         arrays[f"{label}|{kind}|airborne"] = trace.airborne
     np.savez_compressed(path, **arrays)
     return path
@@ -239,6 +283,8 @@ def main(argv: list[str] | None = None) -> dict:
     paths["trajectories.npz"] = save_traces(args.out / "trajectories.npz", traces)
     if args.plots:
         paths.update({p.name: p for p in write_figures(args.out, rows, records, traces)})
+    if args.videos:
+        paths.update({p.name: p for p in write_videos(args.out, traces, args.videos, video.VideoConfig(*args.video_size))})
     print(rollout_report.markdown_table(rows))
     print(f"\n{len(records)} trials in {total:.0f} s wall ({timing['wall_s']:.0f} s in rollouts, compilation included); "
           f"{meta['world_sim_s_per_wall_s']:.2f} simulated world-seconds per wall second "

@@ -288,9 +288,11 @@ class WorldState:
 
 @flax.struct.dataclass
 class Trace:
-    """Per tick of a run (leading axes ticks, W): robot pos (3,) m, airborne () bool, outcome () code."""
+    """Per tick of a run (leading axes ticks, W): robot pos (3,) m, orientation quat (4,) (w, x, y, z), airborne ()
+    bool, outcome () code."""
 
     pos: jax.Array
+    quat: jax.Array
     airborne: jax.Array
     outcome: jax.Array
 
@@ -805,7 +807,7 @@ def _tick(cfg: LoopConfig, s: sim.Sim, net, net_state, use_net, ws: WorldState, 
     last = k + 1 >= cfg.num_ticks  # by the tick counter: the float32 clock drifts over thousands of steps
     ws = jax.vmap(lambda b, w: _score(cfg, b, w, last))(before, ws)
     airborne = ws.sim.data.qpos[:, 2] > airborne_height(cfg)
-    return ws, Trace(ws.sim.data.qpos[:, :3], airborne, ws.outcome)
+    return ws, Trace(ws.sim.data.qpos[:, :3], ws.sim.data.qpos[:, 3:7], airborne, ws.outcome)
 
 
 class ClosedLoop:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from omega_jax import closed_loop, worlds
+from omega_jax import closed_loop, video, worlds
 
 COLUMNS = ("method", "world", "trials", "successes", "success_rate", "ci_low", "ci_high", "collisions", "timeouts",
            "numerical", "moving_time_s", "moving_time_std_s", "path_length_m", "energy_J", "air_time_s", "replans",
@@ -208,7 +208,7 @@ def draw_trajectory(ax, pos: np.ndarray, airborne: np.ndarray, start, goal) -> N
     from matplotlib.collections import LineCollection
 
     segments = np.stack([pos[:-1, :2], pos[1:, :2]], 1)
-    colours = np.where(airborne[1:, None], [[0.85, 0.1, 0.1, 1.0]], [[0.1, 0.6, 0.1, 1.0]])
+    colours = np.where(airborne[1:, None], [video.FLIGHT_RGBA], [video.GROUND_RGBA])
     ax.add_collection(LineCollection(segments, colors=colours, linewidths=2))
     ax.plot(*start[:2], "ko", ms=5)
     ax.plot(*goal[:2], "k*", ms=10)

@@ -7,6 +7,8 @@ import os
 
 # Two xdist workers share one accelerator: neither may take 75% of its memory up front.
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+# The video tests render offscreen (as rollout.py does): mujoco picks its GL back end when first imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

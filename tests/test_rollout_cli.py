@@ -5,13 +5,21 @@ import json
 import pytest
 
 import rollout
+from omega_jax import video
+
+try:
+    video.check_renderer()
+    RENDERS = True
+except RuntimeError:
+    RENDERS = False
 
 TINY = ["--worlds", "toy", "--trials", "2", "--methods", "agr", "--perception", "none", "--time-limit", "8",
         "--latency-problems", "0", "--no-progress"]
 
 
 def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
-    result = rollout.main(TINY + ["--out", str(tmp_path)])
+    videos = ["--videos", "1", "--video-size", "64", "48"] if RENDERS else []
+    result = rollout.main(TINY + ["--out", str(tmp_path)] + videos)
     printed = capsys.readouterr().out
     assert "| AGR-Planner (no perception) | toy | 2 |" in printed
     for name in ("results.md", "results.csv", "results.json", "trials.json", "trajectories.npz", "success_energy.png",
@@ -23,6 +31,12 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     rows = json.loads((tmp_path / "results.json").read_text())["rows"]
     assert rows[0]["trials"] == 2 and 0 <= rows[0]["ci_low"] <= rows[0]["success_rate"] <= rows[0]["ci_high"] <= 1
     assert result["meta"]["world_sim_s_per_wall_s"] > 0
+    if RENDERS:  # one frame per 0.1 s tick of trial 1, up to the tick it ended in
+        from PIL import Image
+
+        ended = trials[1]["moving_time"] if trials[1]["success"] else 8.0
+        with Image.open(tmp_path / "video_AGR_Planner__no_perception__toy_1.gif") as gif:
+            assert gif.size == (64, 48) and gif.n_frames == round(ended / 0.1)
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -35,6 +49,8 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     (["--evade-height", "-0.3"], "--evade-height"),
     (["--plan-pool", "-1"], "--plan-pool"),
     (["--devices", "0"], "--devices"),
+    (["--videos", "2"], "--videos: trial indices \\[2\\]"),
+    (["--videos", "0", "--video-size", "8", "8"], "16 pixels"),
 ])
 def test_cli_rejects_bad_options(argv, message):
     with pytest.raises(SystemExit, match=message):
