@@ -9,7 +9,8 @@ import pytest
 
 from omega_jax.bspline import evaluate_bspline
 from omega_jax.occupancy_map import make_map
-from omega_jax.planner import GOAL_IN_OBSTACLE, NOT_CONVERGED, OFF_MAP, OK, START_IN_OBSTACLE, PlannerConfig, plan, plan_batch
+from omega_jax.planner import (GOAL_IN_OBSTACLE, NO_PATH, NOT_CONVERGED, OFF_MAP, OK, START_IN_OBSTACLE, PlannerConfig, plan,
+                               plan_batch)
 from omega_jax.planner_esdf import esdf, plan_esdf, plan_esdf_batch
 from omega_jax.planner_scenarios import random_problems
 
@@ -257,15 +258,17 @@ def test_goal_velocity_is_the_curve_end_velocity(init_from_guide):
 
 
 def test_failures_give_status_and_no_nan(single):
-    occ = _wall_map(14)
+    sealed = _wall_map(14)
+    sealed[30:33] = True  # the wall to the map's top, no opening: the far side is out of reach (off-map is occupied)
     res = np.float32(0.1)
     cases = [
-        (np.array([3.1, 0.5, 0.05]), np.array([5.9, 1.0, 0.05]), START_IN_OBSTACLE),
-        (np.array([0.5, 1.0, 0.05]), np.array([3.1, 0.5, 0.05]), GOAL_IN_OBSTACLE),
-        (np.array([0.5, 1.0, 0.05]), np.array([9.0, 1.0, 0.05]), OFF_MAP),
-        (np.array([-2.0, 1.0, 0.05]), np.array([5.9, 1.0, 0.05]), OFF_MAP),
+        (_wall_map(14), np.array([3.1, 0.5, 0.05]), np.array([5.9, 1.0, 0.05]), START_IN_OBSTACLE),
+        (_wall_map(14), np.array([0.5, 1.0, 0.05]), np.array([3.1, 0.5, 0.05]), GOAL_IN_OBSTACLE),
+        (_wall_map(14), np.array([0.5, 1.0, 0.05]), np.array([9.0, 1.0, 0.05]), OFF_MAP),
+        (_wall_map(14), np.array([-2.0, 1.0, 0.05]), np.array([5.9, 1.0, 0.05]), OFF_MAP),
+        (sealed, np.array([0.5, 1.0, 0.05]), np.array([5.9, 1.0, 0.05]), NO_PATH),
     ]
-    for start, goal, code in cases:
+    for occ, start, goal, code in cases:
         r = single(occ, ZERO, res, start.astype(np.float32), goal.astype(np.float32))
         assert int(r.status) == code and not bool(r.success)
         for leaf in jax.tree.leaves(r):
