@@ -44,6 +44,7 @@ class Args:
     checkpoint: Path | None = None
     """checkpoint for --eval-only / --predict / --export (default: the best of --run-dir)"""
     split: str | None = None
+    """split for --eval-only (default valid) or --predict (default test): train, valid or test"""
     devices: int | None = None
     """training: data-parallel over this many devices (default: all visible; the batch size must divide by it)"""
     distributed: bool = False

@@ -284,8 +284,7 @@ def _validate(session: Session, state: TrainState, eval_step, log: RunLog, step:
     confusion = evaluate(session, state.params, state.rest, "valid", eval_step)
     scores = training.scores_row(confusion, session.label_config)
     log.write(step, "valid", scores)
-    tqdm.write(f"step {step}: valid completion IoU {scores['iou']:.4f}, precision {scores['precision']:.4f}, "
-               f"recall {scores['recall']:.4f}, mIoU {scores['miou']:.4f}")  # fmt: skip
+    tqdm.write(f"step {step}: {format_report(metrics.ssc_scores(confusion), session.label_config)}")
     return scores
 
 

@@ -1,7 +1,9 @@
 """The training program on a small synthetic set: logs and checkpoints, exact resumption after SIGKILL, the NaN
 stop, the export round trip, and the --eval-only / --predict command lines (learning: test_training_learns.py)."""
 
+import contextlib
 import dataclasses
+import io
 import json
 import os
 import signal
@@ -38,8 +40,9 @@ def _config(dataset, run_dir, **overrides):
 def trained(dataset, tmp_path_factory):
     """An uninterrupted 8-step run: 2 epochs of the 8 training frames at batch 2."""
     config = _config(dataset, tmp_path_factory.mktemp("run"))
-    summary = trainer.fit(config, progress=False)
-    return config, summary
+    with contextlib.redirect_stdout(io.StringIO()) as printed:
+        summary = trainer.fit(config, progress=False)
+    return config, summary | {"printed": printed.getvalue()}
 
 
 def _params(run_dir: Path):
@@ -57,6 +60,10 @@ def test_run_writes_logs_and_checkpoints(trained):
     assert all(np.isfinite(r["loss"]) and r["samples_per_s"] > 0 for r in train_rows)
     assert {"iou", "precision", "recall", "miou", "iou_car"} <= set(valid_rows[-1])
     assert summary["best_iou"] == max(r["iou"] for r in valid_rows)
+    # Each validation prints the official table (evaluate_completion.py's block, every class).
+    printed = summary["printed"]
+    assert printed.count("IoU Cmpltn =") == 2 and printed.count("IoU class 1 [car]") == 2
+    assert f"IoU Cmpltn =\t{np.round(valid_rows[-1]['iou'] * 100, 2)}" in printed
     assert list((config.run_dir / "tb").glob("events.out.tfevents.*"))
     meta = checkpoint.load_meta(checkpoint.latest_step_dir(config.run_dir))
     assert meta["scores"]["iou"] == summary["best_iou"]  # the run directory resolves to its best checkpoint
