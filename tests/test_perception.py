@@ -52,3 +52,31 @@ def test_without_movers_the_moving_classes_are_not_obstacles():
     moving = np.isin(arg, [names.index(n) for n in perception.MOVER_CLASSES])
     assert moving.any() and (~moving & np.asarray(every)).any()
     np.testing.assert_array_equal(np.asarray(static), np.asarray(every) & ~moving)
+
+
+@pytest.mark.skipif(not perception.PRETRAINED.exists(), reason="the shipped checkpoint is not in this checkout")
+def test_the_shipped_network_is_loaded_by_default_and_sees_a_wall():
+    """load_perception() without a checkpoint gives the shipped tiny OccMamba. On a scan of a wall 3 m ahead
+    across a floor it marks the wall's voxels as obstacles and neither the floor nor the open air before the wall
+    (random weights mark most of the grid)."""
+    net = perception.load_perception("occmamba")
+    assert net.source == str(perception.PRETRAINED) and net.config.grid_shape == (32, 32, 16)
+    rng = np.random.default_rng(0)
+    n = 3000
+    wall = np.stack([3.0 + rng.normal(0, 0.01, n), rng.uniform(-2.5, 2.5, n), rng.uniform(0.0, 1.5, n)], -1)
+    floor = np.stack([rng.uniform(0.5, 2.9, n), rng.uniform(-2.5, 2.5, n), np.zeros(n)], -1)
+    cls = np.r_[np.full(n, worlds.CLASS_NAMES.index("wall")), np.full(n, worlds.CLASS_NAMES.index("floor"))]
+    inputs = perception.network_inputs(net.config, jnp.asarray(np.concatenate([wall, floor]), jnp.float32),
+                                       jnp.ones(2 * n, bool), jnp.asarray(cls), jnp.zeros(3), jnp.asarray(0.0), 0.1)
+    batch = jax.tree.map(lambda a: a[None], inputs)
+    obstacle, finite = jax.jit(lambda s, *b: perception.predict_obstacles(net, s, *b))(net.state, *batch)
+    obstacle, hit = np.asarray(obstacle[0]), np.asarray(inputs[2]) > 0
+    assert bool(finite[0])
+    ix = np.arange(32)[:, None, None]
+    iz = np.arange(16)[None, None, :]
+    wall_voxels = hit & (abs(ix - 3.0 / net.config.voxel_size) <= 1) & (iz >= 1)
+    floor_voxels = hit & (ix < 13) & (iz == np.argwhere(hit)[:, 2].min())
+    air_before = ~hit & (ix < 13) & (iz >= 4) & (iz <= 8)
+    assert wall_voxels.sum() > 100 and floor_voxels.sum() > 100
+    assert obstacle[wall_voxels].mean() > 0.9
+    assert obstacle[floor_voxels].mean() < 0.1 and obstacle[air_before].mean() < 0.05
