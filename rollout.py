@@ -4,8 +4,9 @@ The default run is small (a few worlds of the ``static`` and ``dynamic`` kinds, 
 perception) and prints the results table; ``--protocol paper`` is the paper's 200 trials (100 static + 100
 dynamic, fixed seeds) with the four methods of its ablation: OMEGA (OccMamba + AGR-Planner), AGR-Planner without
 perception, the ESDF planner with OccMamba and without. Outputs (``--out``): results.md / .csv / .json, trials.json,
-trajectories.npz, the PNG figures and, with ``--videos``, GIF videos of chosen trials. Planning time is the planner's own latency, measured after the rollouts by
-separate timed calls on the recorded planning problems, batched as in the loop.
+trajectories.npz, the PNG figures and, with ``--videos``, GIF videos of chosen trials. Planning time is the
+planner's own latency, measured after the rollouts by separate timed calls on the recorded planning problems,
+batched as in the loop.
 """
 
 from __future__ import annotations
@@ -217,7 +218,8 @@ def write_figures(out: Path, rows, records, traces) -> list[Path]:
         m = jax.tree.map(lambda a: np.asarray(a[0]), ws.map)
         paths.append(rollout_report.plot_local_map(m.logodds, m.observed, m.origin, closed_loop.MAP.resolution,
                                                    out / f"local_map_{_file_name(f'{label}_{kind}')}.png",
-                                                   np.asarray(ws.sim.data.qpos[0, :3]), f"{label} / {kind} #0 at the end"))
+                                                   np.asarray(ws.sim.data.qpos[0, :3]),
+                                                   f"{label} / {kind} #0 at the end"))
     return paths
 
 
@@ -284,7 +286,8 @@ def main(argv: list[str] | None = None) -> dict:
     if args.plots:
         paths.update({p.name: p for p in write_figures(args.out, rows, records, traces)})
     if args.videos:
-        paths.update({p.name: p for p in write_videos(args.out, traces, args.videos, video.VideoConfig(*args.video_size))})
+        cfg = video.VideoConfig(*args.video_size)
+        paths.update({p.name: p for p in write_videos(args.out, traces, args.videos, cfg)})
     print(rollout_report.markdown_table(rows))
     print(f"\n{len(records)} trials in {total:.0f} s wall ({timing['wall_s']:.0f} s in rollouts, compilation included); "
           f"{meta['world_sim_s_per_wall_s']:.2f} simulated world-seconds per wall second "

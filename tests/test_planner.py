@@ -9,8 +9,8 @@ import pytest
 
 from omega_jax.bspline import evaluate_bspline
 from omega_jax.occupancy_map import make_map
-from omega_jax.planner import (GOAL_IN_OBSTACLE, NO_PATH, NOT_CONVERGED, OFF_MAP, OK, START_IN_OBSTACLE, PlannerConfig, plan,
-                               plan_batch)
+from omega_jax.planner import (GOAL_IN_OBSTACLE, NO_PATH, NOT_CONVERGED, OFF_MAP, OK, START_IN_OBSTACLE, PlannerConfig,
+                               plan, plan_batch)
 from omega_jax.planner_esdf import esdf, plan_esdf, plan_esdf_batch
 from omega_jax.planner_scenarios import random_problems
 
