@@ -282,9 +282,10 @@ def _best_iou(ckpts: checkpoint.CheckpointSet) -> float:
 
 def _validate(session: Session, state: TrainState, eval_step, log: RunLog, step: int) -> dict:
     confusion = evaluate(session, state.params, state.rest, "valid", eval_step)
-    scores = training.scores_row(confusion, session.label_config)
+    full = metrics.ssc_scores(confusion)
+    scores = training.scores_row(full, session.label_config)
     log.write(step, "valid", scores)
-    tqdm.write(f"step {step}: {format_report(metrics.ssc_scores(confusion), session.label_config)}")
+    tqdm.write(f"step {step}: {format_report(full, session.label_config)}")
     return scores
 
 

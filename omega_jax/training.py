@@ -273,11 +273,11 @@ def make_eval_step(model: Model) -> Callable[[Any, Any, dict], tuple[jax.Array, 
     return eval_step
 
 
-def scores_row(confusion: np.ndarray, label_config: kitti.LabelConfig) -> dict[str, float]:
-    """Flat scores for logs: iou, precision, recall, miou and iou_<class> per class."""
-    s = metrics.ssc_scores(confusion)
-    row = {k: float(s[k]) for k in ("iou", "precision", "recall", "miou")}
-    row |= {f"iou_{name}": float(v) for name, v in zip(label_config.class_names, s["class_iou"])}
+def scores_row(scores: dict, label_config: kitti.LabelConfig) -> dict[str, float]:
+    """Flat scores for logs from :func:`omega_jax.metrics.ssc_scores`: iou, precision, recall, miou and iou_<class>
+    per class."""
+    row = {k: float(scores[k]) for k in ("iou", "precision", "recall", "miou")}
+    row |= {f"iou_{name}": float(v) for name, v in zip(label_config.class_names, scores["class_iou"])}
     return row
 
 
