@@ -422,10 +422,9 @@ def selective_scan_pallas(
     it holds the most values per channel, and at 32 channels in one warp (no sums across warps) it ran
     10 % faster than at the forward's tiling on an H100. ``chunk_carry`` picks how phase 2 carries the
     state across the chunks: ``"associative"``, a ``jax.lax.associative_scan`` over them (dozens of
-    small XLA kernels), or
-    ``"sequential"``, one Pallas program per channel block looping over them (one launch, but only
-    batch x d_inner / block_d programs); ``"auto"`` is sequential up to ``SEQUENTIAL_CARRY_MAX_CHUNKS``
-    chunks. The defaults are the fastest of sweeps at 65,536 x 512 on an H200 and an H100
+    small XLA kernels), or ``"sequential"``, one Pallas program per channel block looping over them (one
+    launch, but only batch x d_inner / block_d programs); ``"auto"`` is sequential up to
+    ``SEQUENTIAL_CARRY_MAX_CHUNKS`` chunks. The defaults are the fastest of sweeps at 65,536 x 512 on an H200 and an H100
     (BENCHMARKS.md). ``interpret`` defaults to True off GPU (Pallas interpret mode, for tests on CPU).
     """
     batch, length, d_inner = u.shape

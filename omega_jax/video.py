@@ -25,6 +25,7 @@ __all__ = ["FLIGHT_RGBA", "GROUND_RGBA", "VideoConfig", "check_renderer", "trial
 GROUND_RGBA = (0.1, 0.6, 0.1, 1.0)
 FLIGHT_RGBA = (0.85, 0.1, 0.1, 1.0)
 GOAL_RGBA = (1.0, 0.85, 0.0, 0.7)
+_GROUND, _FLIGHT, _GOAL = (np.array(c, np.float32) for c in (GROUND_RGBA, FLIGHT_RGBA, GOAL_RGBA))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,7 +65,7 @@ def _render_model(s: sim.Sim, cfg: VideoConfig) -> mujoco.MjModel:
 
 
 def _captioned(frame: np.ndarray, text: str) -> np.ndarray:
-    from PIL import Image, ImageDraw  # matplotlib's dependency: imported only where a video is made
+    from PIL import Image, ImageDraw  # the viz extra: imported only where a video is made
 
     image = Image.fromarray(frame)
     ImageDraw.Draw(image).text((4, 4), text, fill=(255, 255, 255))
@@ -79,19 +80,19 @@ def _add_geom(scene: mujoco.MjvScene) -> mujoco.MjvGeom | None:
 
 
 def _draw_path(scene: mujoco.MjvScene, goal: np.ndarray, pos: np.ndarray, airborne: np.ndarray) -> None:
-    """The goal (a sphere) and the path so far (capsules coloured by mode) into a scene made by update_scene."""
+    """The goal (3,) (a sphere) and the path so far, ``pos`` (T, 3) float64 (capsules coloured by ``airborne``),
+    into a scene made by update_scene."""
+    eye = np.eye(3).ravel()
     geom = _add_geom(scene)
     if geom is not None:
-        mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_SPHERE, np.array([0.25, 0.0, 0.0]), goal.astype(np.float64),
-                            np.eye(3).ravel(), np.array(GOAL_RGBA, np.float32))
+        mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_SPHERE, np.array([0.25, 0.0, 0.0]), goal, eye, _GOAL)
     for i in range(1, len(pos)):
         geom = _add_geom(scene)
         if geom is None:
             return
-        rgba = np.array(FLIGHT_RGBA if airborne[i] else GROUND_RGBA, np.float32)
-        mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), np.eye(3).ravel(), rgba)
-        mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, 0.03, pos[i - 1].astype(np.float64),
-                             pos[i].astype(np.float64))
+        mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), eye,
+                            _FLIGHT if airborne[i] else _GROUND)
+        mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, 0.03, pos[i - 1], pos[i])
 
 
 def trial_frames(s: sim.Sim, layout: worlds.Layout, pos: np.ndarray, quat: np.ndarray, airborne: np.ndarray,
@@ -100,7 +101,8 @@ def trial_frames(s: sim.Sim, layout: worlds.Layout, pos: np.ndarray, quat: np.nd
     orientation ``quat`` (T, 4) (w, x, y, z) and ``airborne`` (T,) bool at ``times`` (T,) s. Each frame shows the
     goal and the path so far (green on the ground, red in flight), and its caption (top left) if given.
     Returns (T, height, width, 3) uint8."""
-    pos, quat, airborne, times = np.asarray(pos), np.asarray(quat), np.asarray(airborne), np.asarray(times)
+    pos, quat = np.asarray(pos, np.float64), np.asarray(quat, np.float64)
+    airborne, times = np.asarray(airborne), np.asarray(times)
     n = len(pos)
     if pos.shape[1:] != (3,) or quat.shape != (n, 4) or airborne.shape != (n,) or times.shape != (n,):
         raise ValueError(f"trial_frames: pos {pos.shape}, quat {quat.shape}, airborne {airborne.shape}, times "
@@ -109,7 +111,8 @@ def trial_frames(s: sim.Sim, layout: worlds.Layout, pos: np.ndarray, quat: np.nd
         raise ValueError(f"trial_frames: {len(captions)} captions for {n} frames")
     m = _render_model(s, cfg)
     d = mujoco.MjData(m)
-    heading = np.asarray(layout.goal)[:2] - np.asarray(layout.start)[:2]
+    goal = np.asarray(layout.goal, np.float64)
+    heading = goal[:2] - np.asarray(layout.start)[:2]
     camera = mujoco.MjvCamera()
     camera.type = mujoco.mjtCamera.mjCAMERA_FREE
     camera.azimuth = math.degrees(math.atan2(heading[1], heading[0]))
@@ -123,7 +126,7 @@ def trial_frames(s: sim.Sim, layout: worlds.Layout, pos: np.ndarray, quat: np.nd
             worlds.layout_into_mujoco(m, d, s.tables, s.cfg.world, layout, t=float(times[i]))
             camera.lookat[:] = pos[i]
             renderer.update_scene(d, camera)
-            _draw_path(renderer.scene, np.asarray(layout.goal), pos[:i + 1], airborne[:i + 1])
+            _draw_path(renderer.scene, goal, pos[:i + 1], airborne[:i + 1])
             frames[i] = renderer.render() if captions is None else _captioned(renderer.render(), captions[i])
     finally:
         renderer.close()
@@ -139,6 +142,9 @@ def write_gif(frames: np.ndarray, path: Path, fps: float) -> Path:
     path = Path(path)
     tmp = path.with_name(path.name + ".partial")
     images = [Image.fromarray(f) for f in frames]
-    images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
-    tmp.replace(path)
+    try:
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path

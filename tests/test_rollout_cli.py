@@ -5,7 +5,7 @@ import json
 import pytest
 
 import rollout
-from omega_jax import video
+from omega_jax import closed_loop, video
 
 try:
     video.check_renderer()
@@ -31,12 +31,12 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     rows = json.loads((tmp_path / "results.json").read_text())["rows"]
     assert rows[0]["trials"] == 2 and 0 <= rows[0]["ci_low"] <= rows[0]["success_rate"] <= rows[0]["ci_high"] <= 1
     assert result["meta"]["world_sim_s_per_wall_s"] > 0
-    if RENDERS:  # one frame per 0.1 s tick of trial 1, up to the tick it ended in
+    if RENDERS:  # one frame per tick of trial 1, up to the tick it ended in
         from PIL import Image
 
-        ended = trials[1]["moving_time"] if trials[1]["success"] else 8.0
+        ended = trials[1]["moving_time"] if trials[1]["success"] else float(TINY[TINY.index("--time-limit") + 1])
         with Image.open(tmp_path / "video_AGR_Planner__no_perception__toy_1.gif") as gif:
-            assert gif.size == (64, 48) and gif.n_frames == round(ended / 0.1)
+            assert gif.size == (64, 48) and gif.n_frames == round(ended / closed_loop.LoopConfig().tick_dt)
 
 
 @pytest.mark.parametrize("argv, message", [
