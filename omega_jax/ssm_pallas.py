@@ -424,8 +424,8 @@ def selective_scan_pallas(
     state across the chunks: ``"associative"``, a ``jax.lax.associative_scan`` over them (dozens of
     small XLA kernels), or ``"sequential"``, one Pallas program per channel block looping over them (one
     launch, but only batch x d_inner / block_d programs); ``"auto"`` is sequential up to
-    ``SEQUENTIAL_CARRY_MAX_CHUNKS`` chunks. The defaults are the fastest of sweeps at 65,536 x 512 on an H200 and an H100
-    (BENCHMARKS.md). ``interpret`` defaults to True off GPU (Pallas interpret mode, for tests on CPU).
+    ``SEQUENTIAL_CARRY_MAX_CHUNKS`` chunks. The defaults are the fastest of sweeps at 65,536 x 512 on an
+    H200 and an H100 (BENCHMARKS.md). ``interpret`` defaults to True off GPU (Pallas interpret mode, for tests on CPU).
     """
     batch, length, d_inner = u.shape
     d_state = A.shape[1]
