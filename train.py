@@ -60,6 +60,20 @@ def _recipe(argv: list[str]) -> tuple[str, list[str]]:
     return known.recipe, rest
 
 
+CHECKPOINT_OPTIONS = ("dataset", "eval_batch_size", "run_dir")  # the training options a checkpoint's modes read
+
+
+def _check_checkpoint_options(config: training.TrainConfig, default: training.TrainConfig) -> None:
+    """--eval-only, --predict and --export run the checkpoint's network and data crop: a training option given
+    with them would be ignored, so it is an error."""
+    given = sorted(f.name for f in dataclasses.fields(config)
+                   if f.name not in CHECKPOINT_OPTIONS and getattr(config, f.name) != getattr(default, f.name))  # fmt: skip
+    if given:
+        flags = ", ".join("--" + name.replace("_", "-") for name in given)
+        raise SystemExit(f"train.py: {flags} do not apply to a checkpoint (its own settings are used; only "
+                         f"--dataset, --eval-batch-size and --run-dir do)")
+
+
 def main(argv: list[str] | None = None) -> dict:
     recipe, rest = _recipe(sys.argv[1:] if argv is None else argv)
     args = tyro.cli(Args, args=rest, default=Args(config=training.RECIPES[recipe]()),
@@ -72,18 +86,29 @@ def main(argv: list[str] | None = None) -> dict:
     if len(modes) > 1:
         raise SystemExit(f"train.py: choose one of --resume, --eval-only, --predict, --export (got {', '.join(modes)})")
     if not modes or modes == ["resume"]:
+        stray = [flag for flag, value in (("--checkpoint", args.checkpoint), ("--split", args.split),
+                                          ("--predictions", args.predictions)) if value is not None]  # fmt: skip
+        if stray:
+            raise SystemExit(f"train.py: {', '.join(stray)} apply to --eval-only / --predict / --export, not to training")
         try:
             devices = trainer.training_mesh(config, args.devices).size
         except ValueError as err:
             raise SystemExit(f"train.py: {err}") from err
-        summary = trainer.fit(config, resume=args.resume, devices=devices)
+        try:
+            summary = trainer.fit(config, resume=args.resume, devices=devices)
+        except (trainer.NonFiniteLoss, FileExistsError, FileNotFoundError) as err:
+            raise SystemExit(f"train.py: {err}") from err
         print(json.dumps({k: summary[k] for k in ("step", "epoch", "best_iou")}))
         return summary
+    _check_checkpoint_options(config, training.RECIPES[recipe]())
     path = checkpoint.latest_step_dir(args.checkpoint or config.run_dir)
     # The network and data crop are the checkpoint's; the dataset may be another (e.g. the real one).
     session = trainer.open_session(trainer.checkpoint_config(path, config.dataset, config.eval_batch_size), path)
     if args.eval_only:
-        return trainer.report(session, args.split or "valid")
+        try:
+            return trainer.report(session, args.split or "valid")
+        except ValueError as err:
+            raise SystemExit(f"train.py --eval-only: {err}") from err
     if args.predict:
         out = args.predictions or config.run_dir / "predictions"
         count = trainer.predict_split(session, session.params, session.rest, args.split or "test", out)

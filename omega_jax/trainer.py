@@ -33,14 +33,14 @@ class NonFiniteLoss(RuntimeError):
 class RunLog:
     """Scalars to TensorBoard (``run_dir/tb``) and to ``run_dir/metrics.jsonl`` (one JSON object per line)."""
 
-    def __init__(self, run_dir: Path, resume_step: int | None = None):
+    def __init__(self, run_dir: Path, start_step: int = 0):
+        """start_step: the step the run starts from (0 fresh, the checkpoint's on resume); rows of later steps,
+        written by a run killed after that checkpoint, are dropped from both logs, as they will be written again."""
         run_dir.mkdir(parents=True, exist_ok=True)
         self.path = run_dir / "metrics.jsonl"
-        if resume_step is not None and self.path.exists():
-            # Rows written after the checkpoint we resume from would be written again; keep the file one history.
-            rows = [line for line in self.path.read_text().splitlines() if json.loads(line)["step"] <= resume_step]
-            self.path.write_text("".join(row + "\n" for row in rows))
-        self.writer = tensorboardX.SummaryWriter(str(run_dir / "tb"))
+        if self.path.exists():
+            kitti.write_atomic(self.path, "".join(row + "\n" for row in _rows_up_to(self.path, start_step)).encode())
+        self.writer = tensorboardX.SummaryWriter(str(run_dir / "tb"), purge_step=start_step + 1)
 
     def write(self, step: int, split: str, values: dict[str, float]) -> None:
         for name, value in values.items():
@@ -50,6 +50,23 @@ class RunLog:
 
     def close(self) -> None:
         self.writer.close()
+
+
+def _rows_up_to(path: Path, step: int) -> list[str]:
+    """The JSONL rows of ``path`` up to ``step``; a last line cut short by a kill is dropped, any other bad line
+    is an error naming it."""
+    lines = path.read_text().splitlines()
+    rows = []
+    for number, line in enumerate(lines, 1):
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as err:
+            if number == len(lines):
+                break
+            raise ValueError(f"{path}:{number}: not a JSON row ({err})") from err
+        if row["step"] <= step:
+            rows.append(line)
+    return rows
 
 
 def dataset_root(config: TrainConfig) -> Path:
@@ -116,10 +133,14 @@ def _eval_batches(session: Session, frames) -> grain.MapDataset:
 
 def evaluate(session: Session, params, rest, split: str = "valid", eval_step=None) -> np.ndarray:
     """int64 (C, C) confusion of the network over every frame of ``split`` (rows = prediction)."""
+    frames = session.frames(split)
+    if frames[0].voxel_labels is None:
+        raise ValueError(f"split {split!r} of {session.root} has no labels to score against (--predict writes its "
+                         f"predictions for the benchmark's server)")
     eval_step = eval_step or training.make_eval_step(session.model)
     params, rest = training.plain(params), training.plain(rest)
     confusion = np.zeros((session.model.config.num_classes,) * 2, np.int64)
-    for batch in _eval_batches(session, session.frames(split)):
+    for batch in _eval_batches(session, frames):
         confusion += np.asarray(eval_step(params, rest, training.model_batch(batch))[1])
     return confusion
 
@@ -193,13 +214,16 @@ def _split_state(state: TrainState) -> tuple[dict, dict]:
     return model, train
 
 
-def _check_finite(state: TrainState, config: TrainConfig) -> None:
+def _check_finite(state: TrainState, config: TrainConfig, ckpts: checkpoint.CheckpointSet) -> None:
     bad = int(state.bad_step)
     if bad >= 0:
+        last = ckpts.last.latest_step()
+        kept = (f"The last good checkpoint is step {last} in {config.run_dir / 'checkpoints' / 'last'}."
+                if last is not None else "No checkpoint had been written yet.")  # fmt: skip
         raise NonFiniteLoss(
-            f"training step {bad} gave a non-finite loss or gradient; the run stopped and kept the state before it. "
-            f"The last good checkpoint is in {config.run_dir / 'checkpoints' / 'last'} (lower the learning rate, "
-            f"set --optim.clip-norm, or check the data)."
+            f"training step {bad} gave a non-finite loss or gradient; the run stopped before applying it. {kept} "
+            f"A run with another learning rate or --optim.clip-norm needs a new --run-dir (--resume keeps the "
+            f"settings); or check the data."
         )
 
 
@@ -229,7 +253,9 @@ def fit(config: TrainConfig, resume: bool = False, progress: bool = True, device
     state = training.init_state(session.params, session.rest, tx, config.seed)
     dataset = data.make_dataset(train_frames, session.label_config, config.data, batch_size=config.batch_size,
                                 train=True, seed=config.seed, epochs=None)  # fmt: skip
-    batches = iter(dataset.to_iter_dataset())
+    # grain's default reads ahead 500 elements; here an element is a batch (~40 MB at the paper's grid).
+    read = grain.ReadOptions(num_threads=config.loader_threads, prefetch_buffer_size=config.prefetch_batches)
+    batches = iter(dataset.to_iter_dataset(read))
     ckpts = checkpoint.open_checkpoints(config.run_dir)
     if resume:
         state = _resume(ckpts, state, batches, config)
@@ -238,7 +264,7 @@ def fit(config: TrainConfig, resume: bool = False, progress: bool = True, device
     # Fresh and restored states alike go to the mesh, so a fresh and a resumed run compile the same program (and
     # share its compilation-cache entry).
     state = parallel.replicate(state, mesh)
-    log = RunLog(config.run_dir, int(state.step) if resume else None)
+    log = RunLog(config.run_dir, int(state.step))
     train_step, eval_step = training.make_train_step(session.model, tx, mesh), training.make_eval_step(session.model)
     summary = {"best_iou": _best_iou(ckpts), "valid": {}}
     step = int(state.step)
@@ -251,7 +277,7 @@ def fit(config: TrainConfig, resume: bool = False, progress: bool = True, device
             epoch_end = step % per_epoch == 0
             if step % config.log_every == 0 or epoch_end or step == n_steps:
                 out = jax.device_get(out)
-                _check_finite(state, config)
+                _check_finite(state, config, ckpts)
                 seconds = (time.perf_counter() - tick) / (step - tick_step)
                 tick, tick_step = time.perf_counter(), step
                 row = {k: float(v) for k, v in out.items()} | {"step_time_s": seconds,
@@ -263,9 +289,11 @@ def fit(config: TrainConfig, resume: bool = False, progress: bool = True, device
                 summary["valid"] = _validate(session, state, eval_step, log, step)
                 summary["best_iou"] = max(summary["best_iou"], summary["valid"]["iou"])
                 _save(ckpts, state, batches, config, session.model, step // per_epoch, summary["valid"])
+                tick = time.perf_counter()  # the next row's step time leaves out validating and saving
             elif step % config.checkpoint_every == 0:
-                _check_finite(state, config)
+                _check_finite(state, config, ckpts)
                 _save(ckpts, state, batches, config, session.model, step // per_epoch)
+                tick = time.perf_counter()
     finally:
         bar.close()
         log.close()
@@ -303,9 +331,18 @@ def _resume(ckpts: checkpoint.CheckpointSet, state: TrainState, batches, config:
         raise FileNotFoundError(f"--resume: {config.run_dir / 'checkpoints' / 'last'} holds no checkpoint")
     model_part, train_part = _split_state(state)
     model_part, train_part, data_state, meta = checkpoint.restore(ckpts.last, model_part, train_part)
-    saved = meta["train_config"]
-    if saved != checkpoint.to_json(config):
-        changed = sorted(k for k in saved if saved[k] != checkpoint.to_json(config).get(k))
+    # Through from_json, so that fields newer than the checkpoint compare at their defaults; the run's folder
+    # may have moved.
+    saved = checkpoint.to_json(checkpoint.from_json(TrainConfig, meta["train_config"]))
+    now = checkpoint.to_json(config)
+    saved["run_dir"] = now["run_dir"]
+    if saved != now:
+        changed = sorted(k for k in now if saved.get(k) != now[k])
         raise ValueError(f"--resume: the run in {config.run_dir} was started with other settings ({', '.join(changed)})")
     batches.set_state(data_state)
-    return TrainState(**model_part, **train_part)
+    state = TrainState(**model_part, **train_part)
+    step = ckpts.last.latest_step()
+    if meta["scores"] and step not in ckpts.best.all_steps():
+        # Killed between writing a validated step's "last" and its "best": write the best one now.
+        checkpoint.save(ckpts.best, step, model_part, train_part, data_state, meta, metrics={"iou": meta["scores"]["iou"]})
+    return state

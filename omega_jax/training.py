@@ -58,14 +58,23 @@ class OptimConfig:
     """AdamW with a per-epoch exponential learning-rate decay (the SSC-RS / OccMamba recipe)."""
 
     lr: float = 1e-3
+    """AdamW's initial learning rate"""
     weight_decay: float = 0.05
+    """AdamW's decoupled weight decay"""
     lr_decay: float = 0.98
     """factor per epoch (staircase)"""
     b1: float = 0.9
+    """AdamW's first-moment decay"""
     b2: float = 0.999
+    """AdamW's second-moment decay"""
     eps: float = 1e-8
+    """AdamW's denominator epsilon"""
     clip_norm: float | None = None
     """global gradient-norm clip (the reference uses none)"""
+
+
+# TrainConfig fields passed on to the network's config, each with its value that means "the network's own".
+_NET_SWITCHES = {"remat": False, "sem_mamba": None, "geo_mamba": None, "scan_order": None}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,18 +89,23 @@ class TrainConfig:
     """SemanticKITTI root (sequences/XX); None: generate the synthetic set"""
     data: data.DataConfig = data.DataConfig()
     frame_stride: int = 5
-    """use every N-th voxel frame (the official data has one every 5 scans)"""
+    """keep the voxel frames whose scan number divides by N (the official data has one every 5 scans, so 5 keeps
+    all of them, 10 every second one)"""
     synthetic_sequences: int = 2
     """synthetic: labelled sequences (00 train, 08 valid, then more train); one unlabelled test sequence is added"""
     synthetic_frames: int = 20
     """synthetic: scans per sequence (a voxel frame every frame_stride scans)"""
     optim: OptimConfig = OptimConfig()
     batch_size: int = 6
+    """training samples per step (split over --devices)"""
     epochs: int = 80
+    """an epoch is frames // batch_size steps; batches run on across epochs, so no frame is left out for good"""
     max_steps: int | None = None
     """stop after this many steps in all (None: epochs x steps per epoch)"""
     seed: int = 0
+    """initialisation, shuffling, augmentation and dropout"""
     run_dir: Path = Path("runs/occmamba")
+    """logs (metrics.jsonl, tb/) and checkpoints (checkpoints/last, checkpoints/best)"""
     log_every: int = 10
     """steps between metric fetches (tqdm, TensorBoard, JSONL); also the NaN check"""
     checkpoint_every: int = 200
@@ -99,20 +113,38 @@ class TrainConfig:
     eval_every: int = 1
     """epochs between validations (the last epoch is always validated)"""
     eval_batch_size: int = 1
+    """validation and prediction samples per call"""
+    loader_threads: int = 4
+    """threads reading and augmenting training batches"""
+    prefetch_batches: int = 8
+    """training batches read ahead (host memory: about 40 MB each at the paper's grid and batch)"""
     mixed_precision: bool = False
     """bfloat16 convolutions and linears (scans, statistics and losses stay float32)"""
     remat: bool = False
     """recompute the stages' activations (semantic stages, geometry ResBlocks, Mamba layers, U-Net) in the backward
     pass instead of keeping them (OccMamba, SSC-RS): less memory per sample, more compute"""
+    sem_mamba: bool | None = None
+    """the paper's ablation: Sem-Mamba on (True) or off (False); None: the network's own (OccMamba on, SSC-RS off)"""
+    geo_mamba: bool | None = None
+    """the paper's ablation: Geo-Mamba on or off; None: the network's own"""
+    scan_order: str | None = None
+    """the Mamba layers' scan order, raster (the reference) or bidirectional; None: the network's own"""
 
     def __post_init__(self):
-        models.get_spec(self.model)
-        if self.remat and "remat" not in {f.name for f in dataclasses.fields(models.make_config(self.model, self.preset))}:
-            raise ValueError(f"TrainConfig.remat: network {self.model!r} has no remat option")
+        net_fields = {f.name for f in dataclasses.fields(models.make_config(self.model, self.preset))}
+        for name in _net_switches(self):
+            if name not in net_fields:
+                raise ValueError(f"TrainConfig.{name}: network {self.model!r} has no {name} option")
+        if self.scan_order not in (None, "raster", "bidirectional"):
+            raise ValueError(f"TrainConfig.scan_order must be raster or bidirectional, got {self.scan_order!r}")
         for name in ("batch_size", "epochs", "log_every", "checkpoint_every", "eval_every", "eval_batch_size",
-                     "frame_stride"):
+                     "frame_stride", "loader_threads", "prefetch_batches"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+
+def _net_switches(config: TrainConfig) -> dict:
+    return {name: getattr(config, name) for name, own in _NET_SWITCHES.items() if getattr(config, name) != own}
 
 
 def tiny_synthetic() -> TrainConfig:
@@ -161,8 +193,7 @@ def model_config(config: TrainConfig):
     overrides = dict(grid_shape=dc.box_shape, origin=dc.box_origin, voxel_size=dc.voxel_size)
     if config.mixed_precision:
         overrides["compute_dtype"] = "bfloat16"
-    if config.remat:
-        overrides["remat"] = True
+    overrides |= _net_switches(config)
     return models.make_config(config.model, config.preset, **overrides)
 
 
@@ -282,7 +313,8 @@ def scores_row(scores: dict, label_config: kitti.LabelConfig) -> dict[str, float
 
 
 def steps_per_epoch(num_frames: int, batch_size: int) -> int:
-    """Batches per epoch (the remainder is dropped); an error when the split is smaller than one batch."""
+    """Steps per epoch, num_frames // batch_size (batches run on across epochs, so the remainder starts the next
+    one); an error when the split is smaller than one batch."""
     n = num_frames // batch_size
     if n == 0:
         raise ValueError(f"the training split has {num_frames} frames, fewer than batch_size={batch_size}")

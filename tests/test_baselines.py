@@ -101,6 +101,16 @@ def test_registry_and_errors():
     with pytest.raises(ValueError, match="'sconet' has no remat option"):
         training.TrainConfig(model="sconet", remat=True)
     assert training.model_config(training.TrainConfig(model="ssc_rs", remat=True)).remat
+    # The paper's ablations through the training config: off or on against the network's own, scan order named.
+    ablated = training.model_config(training.TrainConfig(sem_mamba=False, scan_order="bidirectional"))
+    assert not ablated.sem_mamba and ablated.geo_mamba and ablated.scan_order == "bidirectional"
+    own = training.model_config(training.TrainConfig(model="ssc_rs"))
+    assert not own.sem_mamba and not own.geo_mamba
+    assert training.model_config(training.TrainConfig(model="ssc_rs", geo_mamba=True)).geo_mamba
+    with pytest.raises(ValueError, match="'lmscnet' has no sem_mamba option"):
+        training.TrainConfig(model="lmscnet", sem_mamba=False)
+    with pytest.raises(ValueError, match="scan_order must be raster or bidirectional"):
+        training.TrainConfig(scan_order="zigzag")
 
 
 def test_class_weights_are_lmscnets():

@@ -6,6 +6,7 @@ import dataclasses
 import io
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -73,7 +74,8 @@ def test_run_writes_logs_and_checkpoints(trained):
 def test_resume_after_sigkill_is_exact(trained, dataset, tmp_path):
     config, _ = trained
     run_dir = tmp_path / "killed"
-    killed = dataclasses.replace(config, run_dir=run_dir)
+    # A checkpoint every 3 steps: the kill after step 3's resumes mid-epoch (4 steps per epoch), data iterator too.
+    killed = dataclasses.replace(config, run_dir=run_dir, checkpoint_every=3)
     script = (
         "import sys, dataclasses; from pathlib import Path; from omega_jax import trainer, training, checkpoint;"
         f"config = checkpoint.from_json(training.TrainConfig, {checkpoint.to_json(killed)!r});"
@@ -84,18 +86,19 @@ def test_resume_after_sigkill_is_exact(trained, dataset, tmp_path):
     env = os.environ | {"PYTHONUNBUFFERED": "1", "JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir,
                         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5", "JAX_DEFAULT_MATMUL_PRECISION": "highest"}
     proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, env=env)
-    step_4 = run_dir / "checkpoints" / "last" / "4"
+    step_3 = run_dir / "checkpoints" / "last" / "3"
     # About 3 min alone on a 2-core box; over 15 min once, sharing it with the other worker's 8-device test.
     deadline = time.monotonic() + 1800
-    while not (step_4 / "meta").is_dir() and proc.poll() is None and time.monotonic() < deadline:
+    while not (step_3 / "meta").is_dir() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.2)
     assert proc.poll() is None, "the run ended before it could be killed"
-    if not (step_4 / "meta").is_dir():
+    if not (step_3 / "meta").is_dir():
         proc.kill()
         proc.wait()
-        pytest.fail("the run wrote no step-4 checkpoint within 30 min")
-    proc.send_signal(signal.SIGKILL)  # after the checkpoint of step 4 (the end of epoch 1), before step 8
+        pytest.fail("the run wrote no step-3 checkpoint within 30 min")
+    proc.send_signal(signal.SIGKILL)  # after the checkpoint of step 3 (mid-epoch 1), before step 8
     proc.wait()
+    assert checkpoint.open_checkpoints(run_dir).last.latest_step() < 8
     summary = trainer.fit(killed, resume=True, progress=False)
     assert summary["step"] == 8
     for a, b in zip(_params(config.run_dir), _params(run_dir), strict=True):
@@ -106,7 +109,7 @@ def test_resume_after_sigkill_is_exact(trained, dataset, tmp_path):
         trainer.fit(killed, progress=False)
 
 
-def test_non_finite_step_keeps_the_state_and_stops(trained):
+def test_non_finite_step_keeps_the_state_and_stops(trained, tmp_path):
     config, _ = trained
     session = trainer.open_session(config, config.run_dir)
     # The optimizer and device placement of fit(), so that the step is the program fit() compiled.
@@ -122,8 +125,30 @@ def test_non_finite_step_keeps_the_state_and_stops(trained):
     assert int(after.bad_step) == 0 and int(after.step) == 0
     for a, b in zip(before, jax.tree.leaves(after.params)):
         np.testing.assert_array_equal(a, np.asarray(b))
-    with pytest.raises(trainer.NonFiniteLoss, match="training step 0 gave a non-finite loss.*last good checkpoint"):
-        trainer._check_finite(after, config)
+    with pytest.raises(trainer.NonFiniteLoss, match="training step 0 gave a non-finite loss.*checkpoint is step 8"):
+        trainer._check_finite(after, config, checkpoint.open_checkpoints(config.run_dir))
+    fresh = dataclasses.replace(config, run_dir=tmp_path)
+    with pytest.raises(trainer.NonFiniteLoss, match="No checkpoint had been written yet"):
+        trainer._check_finite(after, fresh, checkpoint.open_checkpoints(tmp_path))
+
+
+def test_resume_writes_the_best_checkpoint_a_kill_left_out(trained, tmp_path):
+    """Killed after a validated step's "last" checkpoint, before its "best" one, and while a log row was being
+    written: the resumed run writes "best" from "last" and drops the cut row and the rows after its step."""
+    config, _ = trained
+    run_dir = tmp_path / "run"
+    shutil.copytree(config.run_dir, run_dir)
+    shutil.rmtree(run_dir / "checkpoints" / "best")
+    log = run_dir / "metrics.jsonl"
+    rows = log.read_text().splitlines()
+    log.write_text("\n".join(rows + [json.dumps({"step": 9, "split": "train", "loss": 1.0}), '{"step": 1']))
+    copy = dataclasses.replace(config, run_dir=run_dir)
+    summary = trainer.fit(copy, resume=True, progress=False)
+    valid = [json.loads(r) for r in rows if json.loads(r)["split"] == "valid"]
+    assert summary["best_iou"] == valid[-1]["iou"]
+    assert checkpoint.open_checkpoints(run_dir).best.all_steps() == [8]
+    assert checkpoint.load_meta(run_dir / "checkpoints" / "best" / "8")["scores"]["iou"] == valid[-1]["iou"]
+    assert log.read_text().splitlines() == rows
 
 
 def test_export_round_trip(trained, tmp_path):
@@ -154,5 +179,9 @@ def test_eval_and_predict_command_lines(trained, capsys, tmp_path):
     assert train.main(["--run-dir", str(config.run_dir), "--predict", "--predictions", str(out)]) == {"predictions": 8}
     pred = kitti.read_voxel_labels(kitti.prediction_path(out, 11, 0))
     assert pred.shape == kitti.GRID_SHAPE
-    with pytest.raises(SystemExit):
-        train.main(["--run-dir", str(config.run_dir), "--eval-only", "--predict"])
+    for argv, message in ((["--eval-only", "--predict"], "choose one of"),
+                          (["--eval-only", "--split", "test"], "split 'test' .* has no labels"),
+                          (["--eval-only", "--epochs", "3", "--remat"], "--epochs, --remat do not apply to a checkpoint"),
+                          (["--split", "valid"], "--split apply to --eval-only")):
+        with pytest.raises(SystemExit, match=message):
+            train.main(["--run-dir", str(config.run_dir), *argv])
