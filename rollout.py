@@ -79,10 +79,17 @@ def check_args(args: Args) -> tuple[tuple[str, ...], str | None]:
     bad_worlds = [w for w in args.worlds if w not in KIND_SEED]
     if bad_worlds:
         raise SystemExit(f"--worlds: unknown {bad_worlds}; choose from {sorted(KIND_SEED)}")
+    # A repeat would run the same seeds twice and pool them into one row with intervals too narrow.
+    for flag, given in (("--methods", names), ("--worlds", args.worlds)):
+        repeated = sorted({v for v in given if given.count(v) > 1})
+        if repeated:
+            raise SystemExit(f"{flag}: {repeated} given more than once")
     if args.perception != "none" and args.perception not in models.MODELS:
         raise SystemExit(f"--perception {args.perception!r}: choose none or one of {sorted(models.MODELS)}")
     if args.checkpoint is not None and not args.checkpoint.exists():
         raise SystemExit(f"--checkpoint {args.checkpoint}: no such file or folder")
+    if args.checkpoint is not None and args.perception == "none":
+        raise SystemExit(f"--checkpoint {args.checkpoint} with --perception none: drop one of them")
     if args.perception == "none":
         needing = [m for m in names if METHODS[m][1]]
         if args.methods and needing:
@@ -92,6 +99,10 @@ def check_args(args: Args) -> tuple[tuple[str, ...], str | None]:
         raise SystemExit(f"--latency-problems must be >= 0, got {args.latency_problems}")
     if args.trials is not None and args.trials < 1:
         raise SystemExit(f"--trials must be >= 1, got {args.trials}")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise SystemExit(f"--time-limit must be > 0 s, got {args.time_limit}")
+    if args.topo_segments is not None and args.topo_segments < 0:
+        raise SystemExit(f"--topo-segments must be >= 0, got {args.topo_segments}")
     for flag, value in (("--plan-batch", args.plan_batch), ("--plan-pool", args.plan_pool)):
         if value < 0:
             raise SystemExit(f"{flag} must be >= 0, got {value}")
@@ -125,7 +136,7 @@ def method_label(method: str, net: str | None) -> str:
 
 
 def loop_config(args: Args, kind: str, planner_kind: str) -> closed_loop.LoopConfig:
-    limit = args.time_limit or PROTOCOLS[args.protocol][2]
+    limit = PROTOCOLS[args.protocol][2] if args.time_limit is None else args.time_limit
     plan_cfg = closed_loop.PLANNER
     if args.topo_segments is not None:
         plan_cfg = dataclasses.replace(plan_cfg, topo_segments=args.topo_segments)
@@ -200,7 +211,7 @@ def _file_name(text: str) -> str:
 
 def write_figures(out: Path, rows, records, traces) -> list[Path]:
     """The PNG figures: summary, moving time, trajectories (first two trials per method and kind), local maps."""
-    paths = [rollout_report.plot_summary(rows, out / "success_energy.png"),
+    paths = [rollout_report.plot_summary(rows, out / "summary.png"),
              rollout_report.plot_moving_time(records, out / "moving_time.png")]
     panels = []
     for (label, kind), (trace, ws, layouts, _) in traces.items():
@@ -283,16 +294,17 @@ def main(argv: list[str] | None = None) -> dict:
             "steady_world_sim_s_per_wall_s": timing["steady_world_sim_s"] / max(timing["steady_wall_s"], 1e-9)}
     paths = rollout_report.write_results(rows, records, args.out, meta)
     paths["trajectories.npz"] = save_traces(args.out / "trajectories.npz", traces)
-    if args.plots:
-        paths.update({p.name: p for p in write_figures(args.out, rows, records, traces)})
-    if args.videos:
-        cfg = video.VideoConfig(*args.video_size)
-        paths.update({p.name: p for p in write_videos(args.out, traces, args.videos, cfg)})
+    # The table first: a plot or a render that fails afterwards leaves it printed and its files written.
     print(rollout_report.markdown_table(rows))
     print(f"\n{len(records)} trials in {total:.0f} s wall ({timing['wall_s']:.0f} s in rollouts, compilation included); "
           f"{meta['world_sim_s_per_wall_s']:.2f} simulated world-seconds per wall second "
           f"({meta['steady_world_sim_s_per_wall_s']:.2f} after compilation) on {meta['device']}; "
           f"results in {args.out}")
+    if args.plots:
+        paths.update({p.name: p for p in write_figures(args.out, rows, records, traces)})
+    if args.videos:
+        cfg = video.VideoConfig(*args.video_size)
+        paths.update({p.name: p for p in write_videos(args.out, traces, args.videos, cfg)})
     return {"rows": rows, "trials": records, "meta": meta, "paths": paths}
 
 

@@ -148,19 +148,25 @@ def _pyplot():
 
 
 def plot_summary(rows: list[dict], path: Path) -> Path:
-    """Success rate (with its 95% interval) and mean energy of successful trials per method and world."""
+    """Success rate (with its 95% interval), mean energy of successful trials and planning time per method and
+    world: the panels of the paper's comparison figure."""
     plt = _pyplot()
     rows = [r for r in rows if r["world"] != "all"]
     labels = [f"{r['method']}\n{r['world']}" for r in rows]
     x = np.arange(len(rows))
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(max(6, 1.3 * len(rows)) * 2, 4))
+    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(max(6, 1.3 * len(rows)) * 3, 4))
     rate = np.array([r["success_rate"] for r in rows])
     err = np.array([[r["success_rate"] - r["ci_low"], r["ci_high"] - r["success_rate"]] for r in rows]).T
     ax1.bar(x, 100 * rate, yerr=100 * err, capsize=4, color="tab:blue")
     ax1.set(ylabel="success rate (%)", ylim=(0, 105), title="success (95% Wilson interval)")
     ax2.bar(x, [r["energy_J"] for r in rows], color="tab:orange")
     ax2.set(ylabel="energy (J)", title="energy of successful trials")
-    for ax in (ax1, ax2):
+    plan_ms = np.array([r["planning_ms"] for r in rows], float)
+    ax3.bar(x, np.nan_to_num(plan_ms), color="tab:green")
+    ax3.set(ylabel="planning time (ms)", title="planning time per plan")
+    if (plan_ms > 0).any():
+        ax3.set_yscale("log")  # the ESDF planner's plans take tens of times AGR-Planner's
+    for ax in (ax1, ax2, ax3):
         ax.set_xticks(x, labels, fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)

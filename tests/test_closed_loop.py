@@ -1,5 +1,6 @@
-"""Closed loop in the toy world: reaches the goal under jit, worlds of a batch do not interact, a collision is a
-failure, runs are deterministic, perception's grid mapping. One compiled loop (2 worlds, no network) serves all."""
+"""Closed loop in the toy world: reaches the goal under jit, worlds of a batch do not interact and follow their
+runs alone, a collision is a failure, runs are deterministic, perception's grid mapping. One compiled loop (2
+worlds, no network) serves most."""
 
 import dataclasses
 import types
@@ -62,6 +63,19 @@ def test_worlds_do_not_interact_and_runs_repeat(loop):
     for key in m:
         np.testing.assert_array_equal(m2[key][::-1], m[key], err_msg=key)
         np.testing.assert_array_equal(m3[key], m[key], err_msg=key)
+
+
+def test_a_world_run_alone_follows_its_batched_run(loop):
+    """The reaching world alone (a batch of one, its own compiled program) for one chunk: the same outcomes and
+    modes tick by tick as in the batch of two, positions up to XLA's rounding between the two programs."""
+    lp, layouts, _, trace, _ = loop
+    alone = jax.tree.map(lambda a: a[REACH : REACH + 1], layouts)
+    _, first = lp.chunk(lp.init(alone), 0)
+    n = CFG.chunk_ticks
+    np.testing.assert_array_equal(np.asarray(first.outcome[:, 0]), trace.outcome[:n, REACH])
+    np.testing.assert_array_equal(np.asarray(first.airborne[:, 0]), trace.airborne[:n, REACH])
+    np.testing.assert_allclose(np.asarray(first.pos[:, 0]), trace.pos[:n, REACH], rtol=0, atol=2e-3)
+    assert np.linalg.norm(trace.pos[n - 1, REACH] - trace.pos[0, REACH]) > 0.1  # it moved in that chunk
 
 
 def test_pooled_planning_equals_the_vmap(loop):

@@ -22,7 +22,7 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     result = rollout.main(TINY + ["--out", str(tmp_path)] + videos)
     printed = capsys.readouterr().out
     assert "| AGR-Planner (no perception) | toy | 2 |" in printed
-    for name in ("results.md", "results.csv", "results.json", "trials.json", "trajectories.npz", "success_energy.png",
+    for name in ("results.md", "results.csv", "results.json", "trials.json", "trajectories.npz", "summary.png",
                  "moving_time.png", "trajectories.png"):
         assert (tmp_path / name).stat().st_size > 0, name
     assert list(tmp_path.glob("local_map_*.png"))
@@ -45,6 +45,11 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     (["--perception", "resnet"], "--perception"),
     (["--checkpoint", "/nonexistent/ckpt"], "--checkpoint"),
     (["--perception", "none", "--methods", "omega"], "need a network"),
+    (["--perception", "none", "--checkpoint", "."], "drop one of them"),
+    (["--methods", "agr", "omega", "agr"], "--methods: \\['agr'\\] given more than once"),
+    (["--worlds", "static", "static"], "--worlds: \\['static'\\] given more than once"),
+    (["--time-limit", "0"], "--time-limit must be > 0"),
+    (["--topo-segments", "-1"], "--topo-segments"),
     (["--obstacle-threshold", "1.5"], "--obstacle-threshold"),
     (["--evade-height", "-0.3"], "--evade-height"),
     (["--plan-pool", "-1"], "--plan-pool"),
