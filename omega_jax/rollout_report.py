@@ -154,7 +154,7 @@ def plot_summary(rows: list[dict], path: Path) -> Path:
     rows = [r for r in rows if r["world"] != "all"]
     labels = [f"{r['method']}\n{r['world']}" for r in rows]
     x = np.arange(len(rows))
-    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(max(6, 1.3 * len(rows)) * 3, 4))
+    fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(max(6, 1.3 * len(rows)), 11))
     rate = np.array([r["success_rate"] for r in rows])
     err = np.array([[r["success_rate"] - r["ci_low"], r["ci_high"] - r["success_rate"]] for r in rows]).T
     ax1.bar(x, 100 * rate, yerr=100 * err, capsize=4, color="tab:blue")
@@ -167,7 +167,7 @@ def plot_summary(rows: list[dict], path: Path) -> Path:
     if (plan_ms > 0).any():
         ax3.set_yscale("log")  # the ESDF planner's plans take tens of times AGR-Planner's
     for ax in (ax1, ax2, ax3):
-        ax.set_xticks(x, labels, fontsize=8)
+        ax.set_xticks(x, labels, fontsize=8, rotation=15, ha="right")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
