@@ -76,7 +76,8 @@ def _check_checkpoint_options(config: training.TrainConfig, default: training.Tr
 
 def main(argv: list[str] | None = None) -> dict:
     recipe, rest = _recipe(sys.argv[1:] if argv is None else argv)
-    args = tyro.cli(Args, args=rest, default=Args(config=training.RECIPES[recipe]()),
+    defaults = training.RECIPES[recipe]()
+    args = tyro.cli(Args, args=rest, default=Args(config=defaults),
                     description=f"{Args.__doc__}\n\nRecipe: {recipe}.")  # fmt: skip
     config = args.config
     if args.distributed:
@@ -100,7 +101,7 @@ def main(argv: list[str] | None = None) -> dict:
             raise SystemExit(f"train.py: {err}") from err
         print(json.dumps({k: summary[k] for k in ("step", "epoch", "best_iou")}))
         return summary
-    _check_checkpoint_options(config, training.RECIPES[recipe]())
+    _check_checkpoint_options(config, defaults)
     path = checkpoint.latest_step_dir(args.checkpoint or config.run_dir)
     # The network and data crop are the checkpoint's; the dataset may be another (e.g. the real one).
     session = trainer.open_session(trainer.checkpoint_config(path, config.dataset, config.eval_batch_size), path)

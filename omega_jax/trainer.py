@@ -289,11 +289,13 @@ def fit(config: TrainConfig, resume: bool = False, progress: bool = True, device
                 summary["valid"] = _validate(session, state, eval_step, log, step)
                 summary["best_iou"] = max(summary["best_iou"], summary["valid"]["iou"])
                 _save(ckpts, state, batches, config, session.model, step // per_epoch, summary["valid"])
-                tick = time.perf_counter()  # the next row's step time leaves out validating and saving
             elif step % config.checkpoint_every == 0:
                 _check_finite(state, config, ckpts)
                 _save(ckpts, state, batches, config, session.model, step // per_epoch)
-                tick = time.perf_counter()
+            else:
+                continue
+            # The next row's step time leaves out validating and saving (and counts only the steps after them).
+            tick, tick_step = time.perf_counter(), step
     finally:
         bar.close()
         log.close()
