@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -26,7 +25,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import tyro  # noqa: E402
 
-from omega_jax import (closed_loop, compile_cache, models, parallel, perception, rollout_report, sim,  # noqa: E402
+from omega_jax import (closed_loop, compile_cache, machine, models, parallel, perception, rollout_report, sim,  # noqa: E402
                        video, worlds)
 
 METHODS = {  # name -> (planner, uses perception)
@@ -286,9 +285,7 @@ def main(argv: list[str] | None = None) -> dict:
     total = time.perf_counter() - start
     rows = rollout_report.summarize(records)
     meta = {"command": " ".join(sys.argv), "args": {k: str(v) for k, v in vars(args).items()},
-            "device": str(jax.devices()[0]), "devices": mesh.size,
-            "backend": jax.default_backend(), "machine": platform.processor() or platform.machine(),
-            "jax": jax.__version__, "perception_weights": net.source if net else None,
+            **machine.machine_info(), "devices": mesh.size, "perception_weights": net.source if net else None,
             "total_wall_s": total, **timing,
             "world_sim_s_per_wall_s": timing["world_sim_s"] / max(timing["wall_s"], 1e-9),
             "steady_world_sim_s_per_wall_s": timing["steady_world_sim_s"] / max(timing["steady_wall_s"], 1e-9)}
@@ -296,6 +293,7 @@ def main(argv: list[str] | None = None) -> dict:
     paths["trajectories.npz"] = save_traces(args.out / "trajectories.npz", traces)
     # The table first: a plot or a render that fails afterwards leaves it printed and its files written.
     print(rollout_report.markdown_table(rows))
+    print(rollout_report.provenance_line(meta))
     print(f"\n{len(records)} trials in {total:.0f} s wall ({timing['wall_s']:.0f} s in rollouts, compilation included); "
           f"{meta['world_sim_s_per_wall_s']:.2f} simulated world-seconds per wall second "
           f"({meta['steady_world_sim_s_per_wall_s']:.2f} after compilation) on {meta['device']}; "

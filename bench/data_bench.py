@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import platform
 import statistics
 import tempfile
 import time
@@ -26,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from omega_jax import data, kitti, synth
+from omega_jax import data, kitti, machine, synth
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,18 +48,13 @@ def _median_seconds(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def _cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor()
 
 
 def main(args: Args) -> dict:
     label_config = kitti.load_label_config()
     lidar = dataclasses.replace(synth.LidarConfig(), azimuths=args.azimuths)
     config = synth.SynthConfig(sequences=args.sequences, frames=args.frames, lidar=lidar)
-    results = {"cpu": _cpu_model(), "cores": os.cpu_count(), "jax": jax.__version__, "backend": jax.default_backend()}
+    results = machine.machine_info()
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         synth.write_dataset(tmp, config)

@@ -34,7 +34,6 @@ import dataclasses
 import functools
 import json
 import multiprocessing
-import platform
 import statistics
 import sys
 import time
@@ -47,7 +46,7 @@ import numpy as np
 import tyro
 from flax import nnx
 
-from omega_jax import data, kernel_profile, models, occmamba, sparse, training
+from omega_jax import data, kernel_profile, machine, models, occmamba, sparse, training
 
 Phase = Literal["infer", "train", "stages", "kernels", "train_kernels"]
 DType = Literal["float32", "bfloat16"]
@@ -259,15 +258,6 @@ def measure_stages(args: Args, model: training.Model, params, rest, rng) -> dict
     return row | {"stages_ms": parts}
 
 
-def device_name() -> str:
-    """The CPU model (and core count) or the accelerator's kind."""
-    device = jax.devices()[0]
-    if device.platform != "cpu":
-        return f"{device.platform.upper()}: {device.device_kind}"
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return f"CPU: {line.split(':', 1)[1].strip()} ({multiprocessing.cpu_count()} cores)"
-    return f"CPU: {platform.processor()}"
 
 
 def measure(args: Args, job: Job) -> dict:
@@ -281,7 +271,7 @@ def measure(args: Args, job: Job) -> dict:
     peak = stats.get("peak_bytes_in_use") if stats else None
     return row | {
         "peak_gib": peak / 2**30 if peak is not None else None, "params": models.param_count(spec, config),
-        "device": device_name(), "jax": jax.__version__,
+        "device": machine.device_name(), "jax": jax.__version__,
     }  # fmt: skip
 
 

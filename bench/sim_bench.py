@@ -15,8 +15,6 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
-import platform
-import re
 import statistics
 import time
 from pathlib import Path
@@ -26,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from omega_jax import control, raycast, sim, worlds
+from omega_jax import control, machine, raycast, sim, worlds
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,9 +56,6 @@ def _median_seconds(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def _cpu_model() -> str:
-    found = re.search(r"^model name\s*:\s*(.+)$", Path("/proc/cpuinfo").read_text(), re.MULTILINE)
-    return found.group(1).strip() if found else platform.processor()
 
 
 def _s_curves(starts: np.ndarray) -> control.Spline:
@@ -124,7 +119,7 @@ def main(args: Args) -> dict:
               for k in args.lidar_sectors]
     result = {
         "date": datetime.date.today().isoformat(),
-        "machine": _cpu_model() if jax.default_backend() == "cpu" else jax.devices()[0].device_kind,
+        "machine": machine.device_name(),
         "backend": jax.default_backend(), "jax": jax.__version__, "world": args.world, "mode": args.mode,
         "physics": [], "camera": [], "lidar": [],
     }

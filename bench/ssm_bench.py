@@ -17,7 +17,6 @@ import dataclasses
 import functools
 import json
 import os
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -26,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import tyro
 
-from omega_jax import kernel_profile, ssm, ssm_pallas
+from omega_jax import kernel_profile, machine, ssm, ssm_pallas
 
 D_STATE = 16
 
@@ -197,17 +196,6 @@ def bench_variant(case: Case, variant: str, args: Args, budget: int, bandwidth: 
     return row
 
 
-def device_name() -> str:
-    d = jax.devices()[0]
-    if d.platform == "cpu":
-        try:
-            for line in open("/proc/cpuinfo"):
-                if line.startswith("model name"):
-                    return f"CPU: {line.split(':', 1)[1].strip()} ({jax.device_count()} device)"
-        except OSError:
-            pass
-        return f"CPU: {platform.processor()}"
-    return f"{d.platform.upper()}: {d.device_kind}"
 
 
 def fmt(row, key, spec):
@@ -225,7 +213,7 @@ def main(args: Args) -> None:
         repeats = 2
     run_args = dataclasses.replace(args, repeats=repeats)
     header = (
-        f"# ssm_bench: {device_name()}, jax {jax.__version__}, {time.strftime('%Y-%m-%d')}, "
+        f"# ssm_bench: {machine.device_name()}, jax {jax.__version__}, {time.strftime('%Y-%m-%d')}, "
         f"copy bandwidth {bandwidth / 1e9:.1f} GB/s, fp32, d_state {D_STATE}"
     )
     print(header)

@@ -114,6 +114,15 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def provenance_line(meta: dict) -> str:
+    """One line naming what the table depends on: device, instruction set, jax, commit and command (from the
+    keys of ``machine.machine_info`` in ``meta``; absent keys are left out)."""
+    parts = [f"{label} {meta[key]}" for label, key in (("device", "device"), ("instruction set", "isa_used"),
+                                                        ("jax", "jax"), ("commit", "commit"), ("command", "command"))
+             if meta.get(key)]
+    return "Run on: " + "; ".join(parts) if parts else ""
+
+
 def _clean(value):
     return None if isinstance(value, float) and not math.isfinite(value) else value
 
@@ -122,7 +131,7 @@ def write_results(rows: list[dict], trials: list[dict], out: Path, meta: dict) -
     """results.md, results.csv, results.json (rows + ``meta``: command, machine, timings) and trials.json."""
     out.mkdir(parents=True, exist_ok=True)
     paths = {name: out / name for name in ("results.md", "results.csv", "results.json", "trials.json")}
-    paths["results.md"].write_text(markdown_table(rows) + "\n")
+    paths["results.md"].write_text(markdown_table(rows) + "\n\n" + provenance_line(meta) + "\n")
     with paths["results.csv"].open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
         writer.writeheader()

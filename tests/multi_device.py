@@ -60,15 +60,17 @@ def train(model: str, dataset: Path, out: Path) -> None:
 
 def rollout(out: Path) -> None:
     cfg = closed_loop.LoopConfig(time_limit=2.0)
-    results = {}
-    for name, mesh in (("one", None), ("all", parallel.make_mesh())):
-        loop = closed_loop.ClosedLoop(cfg, mesh=mesh)
+    results, loops = {}, {}
+    for name, mesh, order in (("one", None, 1), ("all", parallel.make_mesh(), 1), ("all_reversed", parallel.make_mesh(), -1)):
+        loop = loops.setdefault(name.split("_")[0], closed_loop.ClosedLoop(cfg, mesh=mesh))
         layouts = sim.sample_layouts(loop.sim, jax.random.key(0), jax.device_count() - 2)
+        layouts = jax.tree.map(lambda a: a[::order], layouts)
         ws, trace = loop.run(layouts)
         first = loop.init(parallel.pad_leading(layouts, jax.device_count()) if mesh else layouts)
         results[f"{name}/devices"] = np.asarray(len(first.outcome.sharding.device_set))
-        results |= {f"{name}/{k}": v for k, v in closed_loop.trial_metrics(ws).items()}
-        results |= {f"{name}/trace_{f.name}": getattr(trace, f.name) for f in dataclasses.fields(trace)}
+        back = lambda a, axis=0: np.flip(np.asarray(a), axis) if order < 0 else np.asarray(a)  # noqa: E731
+        results |= {f"{name}/{k}": back(v) for k, v in closed_loop.trial_metrics(ws).items()}
+        results |= {f"{name}/trace_{f.name}": back(getattr(trace, f.name), 1) for f in dataclasses.fields(trace)}
     np.savez(out, **results)
 
 

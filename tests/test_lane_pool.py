@@ -44,6 +44,7 @@ def _reference(loop, xs, n):
     return [jax.jit(lambda x: lane_pool.run(loop, x))(jax.tree.map(lambda a: a[i], xs)) for i in range(n)]
 
 
+@pytest.mark.cross_program
 @pytest.mark.parametrize(("pool", "harvest", "count", "when"), [
     (8, 1, 57, 1), (8, 3, 40, 1), (57, None, 57, 1), (100, 2, 5, 1), (1, None, 57, 1), (8, 8, 0, 1),
     # Harvests that wait for several ended lanes, more than are harvested at once, more than the pool.
@@ -64,6 +65,7 @@ def test_pooled_runs_equal_separate_runs(pool, harvest, count, when):
     assert not np.any(np.asarray(pooled["steps"][count:])) and not np.any(np.asarray(pooled["id"][count:]))
 
 
+@pytest.mark.cross_program
 @pytest.mark.parametrize(("pool", "harvest", "when", "rare"), [
     (8, 1, 1, 1), (8, 3, 2, 3), (16, None, None, 8), (16, 4, 3, 40), (57, None, 1, 20), (1, None, 1, 2),
 ])

@@ -42,6 +42,7 @@ def starts():
     return jnp.asarray(np.random.default_rng(0).uniform(-2.0, 2.0, (4, DIM)), jnp.float32)
 
 
+@pytest.mark.cross_program
 @pytest.mark.parametrize("steps", [12, 3])
 def test_same_iterates_and_counts_as_optax_one_by_one(starts, steps):
     for x0 in starts:
@@ -52,6 +53,7 @@ def test_same_iterates_and_counts_as_optax_one_by_one(starts, steps):
     assert int(ref[1].max()) > 2  # the zoom phase ran, not only the first guess
 
 
+@pytest.mark.cross_program
 def test_vmapped_iterates_equal_optaxs_vmapped(starts):
     ours = jax.jit(jax.vmap(lambda x: run_lbfgs(lbfgs(True), rosenbrock, x, 40)))(starts)
     ref = jax.jit(jax.vmap(lambda x: run_lbfgs(lbfgs(False), rosenbrock, x, 40)))(starts)

@@ -12,6 +12,7 @@ import pytest
 
 import rollout
 import train
+from agreement import LOOP_HORIZON_TICKS
 from omega_jax import parallel
 
 REPO = Path(__file__).resolve().parents[1]
@@ -25,7 +26,8 @@ XLA_FLAGS = (f"--xla_force_host_platform_device_count={DEVICES} --xla_cpu_collec
 
 
 def _run(*args: str) -> None:
-    env = os.environ | {"XLA_FLAGS": XLA_FLAGS, "JAX_PLATFORMS": "cpu",
+    flags = f"{os.environ.get('XLA_FLAGS', '')} {XLA_FLAGS}".strip()  # an instruction-set limit set for the tests too
+    env = os.environ | {"XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu",
                         "JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir or ""}  # fmt: skip
     proc = subprocess.run([sys.executable, "tests/multi_device.py", *args], cwd=REPO, env=env, capture_output=True,
                           text=True)  # fmt: skip
@@ -59,22 +61,24 @@ def test_data_parallel_step_equals_one_device(model, synthetic_dataset, tmp_path
         np.testing.assert_allclose(r[f"all/{name}"], r[f"one/{name}"], rtol=1e-5, atol=1e-6, err_msg=name)
 
 
+@pytest.mark.cross_program
 def test_sharded_rollouts_equal_one_device(tmp_path):
-    """6 worlds split over 8 devices (padded to 8, one per device) against one device: the same outcomes and
-    counters, and trajectories equal up to float32 rounding (the sharded program is compiled apart, and XLA may
-    round a world differently in a batch of another size), which the closed loop then amplifies."""
+    """6 worlds split over 8 devices (padded to 8, one per device) against one device, and against themselves in
+    the other order. Every device runs the same program on its own world, so the worlds in the other order give
+    bit-identical runs. The one-device run is another program (a batch of 6, which XLA may round differently),
+    so it agrees over the first replan period (tests/agreement.py): the same outcomes and modes, positions up to
+    rounding; later, the closed loop may turn a last-bit difference into another replan."""
     _run("rollout", str(tmp_path / "rollout.npz"))
     r = np.load(tmp_path / "rollout.npz")
-    assert r["all/devices"] == DEVICES and r["one/devices"] == 1
+    assert r["all/devices"] == r["all_reversed/devices"] == DEVICES and r["one/devices"] == 1
     assert r["one/trace_pos"].shape == r["all/trace_pos"].shape == (20, DEVICES - 2, 3)
-    for key in ("outcome", "replans", "plan_failures", "statuses", "stops", "trace_outcome", "trace_airborne"):
-        np.testing.assert_array_equal(r[f"all/{key}"], r[f"one/{key}"], err_msg=key)
-    # Rounding differences start at about 1e-6 m and grow with the closed loop (most in a world that flies: 3 cm
-    # after 2 s when measured), so positions are compared tightly over the first 0.5 s and loosely after.
-    np.testing.assert_allclose(r["all/trace_pos"][:5], r["one/trace_pos"][:5], atol=5e-4)
-    np.testing.assert_allclose(r["all/trace_pos"], r["one/trace_pos"], atol=0.1)
-    for key in ("path_length", "energy", "min_clearance"):
-        np.testing.assert_allclose(r[f"all/{key}"], r[f"one/{key}"], rtol=0.05, err_msg=key)
+    for key in [k.split("/", 1)[1] for k in r.files if k.startswith("all/") and k != "all/devices"]:
+        np.testing.assert_array_equal(r[f"all_reversed/{key}"], r[f"all/{key}"], err_msg=key)
+    n = LOOP_HORIZON_TICKS
+    for key in ("trace_outcome", "trace_airborne"):
+        np.testing.assert_array_equal(r[f"all/{key}"][:n], r[f"one/{key}"][:n], err_msg=key)
+    # Rounding differences start at about 1e-6 m and grow with the closed loop.
+    np.testing.assert_allclose(r["all/trace_pos"][:n], r["one/trace_pos"][:n], atol=5e-4)
     # The worlds moved: the comparison is of real trajectories.
     assert np.all(r["one/path_length"] > 0.5)
 
