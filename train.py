@@ -9,7 +9,7 @@
     python train.py --devices 4                       # data-parallel over 4 of the visible devices
 
 ``--recipe`` picks the defaults (tiny-synthetic, paper; ``--preset`` is the network's width preset); every other
-option overrides them. The package does the work (omega_jax.trainer); this file only reads the command line.
+option overrides them. The package does the work (omega_jax.ssc.trainer); this file only reads the command line.
 """
 
 from __future__ import annotations
@@ -23,7 +23,8 @@ from typing import Annotated
 
 import tyro
 
-from omega_jax import checkpoint, compile_cache, parallel, trainer, training
+from omega_jax.runtime import compile_cache, parallel
+from omega_jax.ssc import checkpoint, train_step, trainer
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,7 +33,7 @@ class Args:
 
     Pick the defaults with --recipe tiny-synthetic (default) or --recipe paper, then override any option."""
 
-    config: Annotated[training.TrainConfig, tyro.conf.arg(name="")]
+    config: Annotated[train_step.TrainConfig, tyro.conf.arg(name="")]
     resume: bool = False
     """continue the run in --run-dir from its last checkpoint"""
     eval_only: bool = False
@@ -55,7 +56,7 @@ class Args:
 
 def _recipe(argv: list[str]) -> tuple[str, list[str]]:
     parser = argparse.ArgumentParser(add_help=False)
-    parser.add_argument("--recipe", default="tiny-synthetic", choices=sorted(training.RECIPES))
+    parser.add_argument("--recipe", default="tiny-synthetic", choices=sorted(train_step.RECIPES))
     known, rest = parser.parse_known_args(argv)
     return known.recipe, rest
 
@@ -63,7 +64,7 @@ def _recipe(argv: list[str]) -> tuple[str, list[str]]:
 CHECKPOINT_OPTIONS = ("dataset", "eval_batch_size", "run_dir")  # the training options a checkpoint's modes read
 
 
-def _check_checkpoint_options(config: training.TrainConfig, default: training.TrainConfig) -> None:
+def _check_checkpoint_options(config: train_step.TrainConfig, default: train_step.TrainConfig) -> None:
     """--eval-only, --predict and --export run the checkpoint's network and data crop: a training option given
     with them would be ignored, so it is an error."""
     given = sorted(f.name for f in dataclasses.fields(config)
@@ -76,7 +77,7 @@ def _check_checkpoint_options(config: training.TrainConfig, default: training.Tr
 
 def main(argv: list[str] | None = None) -> dict:
     recipe, rest = _recipe(sys.argv[1:] if argv is None else argv)
-    defaults = training.RECIPES[recipe]()
+    defaults = train_step.RECIPES[recipe]()
     args = tyro.cli(Args, args=rest, default=Args(config=defaults),
                     description=f"{Args.__doc__}\n\nRecipe: {recipe}.")  # fmt: skip
     config = args.config

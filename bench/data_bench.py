@@ -25,7 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from omega_jax import data, kitti, machine, synth
+from omega_jax.runtime import machine
+from omega_jax.ssc import data, kitti, synth
 
 
 @dataclasses.dataclass(frozen=True)

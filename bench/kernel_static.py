@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import tyro
 
-from omega_jax import ssm_pallas
+from omega_jax.ssc import ssm_pallas
 
 LOOP_OPS = ("ex2", "bar", "shfl", "ld.shared", "st.shared", "ld.global", "st.global", "fma", "mul", "add", "mov")
 

@@ -4,12 +4,12 @@
     python bench/perception_bench.py --preset tiny --grid 64 64 32 --points 20000 --batch 2 --repeats 2   # CPU
     python bench/perception_bench.py --models occmamba sconet --phases infer --json out.json
 
-For each network of ``omega_jax.models.MODELS`` on synthetic random inputs of the data pipeline's shapes
+For each network of ``omega_jax.ssc.registry.MODELS`` on synthetic random inputs of the data pipeline's shapes
 (points float32 (B, P, 4) inside the grid with an all-true mask, the points' own occupancy uint8, random labels):
 
-- infer: ``training.make_eval_step`` (eval mode, class ids) at batch 1, in float32 and, where the network's
+- infer: ``train_step.make_eval_step`` (eval mode, class ids) at batch 1, in float32 and, where the network's
   config has ``compute_dtype``, bfloat16; FPS = 1 / median step time.
-- train: ``training.make_train_step`` (AdamW, the network's loss, state donated) at ``--batch``; step time and
+- train: ``train_step.make_train_step`` (AdamW, the network's loss, state donated) at ``--batch``; step time and
   samples/s.
 - stages (OccMamba only): where the inference time goes. Each part of the eval-mode forward at batch 1 (voxel
   lists, point VFE, semantic branch, geometry branch, BEV U-Net with the head, arg-max) jitted alone on the
@@ -46,7 +46,9 @@ import numpy as np
 import tyro
 from flax import nnx
 
-from omega_jax import data, kernel_profile, machine, models, occmamba, sparse, training
+from omega_jax.devtools import kernel_profile
+from omega_jax.runtime import machine
+from omega_jax.ssc import data, occmamba, registry, sparse, train_step
 
 Phase = Literal["infer", "train", "stages", "kernels", "train_kernels"]
 DType = Literal["float32", "bfloat16"]
@@ -54,8 +56,8 @@ DType = Literal["float32", "bfloat16"]
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    models: tuple[str, ...] = tuple(models.MODELS)
-    """networks of omega_jax.models.MODELS"""
+    models: tuple[str, ...] = tuple(registry.MODELS)
+    """networks of omega_jax.ssc.registry.MODELS"""
     preset: Literal["paper", "tiny"] = "paper"
     grid: tuple[int, int, int] = (256, 256, 32)
     """voxels (X, Y, Z); the networks' grid_shape (origin and voxel size stay the preset's)"""
@@ -93,7 +95,7 @@ class Job:
 
 def net_config(args: Args, name: str, dtype: DType):
     """The network config on the benchmark grid, or None when the network has no ``compute_dtype`` for ``dtype``."""
-    config = models.make_config(name, args.preset, grid_shape=args.grid)
+    config = registry.make_config(name, args.preset, grid_shape=args.grid)
     fields = {f.name for f in dataclasses.fields(config)}
     if (dtype != "float32" and "compute_dtype" not in fields) or (args.remat and "remat" not in fields):
         return None
@@ -145,34 +147,34 @@ def compiled_with_stats(fn, *example) -> tuple[object, dict]:
     return compiled, stats
 
 
-def compiled_eval_call(args: Args, model: training.Model, params, rest, rng) -> tuple[object, object, dict]:
+def compiled_eval_call(args: Args, model: train_step.Model, params, rest, rng) -> tuple[object, object, dict]:
     """(compiled eval step, a blocking call of it at batch 1, its compile stats); the batch has no labels, so
-    no confusion matrix is computed. The weights go in as plain dicts (``training.plain``), as a deployment
+    no confusion matrix is computed. The weights go in as plain dicts (``train_step.plain``), as a deployment
     would pass them: they dispatch faster than ``nnx.State``."""
     batch = synthetic_batch(model.config, args.points, 1, rng, labels=False)
-    params, rest = training.plain(params), training.plain(rest)
-    compiled, row = compiled_with_stats(training.make_eval_step(model), params, rest, batch)
+    params, rest = train_step.plain(params), train_step.plain(rest)
+    compiled, row = compiled_with_stats(train_step.make_eval_step(model), params, rest, batch)
     return compiled, lambda: jax.block_until_ready(compiled(params, rest, batch)), row
 
 
-def measure_infer(args: Args, model: training.Model, params, rest, rng) -> dict:
+def measure_infer(args: Args, model: train_step.Model, params, rest, rng) -> dict:
     """Eval-step time at batch 1, and the host time a call spends flattening the weights as ``nnx.State`` and
     as the plain dicts it is given (``flatten_ms``)."""
     _, call, row = compiled_eval_call(args, model, params, rest, rng)
     seconds, n = median_seconds(call, args.repeats, args.max_seconds)
     flatten = {}
-    for name, trees in (("state", (params, rest)), ("plain", (training.plain(params), training.plain(rest)))):
+    for name, trees in (("state", (params, rest)), ("plain", (train_step.plain(params), train_step.plain(rest)))):
         flatten[name] = median_seconds(lambda t=trees: jax.tree.flatten(t), 200, args.max_seconds)[0] * 1e3
     return row | {"step_ms": seconds * 1e3, "fps": 1 / seconds, "repeats": n, "flatten_ms": flatten}
 
 
-def compiled_train_call(args: Args, model: training.Model, params, rest, rng) -> tuple[object, object, dict]:
+def compiled_train_call(args: Args, model: train_step.Model, params, rest, rng) -> tuple[object, object, dict]:
     """(compiled train step at ``args.batch``, a blocking call of it, its compile stats); the state is donated,
     so each call takes the previous call's state."""
-    tx = training.make_optimizer(training.OptimConfig(), steps_per_epoch=1)
-    state = training.init_state(params, rest, tx, args.seed)
+    tx = train_step.make_optimizer(train_step.OptimConfig(), steps_per_epoch=1)
+    state = train_step.init_state(params, rest, tx, args.seed)
     batch = synthetic_batch(model.config, args.points, args.batch, rng, labels=True)
-    compiled, row = compiled_with_stats(training.make_train_step(model, tx), state, batch)
+    compiled, row = compiled_with_stats(train_step.make_train_step(model, tx), state, batch)
 
     def call():
         nonlocal state
@@ -182,14 +184,14 @@ def compiled_train_call(args: Args, model: training.Model, params, rest, rng) ->
     return compiled, call, row
 
 
-def measure_train(args: Args, model: training.Model, params, rest, rng) -> dict:
+def measure_train(args: Args, model: train_step.Model, params, rest, rng) -> dict:
     """Train-step time at ``args.batch``."""
     _, call, row = compiled_train_call(args, model, params, rest, rng)
     seconds, n = median_seconds(call, args.repeats, args.max_seconds)
     return row | {"step_ms": seconds * 1e3, "samples_per_s": args.batch / seconds, "repeats": n}
 
 
-def measure_kernels(args: Args, model: training.Model, params, rest, rng, train: bool = False) -> dict:
+def measure_kernels(args: Args, model: train_step.Model, params, rest, rng, train: bool = False) -> dict:
     """The eval step at batch 1 (as ``measure_infer``), or with ``train`` the train step (as
     ``measure_train``), traced over ``args.repeats`` calls: the ``args.top`` most expensive HLO instructions
     and Python lines, in ms per call."""
@@ -232,7 +234,7 @@ def occmamba_stages(module: occmamba.OccMamba, batch: dict) -> list[tuple[str, o
         "geometry branch": lambda: (lambda o: module.geometry(o, False)[0], (batch["occupancy"],)),
         "BEV U-Net + head": lambda: (unet, (batch["occupancy"], out["point VFE"][1], out["semantic branch"],
                                             out["geometry branch"])),
-        "arg-max": lambda: (models.logits_to_ids, (out["BEV U-Net + head"],)),
+        "arg-max": lambda: (registry.logits_to_ids, (out["BEV U-Net + head"],)),
     }  # fmt: skip
     out, stages = {}, []
     for name, make in parts.items():
@@ -243,7 +245,7 @@ def occmamba_stages(module: occmamba.OccMamba, batch: dict) -> list[tuple[str, o
     return stages
 
 
-def measure_stages(args: Args, model: training.Model, params, rest, rng) -> dict:
+def measure_stages(args: Args, model: train_step.Model, params, rest, rng) -> dict:
     """Per-part times of OccMamba's inference forward at batch 1 (``occmamba_stages``) and the whole eval step,
     both on the same batch (the generator is rewound in between)."""
     state = rng.bit_generator.state
@@ -262,15 +264,15 @@ def measure_stages(args: Args, model: training.Model, params, rest, rng) -> dict
 
 def measure(args: Args, job: Job) -> dict:
     """One measurement in this (fresh) process: the row of ``job`` with the process's peak device memory."""
-    spec, config = models.get_spec(job.model), net_config(args, job.model, job.dtype)
-    model, params, rest = training.build_model(spec, config, args.seed)
+    spec, config = registry.get_spec(job.model), net_config(args, job.model, job.dtype)
+    model, params, rest = train_step.build_model(spec, config, args.seed)
     phase = {"infer": measure_infer, "train": measure_train, "stages": measure_stages, "kernels": measure_kernels,
              "train_kernels": functools.partial(measure_kernels, train=True)}[job.phase]  # fmt: skip
     row = phase(args, model, params, rest, np.random.default_rng(args.seed))
     stats = jax.devices()[0].memory_stats()
     peak = stats.get("peak_bytes_in_use") if stats else None
     return row | {
-        "peak_gib": peak / 2**30 if peak is not None else None, "params": models.param_count(spec, config),
+        "peak_gib": peak / 2**30 if peak is not None else None, "params": registry.param_count(spec, config),
         "device": machine.device_name(), "jax": jax.__version__,
     }  # fmt: skip
 

@@ -20,12 +20,12 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from omega_jax import kernel_profile
-from omega_jax.bspline_optimizer import OptimizerConfig
-from omega_jax.occupancy_map import make_map
-from omega_jax.planner import PlannerConfig, plan, plan_batch
-from omega_jax.planner_esdf import esdf, plan_esdf
-from omega_jax.planner_scenarios import random_problems
+from omega_jax.devtools import kernel_profile
+from omega_jax.devtools.planner_scenarios import random_problems
+from omega_jax.planning.bspline_optimizer import OptimizerConfig
+from omega_jax.planning.inflated_map import make_map
+from omega_jax.planning.planner import PlannerConfig, plan, plan_batch
+from omega_jax.planning.planner_esdf import esdf, plan_esdf
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +58,7 @@ class Args:
     esdf: bool = True
     kernels: int = 0
     """trace each pooled call once with the JAX profiler and print its this many costliest HLO instructions and
-    Python lines (``omega_jax.kernel_profile``; 0: no trace)"""
+    Python lines (``omega_jax.devtools.kernel_profile``; 0: no trace)"""
     output: str = ""
     """optional JSON file for the figures"""
 

@@ -14,9 +14,9 @@ python3 -c 'import jax; print("jax", jax.__version__, jax.devices())'
 for phase in $phases; do
   case $phase in
     tests)
-      timeout 420 python3 -m pytest -x -q -p no:cacheprovider tests/test_ssm_pallas.py tests/test_ssm.py 2>&1 | tee "$out/gpu_tests.log" | tail -n 15 ;;
+      timeout 420 python3 -m pytest -x -q -p no:cacheprovider tests/ssc/test_ssm_pallas.py tests/ssc/test_ssm.py 2>&1 | tee "$out/gpu_tests.log" | tail -n 15 ;;
     kernel_tests)
-      timeout 300 python3 -m pytest -x -q -p no:cacheprovider tests/test_ssm_pallas.py 2>&1 | tee "$out/gpu_kernel_tests.log" | tail -n 5 ;;
+      timeout 300 python3 -m pytest -x -q -p no:cacheprovider tests/ssc/test_ssm_pallas.py 2>&1 | tee "$out/gpu_kernel_tests.log" | tail -n 5 ;;
     tune)
       python3 bench/ssm_bench.py --cases bev65k --json "$out/ssm_tune.json" --variants \
         full chunked4096 pallas pallas_first pallas_c128 pallas_c512 pallas_s2 pallas_s8 pallas_bd32 pallas_bd128 \

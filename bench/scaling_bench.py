@@ -8,7 +8,7 @@
 Weak scaling: the per-device work is fixed (``--batch-per-device`` samples of the synthetic inputs of
 ``perception_bench.py``; ``--worlds-per-device`` closed-loop worlds of AGR-Planner without perception), so ideal
 scaling keeps the step time flat. Efficiency at N devices = throughput(N) / (N x throughput(1)). Training times the
-jitted train step (``training.make_train_step`` with the mesh); rollouts time ``ClosedLoop.chunk`` calls after a
+jitted train step (``train_step.make_train_step`` with the mesh); rollouts time ``ClosedLoop.chunk`` calls after a
 compiling one (``sensor_steps`` physics steps per tick per world).
 """
 
@@ -22,10 +22,13 @@ from typing import Literal
 
 import jax
 import numpy as np
+import perception_bench
 import tyro
 
-import perception_bench
-from omega_jax import closed_loop, models, parallel, sim, training, worlds
+from omega_jax.loop import closed_loop
+from omega_jax.runtime import parallel
+from omega_jax.sim import simulator, worlds
+from omega_jax.ssc import registry, train_step
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,15 +53,15 @@ class Args:
 
 def train_row(args: Args, n: int) -> dict:
     mesh = parallel.make_mesh(n)
-    spec = models.get_spec(args.model)
-    model, params, rest = training.build_model(spec, models.make_config(args.model, args.preset, grid_shape=args.grid),
-                                               args.seed)  # fmt: skip
-    tx = training.make_optimizer(training.OptimConfig(), steps_per_epoch=1)
-    state = parallel.replicate(training.init_state(params, rest, tx, args.seed), mesh)
+    spec = registry.get_spec(args.model)
+    config = registry.make_config(args.model, args.preset, grid_shape=args.grid)
+    model, params, rest = train_step.build_model(spec, config, args.seed)
+    tx = train_step.make_optimizer(train_step.OptimConfig(), steps_per_epoch=1)
+    state = parallel.replicate(train_step.init_state(params, rest, tx, args.seed), mesh)
     host = jax.device_get(perception_bench.synthetic_batch(model.config, args.points, n * args.batch_per_device,
                                                            np.random.default_rng(args.seed), labels=True))
     batch = parallel.shard_leading(host, mesh)
-    step = training.make_train_step(model, tx, mesh)
+    step = train_step.make_train_step(model, tx, mesh)
 
     def call():
         nonlocal state
@@ -72,10 +75,10 @@ def train_row(args: Args, n: int) -> dict:
 
 def rollout_row(args: Args, n: int) -> dict:
     mesh = parallel.make_mesh(n)
-    cfg = closed_loop.LoopConfig(sim=sim.SimConfig(world=worlds.world_config(args.world)), plan_batch=args.plan_batch,
-                                 plan_pool=args.plan_pool, time_limit=1e6)  # fmt: skip
+    cfg = closed_loop.LoopConfig(sim=simulator.SimConfig(world=worlds.world_config(args.world)),
+                                 plan_batch=args.plan_batch, plan_pool=args.plan_pool, time_limit=1e6)
     loop = closed_loop.ClosedLoop(cfg, mesh=mesh if n > 1 else None)
-    layouts = sim.sample_layouts(loop.sim, jax.random.key(args.seed), n * args.worlds_per_device)
+    layouts = simulator.sample_layouts(loop.sim, jax.random.key(args.seed), n * args.worlds_per_device)
     ws = loop.init(layouts)
     start = time.perf_counter()
     ws, _ = jax.block_until_ready(loop.chunk(ws, 0))

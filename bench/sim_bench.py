@@ -1,9 +1,9 @@
 """Simulation benchmark: physics with controller (steps/s), depth camera and LiDAR (rays/s), compile times.
 
     python bench/sim_bench.py                                   # CPU-sized: 64 worlds
-    python bench/sim_bench.py --worlds 64 1024 4096 --camera-worlds 1024 --json sim.json   # GPU
+    python bench/sim_bench.py --worlds 64 1024 4096 --camera-worlds 1024 --json simulator.json   # GPU
 
-Physics: ``jit(vmap(scan(sim.step)))`` of ``--steps`` steps in ``--world`` (default ``dynamic``: 80 moving
+Physics: ``jit(vmap(scan(simulator.step)))`` of ``--steps`` steps in ``--world`` (default ``dynamic``: 80 moving
 obstacles + 20 rings), every world tracking its own ground S-curve from its start (controller, wheel model,
 mover mocap update, clearance check and energy model inside every step). Steps/s = worlds x steps / median wall
 time after compilation. Camera: one depth frame per world (``--width`` x ``--height`` rays, culled caster) from a
@@ -24,7 +24,9 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from omega_jax import control, machine, raycast, sim, worlds
+from omega_jax.geometry import raycast
+from omega_jax.runtime import machine
+from omega_jax.sim import control, simulator, worlds
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,14 +67,14 @@ def _s_curves(starts: np.ndarray) -> control.Spline:
     return jax.tree.map(lambda *xs: jnp.stack(xs), *splines)
 
 
-def bench_physics(s: sim.Sim, n: int, args: Args) -> dict:
-    layouts = sim.sample_layouts(s, jax.random.key(args.seed), n)
-    states = jax.jit(jax.vmap(lambda lay: sim.reset(s, lay)))(layouts)
+def bench_physics(s: simulator.Sim, n: int, args: Args) -> dict:
+    layouts = simulator.sample_layouts(s, jax.random.key(args.seed), n)
+    states = jax.jit(jax.vmap(lambda lay: simulator.reset(s, lay)))(layouts)
     splines = _s_curves(np.asarray(layouts.start))
 
     def run(state, spline):
         def body(st, _):
-            return sim.step(s, st, control.reference_at(spline, st.t)), None
+            return simulator.step(s, st, control.reference_at(spline, st.t)), None
 
         return jax.lax.scan(body, state, None, length=args.steps)[0]
 
@@ -87,9 +89,9 @@ def bench_physics(s: sim.Sim, n: int, args: Args) -> dict:
     }
 
 
-def bench_sensor(s: sim.Sim, sensor, n: int, args: Args) -> dict:
-    layouts = sim.sample_layouts(s, jax.random.key(args.seed + 1), n)
-    states = jax.jit(jax.vmap(lambda lay: sim.reset(s, lay)))(layouts)
+def bench_sensor(s: simulator.Sim, sensor, n: int, args: Args) -> dict:
+    layouts = simulator.sample_layouts(s, jax.random.key(args.seed + 1), n)
+    states = jax.jit(jax.vmap(lambda lay: simulator.reset(s, lay)))(layouts)
     key_xy, key_yaw = jax.random.split(jax.random.key(args.seed + 2))
     half = jnp.asarray(s.cfg.world.half_extent)
     pos = jnp.concatenate([jax.random.uniform(key_xy, (n, 2), minval=-half, maxval=half), jnp.full((n, 1), 1.0)], -1)
@@ -97,7 +99,7 @@ def bench_sensor(s: sim.Sim, sensor, n: int, args: Args) -> dict:
     rot = jax.vmap(lambda y: jnp.array([[jnp.cos(y), -jnp.sin(y), 0.0], [jnp.sin(y), jnp.cos(y), 0.0], [0.0, 0.0, 1.0]]))(yaw)
 
     def frame(state, p, r):
-        return raycast.scan(sensor, sim.scene(s, state), p, r).dist
+        return raycast.scan(sensor, simulator.scene(s, state), p, r).dist
 
     start = time.perf_counter()
     compiled = jax.jit(jax.vmap(frame)).lower(states, pos, rot).compile()
@@ -112,8 +114,8 @@ def bench_sensor(s: sim.Sim, sensor, n: int, args: Args) -> dict:
 
 
 def main(args: Args) -> dict:
-    cfg = sim.SimConfig(world=worlds.world_config(args.world), mode=args.mode)
-    s = sim.make_sim(cfg)
+    cfg = simulator.SimConfig(world=worlds.world_config(args.world), mode=args.mode)
+    s = simulator.make_sim(cfg)
     camera = raycast.DepthCamera(width=args.width, height=args.height)
     lidars = [raycast.Lidar(n_azimuth=args.lidar_azimuth, n_elevation=args.lidar_elevation, sectors=k)
               for k in args.lidar_sectors]

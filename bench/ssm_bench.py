@@ -25,7 +25,9 @@ import jax
 import jax.numpy as jnp
 import tyro
 
-from omega_jax import kernel_profile, machine, ssm, ssm_pallas
+from omega_jax.devtools import kernel_profile
+from omega_jax.runtime import machine
+from omega_jax.ssc import ssm, ssm_pallas
 
 D_STATE = 16
 

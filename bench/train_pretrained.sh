@@ -13,7 +13,7 @@ epochs=${3:-60}
 model=${4:-occmamba}
 if [ ! -d "$data/sequences" ]; then
   # Nine worlds: sequences 00-07 train, 08 is the valid split.
-  python -m omega_jax.sim export --out "$data" --world static --sequences 9 --frames 10 \
+  python -m omega_jax.loop.sim_dataset --out "$data" --world static --sequences 9 --frames 10 \
     --azimuths 180 --elevations 16 --elevation-deg -15 15 --max-range 10
 fi
 python train.py --model "$model" --dataset "$data" --run-dir "$run" --frame-stride 5 \

@@ -13,7 +13,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-from omega_jax import compile_cache, synth  # noqa: E402
+from omega_jax.runtime import compile_cache  # noqa: E402
+from omega_jax.ssc import synth  # noqa: E402
 
 compile_cache.enable()
 # Tests compare against float32/float64 references: no TF32 matrix products on GPUs.
@@ -26,7 +27,7 @@ def pytest_addoption(parser):
 
 # The files that compile the biggest programs (training steps, the closed loop) go first, so the two workers end
 # together instead of one starting the longest file last. Measured order, slowest first.
-FIRST = ("test_training.py", "test_baselines.py", "test_closed_loop.py", "test_occmamba.py", "test_rollout_cli.py",
+FIRST = ("test_trainer.py", "test_baselines.py", "test_closed_loop.py", "test_occmamba.py", "test_rollout_cli.py",
          "test_parallel.py")
 
 

@@ -1,0 +1,40 @@
+"""Results of closed-loop runs: tables with intervals, figures and videos."""
+
+from omega_jax.evaluation.protocol import (
+                                           KIND_SEED,
+                                           METHODS,
+                                           PROTOCOLS,
+                                           ProtocolConfig,
+                                           check_args,
+                                           loop_config,
+                                           method_label,
+                                           run,
+                                           run_kind,
+                                           save_traces,
+                                           write_figures,
+                                           write_videos,
+)
+from omega_jax.evaluation.report import (
+                                           COLUMNS,
+                                           PLAN_STATUSES,
+                                           draw_layout,
+                                           draw_trajectory,
+                                           markdown_table,
+                                           plot_local_map,
+                                           plot_moving_time,
+                                           plot_summary,
+                                           plot_trajectories,
+                                           provenance_line,
+                                           summarize,
+                                           trial_records,
+                                           wilson_interval,
+                                           write_results,
+)
+from omega_jax.evaluation.video import FLIGHT_RGBA, GROUND_RGBA, VideoConfig, check_renderer, trial_frames, write_gif
+
+__all__ = ["protocol", "report", "video", "COLUMNS", "FLIGHT_RGBA", "GROUND_RGBA", "KIND_SEED", "METHODS",
+           "PLAN_STATUSES", "PROTOCOLS", "ProtocolConfig", "VideoConfig", "check_args", "check_renderer",
+           "draw_layout", "draw_trajectory", "loop_config", "markdown_table", "method_label", "plot_local_map",
+           "plot_moving_time", "plot_summary", "plot_trajectories", "provenance_line", "run", "run_kind",
+           "save_traces", "summarize", "trial_frames", "trial_records", "wilson_interval", "write_figures",
+           "write_gif", "write_results", "write_videos"]

@@ -1,0 +1,308 @@
+"""The closed-loop evaluation protocols: OMEGA and its baselines on the same seeded layouts of each world kind.
+
+``default`` is a small run (2 layouts of the ``static`` and ``dynamic`` kinds, OMEGA and AGR-Planner without
+perception); ``paper`` is the paper's 200 trials (100 static + 100 dynamic, fixed seeds) with the four methods of
+its ablation: OMEGA (OccMamba + AGR-Planner), AGR-Planner without perception, the ESDF planner with OccMamba and
+without. :func:`run` writes (``ProtocolConfig.out``) results.md / .csv / .json, trials.json, trajectories.npz,
+the PNG figures and, with ``videos``, GIF videos of chosen trials. Planning time is the planner's own latency,
+measured after the rollouts by separate timed calls on the recorded planning problems, batched as in the loop.
+``rollout.py`` is its command line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from pathlib import Path
+from typing import Literal
+
+import jax
+import numpy as np
+
+from omega_jax.evaluation import report, video
+from omega_jax.loop import closed_loop, perception
+from omega_jax.runtime import compile_cache, machine, parallel
+from omega_jax.sim import simulator, worlds
+from omega_jax.ssc import registry
+
+__all__ = ["METHODS", "PROTOCOLS", "KIND_SEED", "ProtocolConfig", "check_args", "method_label", "loop_config",
+           "run_kind", "write_figures", "write_videos", "save_traces", "run"]
+
+METHODS = {  # name -> (planner, uses perception)
+    "omega": ("agr", True),
+    "agr": ("agr", False),
+    "esdf_occmamba": ("esdf", True),
+    "esdf": ("esdf", False),
+}
+PROTOCOLS = {  # name -> (worlds per kind, methods, time limit s)
+    "default": (2, ("omega", "agr"), 40.0),
+    "paper": (100, tuple(METHODS), 40.0),
+}
+KIND_SEED = {"static": 0, "dynamic": 100_000, "toy": 200_000}
+
+
+@dataclasses.dataclass(frozen=True)
+class ProtocolConfig:
+    """Closed-loop rollouts of OMEGA and baselines."""
+
+    protocol: Literal["default", "paper"] = "default"
+    methods: tuple[str, ...] | None = None  # default: the protocol's (omega agr esdf_occmamba esdf)
+    perception: str = "occmamba"  # occmamba, none or any registry.MODELS name
+    checkpoint: Path | None = None  # a train.py checkpoint (default: the shipped tiny OccMamba, if present)
+    worlds: tuple[str, ...] = ("static", "dynamic")
+    trials: int | None = None  # per world kind (default: the protocol's)
+    seed: int = 0
+    time_limit: float | None = None  # s (default: the protocol's)
+    mode: Literal["dynamic", "kinematic"] = "dynamic"
+    topo_segments: int | None = None  # AGR-Planner topological segments (default: PlannerConfig's)
+    plan_batch: int = 1  # worlds per planner call in the loop (1 on CPU; 0 = all at once, for GPUs)
+    plan_pool: int = 0  # > 0: the loop's planner calls go through lane pools this wide instead (GPUs; LoopConfig.plan_pool)
+    guide_fallback: bool = False  # track the kinodynamic search's path when the planner's back end fails
+    evade_height: float = 0.0  # m: a robot on its wheels evading movers hovers this high (LoopConfig.evade_height)
+    obstacle_threshold: float | None = None  # predicted obstacle: softmax mass of obstacle classes >= this (default: arg-max)
+    latency_problems: int = 8  # recorded planning problems timed per method (0: skip the timing)
+    devices: int | None = None  # split the worlds over this many devices (default: all visible)
+    out: Path = Path("runs/rollout")
+    plots: bool = True
+    videos: tuple[int, ...] = ()  # trial indices (per method and world kind) to render as GIF videos
+    video_size: tuple[int, int] = (320, 240)  # pixels (width, height)
+    progress: bool = True
+
+
+def check_args(args: ProtocolConfig) -> tuple[tuple[str, ...], str | None]:
+    """The methods to run and the network name (None: no perception); a clear SystemExit for bad options."""
+    names = args.methods or PROTOCOLS[args.protocol][1]
+    unknown = [m for m in names if m not in METHODS]
+    if unknown:
+        raise SystemExit(f"--methods: unknown {unknown}; choose from {sorted(METHODS)}")
+    bad_worlds = [w for w in args.worlds if w not in KIND_SEED]
+    if bad_worlds:
+        raise SystemExit(f"--worlds: unknown {bad_worlds}; choose from {sorted(KIND_SEED)}")
+    # A repeat would run the same seeds twice and pool them into one row with intervals too narrow.
+    for flag, given in (("--methods", names), ("--worlds", args.worlds)):
+        repeated = sorted({v for v in given if given.count(v) > 1})
+        if repeated:
+            raise SystemExit(f"{flag}: {repeated} given more than once")
+    if args.perception != "none" and args.perception not in registry.MODELS:
+        raise SystemExit(f"--perception {args.perception!r}: choose none or one of {sorted(registry.MODELS)}")
+    if args.checkpoint is not None and not args.checkpoint.exists():
+        raise SystemExit(f"--checkpoint {args.checkpoint}: no such file or folder")
+    if args.checkpoint is not None and args.perception == "none":
+        raise SystemExit(f"--checkpoint {args.checkpoint} with --perception none: drop one of them")
+    if args.perception == "none":
+        needing = [m for m in names if METHODS[m][1]]
+        if args.methods and needing:
+            raise SystemExit(f"--perception none: methods {needing} need a network")
+        names = tuple(m for m in names if not METHODS[m][1])
+    if args.latency_problems < 0:
+        raise SystemExit(f"--latency-problems must be >= 0, got {args.latency_problems}")
+    if args.trials is not None and args.trials < 1:
+        raise SystemExit(f"--trials must be >= 1, got {args.trials}")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise SystemExit(f"--time-limit must be > 0 s, got {args.time_limit}")
+    if args.topo_segments is not None and args.topo_segments < 0:
+        raise SystemExit(f"--topo-segments must be >= 0, got {args.topo_segments}")
+    for flag, value in (("--plan-batch", args.plan_batch), ("--plan-pool", args.plan_pool)):
+        if value < 0:
+            raise SystemExit(f"{flag} must be >= 0, got {value}")
+    if args.evade_height < 0:
+        raise SystemExit(f"--evade-height must be >= 0 m, got {args.evade_height}")
+    if args.obstacle_threshold is not None and not 0.0 < args.obstacle_threshold <= 1.0:
+        raise SystemExit(f"--obstacle-threshold must be in (0, 1], got {args.obstacle_threshold}")
+    try:
+        parallel.make_mesh(args.devices)
+    except ValueError as err:
+        raise SystemExit(str(err)) from err
+    if args.videos:
+        trials = args.trials or PROTOCOLS[args.protocol][0]
+        outside = [i for i in args.videos if not 0 <= i < trials]
+        if outside:
+            raise SystemExit(f"--videos: trial indices {outside} outside 0..{trials - 1}")
+        try:  # before the rollouts, so that a machine that cannot render loses no results
+            video.VideoConfig(*args.video_size)
+            video.check_renderer()
+        except (ValueError, RuntimeError) as err:
+            raise SystemExit(f"--videos: {err}") from err
+    uses_net = any(METHODS[m][1] for m in names)
+    return tuple(names), (args.perception if uses_net else None)
+
+
+def method_label(method: str, net: str | None) -> str:
+    planner_name = {"agr": "AGR-Planner", "esdf": "ESDF"}[METHODS[method][0]]
+    if method == "omega":
+        return "OMEGA" if net == "occmamba" else f"OMEGA ({net})"
+    return f"{planner_name} + {net}" if METHODS[method][1] else f"{planner_name} (no perception)"
+
+
+def loop_config(args: ProtocolConfig, kind: str, planner_kind: str) -> closed_loop.LoopConfig:
+    limit = PROTOCOLS[args.protocol][2] if args.time_limit is None else args.time_limit
+    plan_cfg = closed_loop.PLANNER
+    if args.topo_segments is not None:
+        plan_cfg = dataclasses.replace(plan_cfg, topo_segments=args.topo_segments)
+    return closed_loop.LoopConfig(sim=simulator.SimConfig(world=worlds.world_config(kind), mode=args.mode),
+                                  planner=plan_cfg, planner_kind=planner_kind, time_limit=limit,
+                                  plan_batch=args.plan_batch, plan_pool=args.plan_pool,
+                                  guide_fallback=args.guide_fallback,
+                                  obstacle_threshold=args.obstacle_threshold, evade_height=args.evade_height)
+
+
+def _layouts(s: simulator.Sim, seeds: list[int]) -> worlds.Layout:
+    keys = jax.numpy.stack([jax.random.key(seed) for seed in seeds])
+    return jax.vmap(lambda k: worlds.sample_layout(k, s.cfg.world, s.cfg.robot))(keys)
+
+
+def _progress(args: ProtocolConfig, total: float, label: str):
+    """A tqdm bar over simulated seconds (or nothing) and the list collecting (sim s, wall s) per chunk."""
+    chunks = []
+    bar = None
+    if args.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc=label, unit="sim s", leave=False)
+
+    def update(sim_s, wall_s):
+        chunks.append((sim_s, wall_s))
+        if bar is not None:
+            bar.update(sim_s)
+
+    return update, chunks, bar
+
+
+def run_kind(args: ProtocolConfig, kind: str, methods: tuple[str, ...], net, mesh) -> tuple[list[dict], dict, dict]:
+    """Every method on the same layouts of one world kind (split over ``mesh``): trial records, traces and timing."""
+    trials = args.trials or PROTOCOLS[args.protocol][0]
+    seeds = [args.seed * 1_000_000 + KIND_SEED[kind] + i for i in range(trials)]
+    records, traces, timing = [], {}, {"wall_s": 0.0, "world_sim_s": 0.0, "steady_wall_s": 0.0, "steady_world_sim_s": 0.0}
+    for planner_kind in dict.fromkeys(METHODS[m][0] for m in methods):
+        mine = [m for m in methods if METHODS[m][0] == planner_kind]
+        cfg = loop_config(args, kind, planner_kind)
+        loop = closed_loop.ClosedLoop(cfg, net if any(METHODS[m][1] for m in mine) else None,
+                                      mesh if mesh.size > 1 else None)
+        layouts = _layouts(loop.sim, seeds)
+        for method in mine:
+            label = method_label(method, net.name if net else None)
+            update, chunks, bar = _progress(args, cfg.num_ticks * cfg.tick_dt, f"{label} / {kind}")
+            ws, trace = loop.run(layouts, use_perception=METHODS[method][1], progress=update)
+            if bar is not None:
+                bar.close()
+            latency = float("nan")
+            if args.latency_problems:
+                n = min(args.latency_problems, trials) if cfg.plan_batch and not cfg.plan_pool else trials
+                latency = closed_loop.planning_latency(cfg, jax.tree.map(lambda a: a[:n], ws.problem))
+            records += report.trial_records(label, kind, seeds, closed_loop.trial_metrics(ws), latency)
+            traces[(label, kind)] = (trace, ws, layouts, loop)
+            timing["wall_s"] += sum(w for _, w in chunks)
+            timing["world_sim_s"] += trials * sum(s for s, _ in chunks)
+            timing["steady_wall_s"] += sum(w for _, w in chunks[1:])
+            timing["steady_world_sim_s"] += trials * sum(s for s, _ in chunks[1:])
+    return records, traces, timing
+
+
+def _ticks_run(trace: closed_loop.Trace, w: int) -> int:
+    """Ticks of world w up to and including the one its trial ended in."""
+    running = trace.outcome[:, w] == closed_loop.RUNNING
+    return len(running) if running.all() else int(np.argmin(running)) + 1
+
+
+def _file_name(text: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in text).strip("_")
+
+
+def write_figures(out: Path, rows, records, traces) -> list[Path]:
+    """The PNG figures: summary, moving time, trajectories (first two trials per method and kind), local maps."""
+    paths = [report.plot_summary(rows, out / "summary.png"),
+             report.plot_moving_time(records, out / "moving_time.png")]
+    panels = []
+    for (label, kind), (trace, ws, layouts, _) in traces.items():
+        world = worlds.world_config(kind)
+        for w in range(min(2, trace.pos.shape[1])):
+            layout = {k: np.asarray(v[w]) for k, v in vars(layouts).items()}
+            last = _ticks_run(trace, w)
+            outcome = closed_loop.OUTCOMES[int(np.asarray(ws.outcome)[w])]
+            panels.append({"title": f"{label} / {kind} #{w}: {outcome}", "world": world, "layout": layout,
+                           "pos": np.concatenate([layout["start"][None], trace.pos[:last, w]]),
+                           "airborne": np.concatenate([[False], trace.airborne[:last, w]]),
+                           "start": layout["start"], "goal": layout["goal"]})
+    paths.append(report.plot_trajectories(panels, out / "trajectories.png"))
+    for (label, kind), (trace, ws, _, _) in traces.items():
+        m = jax.tree.map(lambda a: np.asarray(a[0]), ws.map)
+        paths.append(report.plot_local_map(m.logodds, m.observed, m.origin, closed_loop.MAP.resolution,
+                                                   out / f"local_map_{_file_name(f'{label}_{kind}')}.png",
+                                                   np.asarray(ws.sim.data.qpos[0, :3]),
+                                                   f"{label} / {kind} #0 at the end"))
+    return paths
+
+
+def write_videos(out: Path, traces, trials: tuple[int, ...], cfg: video.VideoConfig) -> list[Path]:
+    """A GIF per chosen trial, method and world kind, in real time (one frame per sensor tick)."""
+    paths = []
+    for (label, kind), (trace, ws, layouts, loop) in traces.items():
+        tick_dt = loop.config.tick_dt
+        for w in trials:
+            n = _ticks_run(trace, w)
+            times = tick_dt * np.arange(1, n + 1)
+            outcome = closed_loop.OUTCOMES[int(np.asarray(ws.outcome)[w])]
+            captions = [f"{label} / {kind} #{w}  {t:4.1f} s  {'air' if air else 'ground'}"
+                        for t, air in zip(times, trace.airborne[:n, w])]
+            captions[-1] += f"  {outcome}"
+            frames = video.trial_frames(loop.sim, jax.tree.map(lambda a: a[w], layouts), trace.pos[:n, w],
+                                        trace.quat[:n, w], trace.airborne[:n, w], times, cfg, captions)
+            paths.append(video.write_gif(frames, out / f"video_{_file_name(f'{label}_{kind}')}_{w}.gif", 1 / tick_dt))
+    return paths
+
+
+def save_traces(path: Path, traces) -> Path:
+    arrays = {}
+    for (label, kind), (trace, _, _, _) in traces.items():
+        arrays[f"{label}|{kind}|pos"] = trace.pos
+        arrays[f"{label}|{kind}|quat"] = trace.quat
+        arrays[f"{label}|{kind}|airborne"] = trace.airborne
+    np.savez_compressed(path, **arrays)
+    return path
+
+
+def run(args: ProtocolConfig) -> dict:
+    """Every method of ``args`` on every world kind: prints the table, writes the results and figures, returns
+    {"rows", "trials", "meta", "paths"}; a clear SystemExit for bad options (before anything runs)."""
+    methods, net_name = check_args(args)
+    compile_cache.enable()
+    net = None
+    if net_name is not None:
+        try:
+            net = perception.load_perception(net_name, args.checkpoint, seed=args.seed)
+        except (FileNotFoundError, RuntimeError, ValueError) as err:
+            raise SystemExit(f"perception: {err}") from err
+        print(f"perception: {net.name} on a {net.config.grid_shape} grid of {net.config.voxel_size} m from "
+              f"{net.config.origin} (LiDAR frame), weights: {net.source}")
+    mesh = parallel.make_mesh(args.devices)
+    start = time.perf_counter()
+    records, traces = [], {}
+    timing = {"wall_s": 0.0, "world_sim_s": 0.0, "steady_wall_s": 0.0, "steady_world_sim_s": 0.0}
+    for kind in args.worlds:
+        recs, trs, tim = run_kind(args, kind, methods, net, mesh)
+        records += recs
+        traces.update(trs)
+        timing = {k: timing[k] + tim[k] for k in timing}
+    total = time.perf_counter() - start
+    rows = report.summarize(records)
+    meta = {"command": " ".join(sys.argv), "args": {k: str(v) for k, v in vars(args).items()},
+            **machine.machine_info(), "devices": mesh.size, "perception_weights": net.source if net else None,
+            "total_wall_s": total, **timing,
+            "world_sim_s_per_wall_s": timing["world_sim_s"] / max(timing["wall_s"], 1e-9),
+            "steady_world_sim_s_per_wall_s": timing["steady_world_sim_s"] / max(timing["steady_wall_s"], 1e-9)}
+    paths = report.write_results(rows, records, args.out, meta)
+    paths["trajectories.npz"] = save_traces(args.out / "trajectories.npz", traces)
+    # The table first: a plot or a render that fails afterwards leaves it printed and its files written.
+    print(report.markdown_table(rows))
+    print(report.provenance_line(meta))
+    print(f"\n{len(records)} trials in {total:.0f} s wall ({timing['wall_s']:.0f} s in rollouts, compilation included); "
+          f"{meta['world_sim_s_per_wall_s']:.2f} simulated world-seconds per wall second "
+          f"({meta['steady_world_sim_s_per_wall_s']:.2f} after compilation) on {meta['device']}; "
+          f"results in {args.out}")
+    if args.plots:
+        paths.update({p.name: p for p in write_figures(args.out, rows, records, traces)})
+    if args.videos:
+        cfg = video.VideoConfig(*args.video_size)
+        paths.update({p.name: p for p in write_videos(args.out, traces, args.videos, cfg)})
+    return {"rows": rows, "trials": records, "meta": meta, "paths": paths}

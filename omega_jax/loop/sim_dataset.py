@@ -1,0 +1,196 @@
+"""Simulated worlds as SemanticKITTI data, so OccMamba trains on the worlds it navigates.
+
+    python -m omega_jax.loop.sim_dataset --out DIR [--world static] [--sequences 2] [--frames 5]
+
+Sequence XX is world XX (its own layout from ``seed + XX``); frame k (file name 5k, the SSC stride) places the
+robot at a random free ground pose at time k * frame_dt (movers move). Per frame, in SemanticKITTI's official
+layout and with the writers of :mod:`omega_jax.ssc.kitti`:
+
+* ``velodyne/NNNNNN.bin``: a 64-beam spinning LiDAR (+2 to -24.8 deg like the HDL-64E; ``--elevations`` /
+  ``--elevation-deg`` / ``--azimuths`` give other sensors, e.g. the closed loop's) on the robot, LiDAR frame
+  (x forward, level); remission is a fixed reflectivity per class (simulated, not measured);
+* ``labels/NNNNNN.label``: raw ids of the hit objects (:data:`POINT_IDS`);
+* ``voxels/NNNNNN.label``: the complete scene on the official 256 x 256 x 32 grid of 0.2 m (origin (0, -25.6, -2) m
+  in the LiDAR frame): a voxel gets an object's id (:data:`VOXEL_IDS`) when the object reaches into it (signed
+  distance at the centre against the cube's extent along the surface normal: exact for flat faces), and the floor
+  is the layer holding z = 0 (the LiDAR sits 0.25 m above the floor, so z = 0 is never on a voxel boundary);
+* ``voxels/NNNNNN.bin``: voxels holding scan points; ``.invalid``: voxels outside the world (beyond its walls or
+  below the floor); ``.occluded``: voxels inside the world that no ray of this scan reached or crossed;
+* ``poses.txt``: the LiDAR pose of every frame in the world frame (3 x 4 row-major, KITTI convention).
+
+Raw ids: floor -> road (40), walls -> building (50), rings -> fence (51), movers -> moving-other-vehicle (259) for
+points and other-vehicle (20) for voxels (both class 5, other-vehicle, after learning_map).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tyro
+
+from omega_jax.geometry import primitives, raycast
+from omega_jax.mapping import local_map
+from omega_jax.sim import robot, simulator, worlds
+from omega_jax.sim._mjx import mjx
+from omega_jax.ssc import kitti
+from omega_jax.ssc.data import KITTI_ORIGIN, voxelize_points
+
+__all__ = ["POINT_IDS", "VOXEL_IDS", "VOXEL", "FRAME_STRIDE", "ExportArgs", "export", "main"]
+
+POINT_IDS = {0: 0, worlds.FLOOR: 40, worlds.WALL: 50, worlds.RING: 51, worlds.MOVER: 259}
+VOXEL_IDS = {**POINT_IDS, worlds.MOVER: 20}
+VOXEL = 0.2
+FRAME_STRIDE = 5
+
+
+@dataclasses.dataclass(frozen=True)
+class ExportArgs:
+    out: Path
+    world: str = "static"
+    sequences: int = 2
+    frames: int = 5
+    seed: int = 0
+    azimuths: int = 1024
+    elevations: int = 64
+    elevation_deg: tuple[float, float] = (-24.8, 2.0)  # the HDL-64E's; the closed loop's LiDAR: 16 beams, -15..15
+    frame_dt: float = 0.5  # s between frames (the movers move)
+    max_range: float = 40.0
+
+
+def _lidar(args: ExportArgs) -> raycast.Lidar:
+    return raycast.Lidar(n_azimuth=args.azimuths, n_elevation=args.elevations, elevation_deg=args.elevation_deg,
+                         max_range=args.max_range,
+                         offset=robot.LIDAR_OFFSET, cull_k=None, sector_k=None)  # exact: every beam, every primitive
+
+
+def _lut(ids: dict) -> np.ndarray:
+    lut = np.zeros(max(ids) + 1, np.int64)
+    for cls, raw in ids.items():
+        lut[cls] = raw
+    return lut
+
+
+def _grid_centres_lidar() -> np.ndarray:
+    """(256 * 256 * 32, 3) voxel centres in the LiDAR frame, C order (x, y, z)."""
+    axes = [np.arange(n) for n in kitti.GRID_SHAPE]
+    ijk = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    return np.asarray(KITTI_ORIGIN) + (ijk + 0.5) * VOXEL
+
+
+class _Exporter:
+    """The jitted pieces of the export for one world kind (compiled once, reused for every frame)."""
+
+    def __init__(self, args: ExportArgs):
+        self.args = args
+        self.sim = simulator.make_sim(simulator.SimConfig(world=worlds.world_config(args.world), mode="kinematic"))
+        self.lidar = _lidar(args)
+        self.centres = _grid_centres_lidar()
+        grid = local_map.MapConfig(shape=kitti.GRID_SHAPE, resolution=VOXEL, max_range=args.max_range)
+        s = self.sim
+        robot = s.cfg.robot
+
+        def scene_at(state, t):
+            data = state.data.replace(mocap_pos=worlds.mover_state(s.cfg.world, state.layout, t)[0])
+            return simulator.scene(s, state.replace(data=mjx.kinematics(simulator.world_model(s, state.layout), data)))
+
+        def frame(state, t, pos, yaw):
+            rot = jnp.array([[jnp.cos(yaw), -jnp.sin(yaw), 0.0], [jnp.sin(yaw), jnp.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+            scn = scene_at(state, t)
+            cloud = raycast.scan(self.lidar, scn, pos, rot)
+            # Observed space in the KITTI grid: the LiDAR frame is the map frame, its corner at KITTI_ORIGIN.
+            empty = local_map.empty_at(grid, KITTI_ORIGIN)
+            seen = local_map.integrate(grid, empty, jnp.zeros(3), jnp.asarray(self.lidar.directions(), jnp.float32),
+                                       cloud.dist).observed
+            return cloud, seen
+
+        def solid_class(scn, points, rot):
+            def one(p):
+                (d, cls), grad = jax.value_and_grad(lambda q: primitives.clearance(scn, q, 0.0), has_aux=True)(p)
+                # A voxel (cube of half size h, axes = LiDAR axes) meets a surface of normal n at distance d iff
+                # d <= h |n|_1 (exact for flat faces, close for the curved ones).
+                return jnp.where(d <= VOXEL / 2 * jnp.sum(jnp.abs(rot.T @ grad)), cls, 0)
+
+            return jax.vmap(one)(points)
+
+        self.frame = jax.jit(frame)
+        self.scene_at = jax.jit(scene_at)
+        self.solid_class = jax.jit(solid_class)
+        self.clearance = jax.jit(lambda scn, p: primitives.clearance(scn, p, robot.hull_radius + 0.3)[0])
+
+    def free_pose(self, rng: np.random.Generator, scn) -> tuple[np.ndarray, float]:
+        """A random ground pose at least 0.3 m clear of every obstacle."""
+        cfg = self.sim.cfg
+        half = cfg.world.half_extent - 1.0
+        while True:
+            pos = np.array([*rng.uniform(-half, half), cfg.robot.wheel_radius], np.float32)
+            if float(self.clearance(scn, jnp.asarray(pos))) > 0:
+                return pos, float(rng.uniform(-np.pi, np.pi))
+
+    def voxel_labels(self, scn, sensor: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+        """Complete raw-id labels and the invalid mask (both (256, 256, 32)) of the grid at this LiDAR pose."""
+        cfg = self.sim.cfg
+        c, s = np.cos(yaw), np.sin(yaw)
+        world = self.centres @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T + sensor
+        half = cfg.world.half_extent
+        inside = np.all(np.abs(world[:, :2]) <= half, axis=1) & (world[:, 2] > -VOXEL / 2) & (world[:, 2] < cfg.world.size[2])
+        cls = np.zeros(len(world), np.int64)
+        idx = np.flatnonzero(inside)
+        # Pad to a multiple of 2^16 so frames share a few compiled shapes.
+        padded = np.resize(idx, -(-max(len(idx), 1) // 65536) * 65536)
+        rot = jnp.asarray([[c, -s, 0], [s, c, 0], [0, 0, 1]], jnp.float32)
+        cls[padded] = np.asarray(self.solid_class(scn, jnp.asarray(world[padded], jnp.float32), rot))
+        floor = inside & (world[:, 2] >= -VOXEL / 2) & (world[:, 2] < VOXEL / 2) & (cls == 0)
+        cls[floor] = worlds.FLOOR
+        labels = _lut(VOXEL_IDS)[cls].astype(np.uint16).reshape(kitti.GRID_SHAPE)
+        return labels, ~inside.reshape(kitti.GRID_SHAPE)
+
+    def sequence(self, seq: int) -> None:
+        args, s = self.args, self.sim
+        rng = np.random.default_rng(args.seed + seq)
+        layout = worlds.sample_layout(jax.random.key(args.seed + seq), s.cfg.world, s.cfg.robot)
+        state = simulator.reset(s, layout)
+        root = kitti.sequence_dir(args.out, seq)
+        offset = np.asarray(self.lidar.offset, np.float32)
+        poses = []
+        for k in range(args.frames):
+            t = jnp.asarray(k * args.frame_dt, jnp.float32)
+            pos, yaw = self.free_pose(rng, self.scene_at(state, t))
+            cloud, seen = self.frame(state, t, jnp.asarray(pos), jnp.asarray(yaw, jnp.float32))
+            hit = np.asarray(cloud.hit)
+            pts = np.asarray(cloud.points)[hit] - offset
+            cls = np.asarray(cloud.cls)[hit]
+            remission = np.array([worlds.REMISSION[c] for c in range(len(worlds.REMISSION))], np.float32)[cls]
+            name = f"{FRAME_STRIDE * k:06d}"
+            kitti.write_scan(root / "velodyne" / f"{name}.bin", np.concatenate([pts, remission[:, None]], 1))
+            kitti.write_point_labels(root / "labels" / f"{name}.label", _lut(POINT_IDS)[cls].astype(np.uint32))
+            sensor = pos + np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]) @ offset
+            labels, invalid = self.voxel_labels(self.scene_at(state, t), sensor, yaw)
+            kitti.write_voxel_labels(root / "voxels" / f"{name}.label", labels)
+            kitti.write_voxel_mask(root / "voxels" / f"{name}.bin", voxelize_points(pts, KITTI_ORIGIN, VOXEL, kitti.GRID_SHAPE))
+            kitti.write_voxel_mask(root / "voxels" / f"{name}.invalid", invalid)
+            kitti.write_voxel_mask(root / "voxels" / f"{name}.occluded", ~np.asarray(seen) & ~invalid)
+            c, sn = np.cos(yaw), np.sin(yaw)
+            poses.append(np.array([[c, -sn, 0, sensor[0]], [sn, c, 0, sensor[1]], [0, 0, 1, sensor[2]]]).ravel())
+        np.savetxt(root / "poses.txt", np.array(poses), fmt="%.6e")
+
+
+def export(args: ExportArgs) -> Path:
+    """Write ``args.sequences`` simulated sequences under ``args.out/sequences/``; returns ``args.out``."""
+    exporter = _Exporter(args)
+    for seq in range(args.sequences):
+        exporter.sequence(seq)
+    return args.out
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m omega_jax.loop.sim_dataset --out DIR [options]``: the export's command line."""
+    out = export(tyro.cli(ExportArgs, args=argv))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,104 @@
+"""AGR-Planner and the ESDF baseline: the kinodynamic search, EGO-Planner's anchor pairs, the B-spline optimiser and
+its line search, the planner's inflated grid, moving obstacles and lane pools for batched planning.
+"""
+
+from omega_jax.planning.anchor_pairs import (
+                                             PairSet,
+                                             add_pairs,
+                                             clearances,
+                                             empty_pairs,
+                                             flip_segments,
+                                             known_collision,
+                                             polygon_collision_points,
+                                             segment_labels,
+)
+from omega_jax.planning.bspline_optimizer import (
+                                             CollisionTerm,
+                                             CostTerms,
+                                             OptimizerConfig,
+                                             OptInput,
+                                             OptResult,
+                                             Problem,
+                                             assemble,
+                                             check_trajectory,
+                                             cost_terms,
+                                             curvature_cost,
+                                             dynamic_cost,
+                                             feasibility_cost,
+                                             feasibility_ratio,
+                                             fitness_cost,
+                                             ground_curvatures,
+                                             optimize,
+                                             optimizer_loop,
+                                             smoothness_cost,
+                                             terminal_cost,
+)
+from omega_jax.planning.inflated_map import (
+                                             OccupancyMap,
+                                             floor_height,
+                                             ground_height,
+                                             height_above_floor,
+                                             inflate,
+                                             is_occupied,
+                                             make_map,
+                                             voxel_index,
+)
+from omega_jax.planning.kinodynamic_astar import (
+                                             REACHED,
+                                             RUNNING,
+                                             KinoAstarConfig,
+                                             KinoPath,
+                                             SearchInput,
+                                             input_set,
+                                             obvp_cost,
+                                             obvp_heuristic,
+                                             search_input,
+                                             search_loop,
+)
+from omega_jax.planning.lane_pool import Loop, run, run_pooled, when
+from omega_jax.planning.linesearch import scale_by_zoom_linesearch, trial_stepsize
+from omega_jax.planning.movers import dynamic_hits, least_gaps, mover_gaps
+from omega_jax.planning.planner import (
+                                             GOAL_IN_OBSTACLE,
+                                             NOT_CONVERGED,
+                                             OFF_MAP,
+                                             OK,
+                                             START_IN_OBSTACLE,
+                                             PairCollision,
+                                             PairData,
+                                             PlannerConfig,
+                                             PlanResult,
+                                             assemble_ground,
+                                             batch_maps,
+                                             initial_from_guide,
+                                             initial_min_jerk,
+                                             pair_term,
+                                             plan,
+                                             plan_batch,
+                                             plan_batch_with_collision,
+                                             plan_with_collision,
+)
+from omega_jax.planning.planner_esdf import (
+                                             EsdfCollision,
+                                             edt_1d,
+                                             esdf,
+                                             plan_esdf,
+                                             plan_esdf_batch,
+                                             squared_edt,
+                                             trilinear,
+)
+
+__all__ = ["anchor_pairs", "bspline_optimizer", "inflated_map", "kinodynamic_astar", "lane_pool", "linesearch",
+           "movers", "planner", "planner_esdf", "CollisionTerm", "CostTerms", "EsdfCollision", "GOAL_IN_OBSTACLE",
+           "KinoAstarConfig", "KinoPath", "Loop", "NOT_CONVERGED", "OFF_MAP", "OK", "OccupancyMap", "OptInput",
+           "OptResult", "OptimizerConfig", "PairCollision", "PairData", "PairSet", "PlanResult", "PlannerConfig",
+           "Problem", "REACHED", "RUNNING", "START_IN_OBSTACLE", "SearchInput", "add_pairs", "assemble",
+           "assemble_ground", "batch_maps", "check_trajectory", "clearances", "cost_terms", "curvature_cost",
+           "dynamic_cost", "dynamic_hits", "edt_1d", "empty_pairs", "esdf", "feasibility_cost", "feasibility_ratio",
+           "fitness_cost", "flip_segments", "floor_height", "ground_curvatures", "ground_height",
+           "height_above_floor", "inflate", "initial_from_guide", "initial_min_jerk", "input_set", "is_occupied",
+           "known_collision", "least_gaps", "make_map", "mover_gaps", "obvp_cost", "obvp_heuristic", "optimize",
+           "optimizer_loop", "pair_term", "plan", "plan_batch", "plan_batch_with_collision", "plan_esdf",
+           "plan_esdf_batch", "plan_with_collision", "polygon_collision_points", "run", "run_pooled",
+           "scale_by_zoom_linesearch", "search_input", "search_loop", "segment_labels", "smoothness_cost",
+           "squared_edt", "terminal_cost", "trial_stepsize", "trilinear", "voxel_index", "when"]

@@ -1,0 +1,561 @@
+"""Gradient-based B-spline optimisation (EGO-Planner's back end) with a pluggable collision term.
+
+Cost (one pure function; every gradient by ``jax.grad``):
+    J = ls Js + lc' Jc + lf Jf + lt Jt + ln Jn + ld Jd      (rebound stage)
+    J = ls Js + lfit Jfit + lf Jf + ln Jn + ld Jd           (refine stage, after time re-allocation)
+Js jerk of the control polygon; Jc the collision term (EGO's {p, v} barrier or the ESDF baseline's
+distance penalty: a ``CollisionTerm``); Jf per-axis velocity/acceleration excess (velocity part over
+dt^2, as EGO codes it); Jt distance of the end point to the goal (EGO-Swarm free end); Jn the ground
+curvature excess on consecutive ground points (angle by atan2(|a x b|, a . b), never arccos); Jd the
+moving obstacles (EGO-Swarm's swarm term with constant-velocity predictions): each control point, at
+its knot time, against each mover's predicted position. The final check samples movers in time too.
+
+Variables: control points 3..n-1 (the first three encode the start state); ground points keep z on
+the floor (``jnp.where`` on the variable, so their z gradient is exactly zero).
+
+Solver: ``optax.lbfgs`` with its zoom line search (``omega_jax.planning.linesearch``: optax's steps, one cost evaluation per
+iteration under vmap), stopped by the LBFGS-Lite criterion |g| < eps max(1, |x|),
+the iteration cap, or a rebound (a point newly in collision once the curve is smooth enough). Rounds:
+rebound -> new pairs and resume; converged -> check the curve for collisions: hit in the first segment
+fails, another hit restarts with lc' doubled (at most ``max_restarts``), none succeeds. Then time
+re-allocation if the feasibility ratio exceeds 1 + tol. All of it is one ``lax.while_loop`` of L-BFGS
+iterations (see "Solver" below: what that buys under ``vmap``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Protocol
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from omega_jax.geometry.bspline import derivative_control_points, evaluate_bspline, num_valid, retime_bspline
+from omega_jax.planning.inflated_map import OccupancyMap, is_occupied
+from omega_jax.planning.lane_pool import Loop, run, when
+from omega_jax.planning.linesearch import scale_by_zoom_linesearch
+from omega_jax.planning.movers import dynamic_hits, mover_gaps
+
+__all__ = [
+    "CollisionTerm",
+    "CostTerms",
+    "OptimizerConfig",
+    "OptInput",
+    "OptResult",
+    "Problem",
+    "assemble",
+    "check_trajectory",
+    "cost_terms",
+    "curvature_cost",
+    "dynamic_cost",
+    "feasibility_cost",
+    "feasibility_ratio",
+    "fitness_cost",
+    "ground_curvatures",
+    "optimize",
+    "optimizer_loop",
+    "smoothness_cost",
+    "terminal_cost",
+    "when",
+]
+
+RUNNING, SUCCESS, FAILED = 0, 1, 2
+_EPS = 1e-9
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerConfig:
+    """Back-end parameters (m, s, m/s, m/s^2, 1/m); EGO-Planner defaults where it has one, except
+    g_epsilon: EGO's 0.01 (relative to |x|, the whole curve) stops early enough that ulp-level
+    differences (batched vs single kernels) move the result by decimetres; 0.001 makes it reproducible."""
+
+    v_max: float = 2.0
+    a_max: float = 3.0
+    kappa_max: float = 1.0
+    ground_judge: float = 0.1
+    lambda_smooth: float = 1.0
+    lambda_collision: float = 0.5
+    lambda_feasibility: float = 0.1
+    lambda_terminal: float = 1.0
+    lambda_curvature: float = 1.0
+    lambda_fitness: float = 1.0
+    lambda_dynamic: float = 1.0
+    mover_margin: float = 0.3
+    """the dynamic term pushes control points this far (m) beyond a mover's collision radius"""
+    lbfgs_memory: int = 16
+    max_iterations: int = 150
+    g_epsilon: float = 0.001
+    linesearch_steps: int = 12
+    refine_iterations: int = 40
+    refine_g_epsilon: float = 0.001
+    max_rounds: int = 6
+    max_restarts: int = 3
+    max_total_iterations: int = 300
+    """L-BFGS iterations of one optimisation, all rounds and the refine stage together (a plan retried from its
+    other initial curve, ``PlannerConfig.retry_other_init``, gets a second budget); a plan that uses them up ends
+    unconverged. Under ``vmap`` the batch runs as long as its longest plan, so the cap bounds a batch's time."""
+    feasibility_tolerance: float = 0.05
+    goal_tolerance: float = 0.3
+    check_samples: int = 1024
+    check_fraction: float = 1.0
+    """share of the duration the collision checks cover. 1: a success is collision-free to its end. EGO-Planner
+    checks only the nearer 2/3, which suits a receding horizon (the closed loop replans before the rest)"""
+
+
+@flax.struct.dataclass
+class Problem:
+    """What the cost needs besides the variables: fixed rows ``base`` (N, 3), ``free`` (N,) and ``mask``
+    (N,) rows, ``dt`` s, ``goal`` (3,) m, ``z_ground`` () m, refine ``reference`` (N, 3) knots, and
+    ``movers`` (M, 5) or None: per moving obstacle x, y (m) at the curve's t = 0, vx, vy (m/s) and the
+    collision radius (m, its radius plus the robot's) of a vertical cylinder of unbounded height."""
+
+    base: jax.Array
+    free: jax.Array
+    mask: jax.Array
+    dt: jax.Array
+    goal: jax.Array
+    z_ground: jax.Array
+    reference: jax.Array
+    movers: jax.Array | None = None
+
+
+@flax.struct.dataclass
+class CostTerms:
+    """Unweighted cost terms, each ()."""
+
+    smoothness: jax.Array
+    collision: jax.Array
+    feasibility: jax.Array
+    terminal: jax.Array
+    curvature: jax.Array
+    fitness: jax.Array
+    dynamic: jax.Array
+
+
+class CollisionTerm(Protocol):
+    """A collision model: a differentiable cost and how it reacts to rebounds and restarts.
+
+    ``data`` is the model's pytree (pairs and guide, or a distance field); ``rows`` (N,) marks the
+    control points the collision cost acts on; ``ground`` (N,) the frozen-z points.
+    """
+
+    def cost(self, data: Any, m: OccupancyMap, q: jax.Array, rows: jax.Array) -> jax.Array: ...
+
+    def new_hits(self, data: Any, m: OccupancyMap, q: jax.Array, rows: jax.Array) -> jax.Array: ...
+
+    def on_rebound(self, data: Any, m: OccupancyMap, q: jax.Array, rows: jax.Array, ground: jax.Array) -> tuple[Any, jax.Array]: ...
+
+    def on_restart(self, data: Any, m: OccupancyMap, q: jax.Array, rows: jax.Array, ground: jax.Array) -> tuple[Any, jax.Array]: ...
+
+
+# ----------------------------------------------------------------------------------------------
+# Cost terms
+# ----------------------------------------------------------------------------------------------
+
+
+def assemble(x: jax.Array, problem: Problem, ground: jax.Array) -> jax.Array:
+    """Control points (N, 3) from variables x (N, 3): fixed rows from ``base``, ground z on the floor."""
+    q = jnp.where(problem.free[:, None], x, problem.base)
+    return q.at[:, 2].set(jnp.where(ground, problem.z_ground, q[:, 2]))
+
+
+def _rows(mask: jax.Array, lo: int, hi_from_end: int) -> jax.Array:
+    """(N,) bool: lo <= i <= n - 1 - hi_from_end."""
+    i = jnp.arange(mask.shape[0])
+    return (i >= lo) & (i <= num_valid(mask) - 1 - hi_from_end)
+
+
+def smoothness_cost(q: jax.Array, mask: jax.Array) -> jax.Array:
+    """Sum of squared jerk differences |Q_i+3 - 3Q_i+2 + 3Q_i+1 - Q_i|^2 over valid windows (m^2)."""
+    jerk = q[3:] - 3 * q[2:-1] + 3 * q[1:-2] - q[:-3]
+    valid = _rows(mask, 0, 3)[:-3]
+    return jnp.sum(jnp.where(valid[:, None], jerk**2, 0.0))
+
+
+def feasibility_cost(q: jax.Array, mask: jax.Array, dt: jax.Array, v_max: float, a_max: float) -> jax.Array:
+    """EGO's per-axis hinge^2 on |V| - v_max (divided by dt^2) and |A| - a_max."""
+    vel, acc, _ = derivative_control_points(q, dt)
+    v_ex = jnp.maximum(jnp.abs(vel) - v_max, 0.0) ** 2
+    a_ex = jnp.maximum(jnp.abs(acc) - a_max, 0.0) ** 2
+    v_rows = _rows(mask, 0, 1)[:-1]
+    a_rows = _rows(mask, 0, 2)[:-2]
+    return jnp.sum(jnp.where(v_rows[:, None], v_ex, 0.0)) / dt**2 + jnp.sum(jnp.where(a_rows[:, None], a_ex, 0.0))
+
+
+def terminal_cost(q: jax.Array, mask: jax.Array, goal: jax.Array) -> jax.Array:
+    """|p(T) - goal|^2 with p(T) = (Q_n-3 + 4 Q_n-2 + Q_n-1) / 6 (m^2)."""
+    n = num_valid(mask)
+    end = (q[n - 3] + 4 * q[n - 2] + q[n - 1]) / 6.0
+    return jnp.sum((end - goal) ** 2)
+
+
+def ground_curvatures(q: jax.Array, mask: jax.Array, ground: jax.Array):
+    """Turning rate kappa_i = phi_i / ((|a| + |b|) / 2) (N-2,) 1/m at vertex Q_i+1 of the xy segments
+    a = Q_i+1 - Q_i, b = Q_i+2 - Q_i+1, phi = atan2(|a x b|, a . b); and which triples are all-ground
+    and valid. The mean length (TABV divides by |a|) keeps the short, slow segments of a start from
+    rest from reading as sharp turns."""
+    a = (q[1:-1] - q[:-2])[:, :2]
+    b = (q[2:] - q[1:-1])[:, :2]
+    cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    dot = jnp.sum(a * b, -1)
+    # Degenerate (zero-length) segments: feed atan2 a safe (0, 1) so neither value nor gradient is NaN.
+    degenerate = cross**2 + dot**2 < 1e-12
+    phi = jnp.arctan2(jnp.where(degenerate, 0.0, jnp.abs(cross)), jnp.where(degenerate, 1.0, dot))
+    mean_length = 0.5 * (jnp.sqrt(jnp.sum(a * a, -1) + 1e-6) + jnp.sqrt(jnp.sum(b * b, -1) + 1e-6))
+    kappa = phi / mean_length
+    triple = ground[:-2] & ground[1:-1] & ground[2:] & _rows(mask, 0, 2)[:-2]
+    return kappa, triple
+
+
+def curvature_cost(q: jax.Array, mask: jax.Array, ground: jax.Array, kappa_max: float) -> jax.Array:
+    """Sum over ground triples of max(0, kappa - kappa_max)^2 (1/m^2)."""
+    kappa, triple = ground_curvatures(q, mask, ground)
+    return jnp.sum(jnp.where(triple, jnp.maximum(kappa - kappa_max, 0.0) ** 2, 0.0))
+
+
+def fitness_cost(q: jax.Array, mask: jax.Array, reference: jax.Array) -> jax.Array:
+    """EGO's anisotropic fit of knots (Q_i-1 + 4Q_i + Q_i+1)/6 to reference knots r_i-1 (tangential error
+    1/25 as costly as lateral), i = 2..n-3; reference (N, 3), tangent from its neighbours."""
+    knots = (q[:-2] + 4 * q[1:-1] + q[2:]) / 6.0  # knot i-1 for i = 1..N-2
+    err = knots[1:] - reference[1:-2]  # i = 2..N-2 vs r_i-1
+    tangent = reference[2:-1] - reference[:-3]
+    tangent = tangent / jnp.sqrt(jnp.sum(tangent**2, -1, keepdims=True) + _EPS)
+    along = jnp.sum(err * tangent, -1)
+    lateral = jnp.sum(err**2, -1) - along**2
+    rows = _rows(mask, 2, 2)[2:-1]
+    return jnp.sum(jnp.where(rows, along**2 / 25.0 + lateral, 0.0))
+
+
+def dynamic_cost(q: jax.Array, rows: jax.Array, dt: jax.Array, movers: jax.Array, margin: float) -> jax.Array:
+    """Sum over control points i of ``rows`` and movers of max(0, margin - gap)^3 (m^3), where gap is the
+    xy distance beyond the collision radius between q_i and the mover's predicted position at q_i's knot
+    time (i - 1) dt (a cubic B-spline passes near q_i then)."""
+    t = (jnp.arange(q.shape[0]) - 1.0) * dt
+    gap = mover_gaps(movers, q[:, :2], t)
+    return jnp.sum(jnp.where(rows[:, None], jnp.maximum(margin - gap, 0.0) ** 3, 0.0))
+
+
+def cost_terms(x, problem: Problem, ground, cfg: OptimizerConfig, term: CollisionTerm, data, m: OccupancyMap, refine):
+    """All terms of the cost at variables x (N, 3). ``refine`` (bool, traced or not) selects the fitness
+    stage: collision and terminal are zero there, fitness zero otherwise. Every term is computed either way,
+    so one loop body serves both stages of ``optimize``."""
+    q = assemble(x, problem, ground)
+    mask = problem.mask
+    zero = jnp.zeros((), q.dtype)
+    return CostTerms(
+        smoothness=smoothness_cost(q, mask),
+        collision=jnp.where(refine, zero, term.cost(data, m, q, problem.free)),
+        feasibility=feasibility_cost(q, mask, problem.dt, cfg.v_max, cfg.a_max),
+        terminal=jnp.where(refine, zero, terminal_cost(q, mask, problem.goal)),
+        curvature=curvature_cost(q, mask, ground, cfg.kappa_max),
+        fitness=jnp.where(refine, fitness_cost(q, mask, problem.reference), zero),
+        dynamic=zero if problem.movers is None else dynamic_cost(q, problem.free, problem.dt, problem.movers,
+                                                                 cfg.mover_margin),
+    )
+
+
+def _weighted(terms: CostTerms, cfg: OptimizerConfig, lambda_collision) -> jax.Array:
+    return (
+        cfg.lambda_smooth * terms.smoothness
+        + lambda_collision * terms.collision
+        + cfg.lambda_feasibility * terms.feasibility
+        + cfg.lambda_terminal * terms.terminal
+        + cfg.lambda_curvature * terms.curvature
+        + cfg.lambda_fitness * terms.fitness
+        + cfg.lambda_dynamic * terms.dynamic
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Checks
+# ----------------------------------------------------------------------------------------------
+
+
+def check_trajectory(m: OccupancyMap, q: jax.Array, mask: jax.Array, dt: jax.Array, samples: int, fraction: float = 1.0,
+                     movers: jax.Array | None = None):
+    """Sample the first ``fraction`` of the curve's duration at ``samples`` uniform times: (any sample occupied
+    or inside a mover, one so at t <= dt)."""
+    t = jnp.linspace(0.0, fraction, samples) * (num_valid(mask) - 3) * dt
+    pos, _, _ = evaluate_bspline(q, mask, dt, t)
+    hit = is_occupied(m, pos) | dynamic_hits(movers, pos, t)
+    return jnp.any(hit), jnp.any(hit & (t <= dt))
+
+
+def feasibility_ratio(q: jax.Array, mask: jax.Array, dt: jax.Array, v_max: float, a_max: float) -> jax.Array:
+    """EGO's max(max|V_axis| / v_max, sqrt(max|A_axis| / a_max)) over valid derivative points."""
+    vel, acc, _ = derivative_control_points(q, dt)
+    v = jnp.max(jnp.where(_rows(mask, 0, 1)[:-1, None], jnp.abs(vel), 0.0))
+    a = jnp.max(jnp.where(_rows(mask, 0, 2)[:-2, None], jnp.abs(acc), 0.0))
+    return jnp.maximum(v / v_max, jnp.sqrt(a / a_max))
+
+
+# ----------------------------------------------------------------------------------------------
+# Solver: one while loop, one L-BFGS iteration per pass
+# ----------------------------------------------------------------------------------------------
+#
+# The rebound rounds, restarts and the refine stage are phases of a single ``lax.while_loop`` whose body
+# is one L-BFGS iteration of whichever minimisation a plan is in. Nested loops (a loop of rounds around
+# an L-BFGS loop) give the same result for one plan, but under ``vmap`` each round would run until the
+# slowest plan of the batch ends *that round*: the batch would pay the sum over rounds of the maxima. Here it
+# pays the maximum of the totals (and a finished plan's line search ends at once, see ``_objective``).
+#
+# A round's end (new pairs, the collision check, a restart, time re-allocation) is the loop's *rare* step
+# (``lane_pool.Loop``): an iteration that ends a round only marks it ``due``. Under ``vmap`` the rare step
+# then runs at once (in every iteration where some plan needs it: with many plans, nearly all of them); in a
+# lane pool the lanes with a due step wait until enough of them do. The rare step also evaluates the cost
+# and gradient where the next minimisation starts (a plan's first one too), which its first line search begins
+# from, so an iteration evaluates the cost only in its line search; and the evaluation runs at the width of the
+# pool, not at the width of a harvest's ``init`` (XLA rounds the last bit differently at other widths).
+
+_ROUND, _REFINE, _DONE = 0, 1, 2
+# What a plan's rare step has to do: nothing; evaluate where a minimisation starts; end a round, which
+# converged or hit its cap, or which a rebound stopped (and then evaluate).
+_DUE_NONE, _DUE_START, _DUE_END, _DUE_REBOUND = 0, 1, 2, 3
+
+
+def _lbfgs(cfg: OptimizerConfig) -> optax.GradientTransformationExtraArgs:
+    # optax's zoom line search, evaluating the cost once per iteration under vmap (optax's evaluates it twice)
+    return optax.lbfgs(memory_size=cfg.lbfgs_memory,
+                       linesearch=scale_by_zoom_linesearch(cfg.linesearch_steps, initial_guess_strategy="one"))
+
+
+@flax.struct.dataclass
+class _Loop:
+    """The optimiser's state: the running minimisation (x, opt_state and its iteration count it) of the
+    current phase, the phase's problem (the re-timed one in the refine phase), the collision model's data
+    and the ground flags, the rebound bookkeeping (status: RUNNING while rounds remain), and what the rare step
+    has to do (due: one of the _DUE codes)."""
+
+    x: jax.Array
+    opt_state: Any
+    it: jax.Array
+    phase: jax.Array
+    problem: Problem
+    ground: jax.Array
+    data: Any
+    lambda_collision: jax.Array
+    rounds: jax.Array
+    rebounds: jax.Array
+    restarts: jax.Array
+    iterations: jax.Array
+    status: jax.Array
+    due: jax.Array
+
+
+@flax.struct.dataclass
+class OptResult:
+    """Optimised curve: control_points (N, 3) m, mask (N,), dt s, ground (N,) frozen-z points, success,
+    collision_free, feasible, reached (end within goal_tolerance), terms (CostTerms), cost (weighted), iterations, rebounds, restarts."""
+
+    control_points: jax.Array
+    mask: jax.Array
+    dt: jax.Array
+    ground: jax.Array
+    success: jax.Array
+    collision_free: jax.Array
+    feasible: jax.Array
+    reached: jax.Array
+    terms: CostTerms
+    cost: jax.Array
+    iterations: jax.Array
+    rebounds: jax.Array
+    restarts: jax.Array
+
+
+def _restart_lbfgs(s: _Loop, x: jax.Array, opt) -> _Loop:
+    return s.replace(x=x, opt_state=opt.init(x), it=jnp.int32(0))
+
+
+def _end_round(cfg, term, m, opt, start_vel, start_acc, s: _Loop, rebound: jax.Array) -> _Loop:
+    """A rebound round ended (``rebound``: a new collision stopped it; else it converged or hit the cap):
+    new pairs and another round, a restart, or the verdict, then the refine phase or the end."""
+    problem, rows = s.problem, s.problem.free
+    q = assemble(s.x, problem, s.ground)
+    s = s.replace(x=q, rounds=s.rounds + 1)
+
+    def after_rebound(s):
+        data, ground = term.on_rebound(s.data, m, q, rows, s.ground)
+        return s.replace(data=data, ground=ground, rebounds=s.rebounds + 1)
+
+    def after_convergence(s):
+        hit, hit_early = check_trajectory(m, q, problem.mask, problem.dt, cfg.check_samples, cfg.check_fraction, problem.movers)
+        restart = hit & ~hit_early & (s.restarts < cfg.max_restarts)
+        s = s.replace(status=jnp.where(hit, jnp.where(restart, RUNNING, FAILED), SUCCESS).astype(jnp.int32))
+
+        def restarted(s):
+            data, ground = term.on_restart(s.data, m, q, rows, s.ground)
+            return s.replace(data=data, ground=ground, restarts=s.restarts + 1, lambda_collision=2.0 * s.lambda_collision)
+
+        # New pairs only when restarting (a single plan then skips building them on success).
+        return when(restart, restarted, s)
+
+    s = when(rebound, after_rebound, s)
+    s = when(~rebound, after_convergence, s)
+    s = s.replace(status=jnp.where((s.status == RUNNING) & (s.rounds >= cfg.max_rounds), FAILED, s.status))
+    s = _restart_lbfgs(s, q, opt)
+    done = s.status != RUNNING
+    needs_time = done & (feasibility_ratio(q, problem.mask, problem.dt, cfg.v_max, cfg.a_max) > 1.0 + cfg.feasibility_tolerance)
+    s = when(needs_time, lambda s: _start_refine(cfg, opt, start_vel, start_acc, s), s)
+    return s.replace(phase=jnp.where(done, jnp.where(needs_time, _REFINE, _DONE), _ROUND).astype(jnp.int32))
+
+
+def _start_refine(cfg, opt, start_vel, start_acc, s: _Loop) -> _Loop:
+    """Time re-allocation: stretch dt by the feasibility ratio and re-fit; the refine phase then polishes
+    the curve with the fitness cost against the re-timed reference."""
+    q, problem = s.x, s.problem
+    stretch = jnp.maximum(feasibility_ratio(q, problem.mask, problem.dt, cfg.v_max, cfg.a_max), 1.0)
+    q_new, mask, dt = retime_bspline(q, problem.mask, problem.dt, stretch, start_vel, start_acc)
+    reference, _, _ = evaluate_bspline(q_new, mask, dt, jnp.arange(q.shape[0]) * dt)
+    q_new = q_new.at[:, 2].set(jnp.where(s.ground, problem.z_ground, q_new[:, 2]))
+    refined = problem.replace(base=q_new, mask=mask, dt=dt, reference=reference, free=problem.free & mask)
+    return _restart_lbfgs(s.replace(problem=refined), q_new, opt)
+
+
+def _objective(cfg, term, m, s: _Loop):
+    """The current phase's weighted cost as a function of the free control points."""
+    refine, active = s.phase == _REFINE, s.phase != _DONE
+
+    def fun(x):
+        terms = cost_terms(x, s.problem, s.ground, cfg, term, s.data, m, refine)
+        # A finished plan (vmap runs it with the rest) sees a flat cost, so its line search ends at once.
+        return jnp.where(active, _weighted(terms, cfg, jnp.where(refine, 0.0, s.lambda_collision)), 0.0)
+
+    return fun
+
+
+def _evaluated(cfg, term, m, s: _Loop) -> _Loop:
+    """``s`` with the cost and gradient at ``s.x`` stored in the L-BFGS state: where a (re)started minimisation's
+    first line search begins (optax's value_and_grad_from_state would compute them through a cond, which vmap
+    runs in every iteration)."""
+    value, grad = jax.value_and_grad(_objective(cfg, term, m, s))(s.x)
+    return s.replace(opt_state=optax.tree.set(s.opt_state, value=value, grad=grad))
+
+
+def _close(cfg, s: _Loop, refined: jax.Array) -> _Loop:
+    """After an iteration that leaves no round's end due, or after a round's end: a plan out of its iteration
+    budget ends (a round unconverged; a refine phase with its verdict already given), and so does a ``refined`` one."""
+    over = (s.due == _DUE_NONE) & (s.phase != _DONE) & (s.iterations >= cfg.max_total_iterations)
+    s = s.replace(status=jnp.where(over & (s.status == RUNNING), FAILED, s.status).astype(jnp.int32))
+    return when(refined | over, lambda s: s.replace(x=assemble(s.x, s.problem, s.ground), phase=jnp.int32(_DONE)), s)
+
+
+def _iteration(cfg, term, m, opt, s: _Loop) -> _Loop:
+    """One L-BFGS iteration (optax, zoom line search) of the current phase; a minimisation ends at the
+    LBFGS-Lite criterion |g| < eps max(1, |x|), at its iteration cap, or (rounds only) at a rebound: a
+    point newly in collision once the curve is smooth enough. A round that ends is left ``due``."""
+    refine, active = s.phase == _REFINE, s.phase != _DONE
+    fun = _objective(cfg, term, m, s)
+    value = jnp.where(active, optax.tree.get(s.opt_state, "value"), 0.0)
+    grad = jnp.where(active, optax.tree.get(s.opt_state, "grad"), 0.0)
+    eps = jnp.where(refine, cfg.refine_g_epsilon, cfg.g_epsilon)
+    converged = jnp.sqrt(jnp.sum(grad**2)) < eps * jnp.maximum(1.0, jnp.sqrt(jnp.sum(s.x**2)))
+    updates, opt_state = opt.update(grad, s.opt_state, s.x, value=value, grad=grad, value_fn=fun)
+    x = optax.apply_updates(s.x, updates)
+    finite = jnp.all(jnp.isfinite(x))
+    x = jnp.where(converged | ~finite, s.x, x)
+
+    q = assemble(x, s.problem, s.ground)
+    smooth_enough = smoothness_cost(q, s.problem.mask) / jnp.maximum(num_valid(s.problem.mask) - 6, 1) < 0.1
+    rebound = ~refine & (s.it > 3) & smooth_enough & jnp.any(term.new_hits(s.data, m, q, s.problem.free))
+    it = s.it + 1
+    # A finished plan's flat cost reads as converged: without ``active`` its lane would ask for a round's end every
+    # iteration, and under vmap that makes every plan pay for it (vmap discards a finished lane's results anyway).
+    finished = active & (converged | ~finite | rebound | (it >= jnp.where(refine, cfg.refine_iterations, cfg.max_iterations)))
+    due = jnp.where(finished & ~refine, jnp.where(rebound, _DUE_REBOUND, _DUE_END), _DUE_NONE).astype(jnp.int32)
+    s = s.replace(x=x, opt_state=opt_state, it=it, iterations=s.iterations + 1, due=due)
+    return _close(cfg, s, finished & refine)
+
+
+def _round_end(cfg, term, m, opt, start_vel, start_acc, s: _Loop) -> _Loop:
+    """The rare step: the due round's end and the budget check, then the cost and gradient where the plan goes on."""
+    ended, rebound = s.due >= _DUE_END, s.due == _DUE_REBOUND
+    s = when(ended, lambda s: _end_round(cfg, term, m, opt, start_vel, start_acc, s, rebound), s)
+    s = s.replace(due=jnp.int32(_DUE_NONE))
+    s = _close(cfg, s, jnp.bool_(False))
+    return when(s.phase != _DONE, lambda s: _evaluated(cfg, term, m, s), s)
+
+
+@flax.struct.dataclass
+class OptInput:
+    """One optimisation's inputs (what ``optimize`` takes besides the term and config): the collision term's
+    data, the map, the problem, the initial ground flags (N,), start velocity and acceleration (3,)."""
+
+    data: Any
+    m: OccupancyMap
+    problem: Problem
+    ground: jax.Array
+    start_vel: jax.Array
+    start_acc: jax.Array
+
+
+def optimizer_loop(term: CollisionTerm, cfg: OptimizerConfig) -> Loop:
+    """``optimize`` as a ``lane_pool.Loop`` over ``OptInput`` (one L-BFGS iteration per step): for pooled batches."""
+    opt = _lbfgs(cfg)
+
+    def init(x: OptInput) -> _Loop:
+        x0 = assemble(x.problem.base, x.problem, x.ground)
+        return _Loop(
+            x=x0,
+            opt_state=opt.init(x0),
+            it=jnp.int32(0),
+            phase=jnp.int32(_ROUND),
+            problem=x.problem,
+            ground=x.ground,
+            data=x.data,
+            lambda_collision=jnp.asarray(cfg.lambda_collision, jnp.float32),
+            rounds=jnp.int32(0),
+            rebounds=jnp.int32(0),
+            restarts=jnp.int32(0),
+            iterations=jnp.int32(0),
+            status=jnp.int32(RUNNING),
+            due=jnp.int32(_DUE_START),
+        )
+
+    def body(x: OptInput, s: _Loop) -> _Loop:
+        return _iteration(cfg, term, x.m, opt, s)
+
+    def rare(x: OptInput, s: _Loop) -> _Loop:
+        return _round_end(cfg, term, x.m, opt, x.start_vel, x.start_acc, s)
+
+    def finish(x: OptInput, s: _Loop) -> OptResult:
+        m, problem = x.m, x.problem
+        q, mask, dt = s.x, s.problem.mask, s.problem.dt
+        final = problem.replace(base=q, mask=mask, dt=dt)
+        hit, _ = check_trajectory(m, q, mask, dt, cfg.check_samples, cfg.check_fraction, problem.movers)
+        kappa, triple = ground_curvatures(q, mask, s.ground)
+        tol = 1.0 + cfg.feasibility_tolerance
+        feasible = feasibility_ratio(q, mask, dt, cfg.v_max, cfg.a_max) <= tol
+        feasible &= jnp.all(~triple | (kappa <= cfg.kappa_max * tol))
+        reached = jnp.sqrt(terminal_cost(q, mask, problem.goal)) <= cfg.goal_tolerance
+        terms = cost_terms(q, final, s.ground, cfg, term, s.data, m, False)
+        return OptResult(
+            control_points=q,
+            mask=mask,
+            dt=dt,
+            ground=s.ground,
+            success=(s.status == SUCCESS) & ~hit & feasible & reached,
+            collision_free=~hit,
+            feasible=feasible,
+            reached=reached,
+            terms=terms,
+            cost=_weighted(terms, cfg, cfg.lambda_collision),
+            iterations=s.iterations,
+            rebounds=s.rebounds,
+            restarts=s.restarts,
+        )
+
+    return Loop(init=init, cond=lambda x, s: s.phase != _DONE, body=body, finish=finish, rare=rare,
+                wants_rare=lambda x, s: s.due != _DUE_NONE)
+
+
+def optimize(term: CollisionTerm, data, m: OccupancyMap, problem: Problem, ground, cfg: OptimizerConfig, start_vel, start_acc) -> OptResult:
+    """Run the rebound/restart rounds, then time re-allocation when needed; the start state is kept.
+
+    problem.base holds the initial control points (N, 3); ground (N,) their initial frozen-z flags.
+    Rounds: rebound -> new pairs and resume; converged -> check the curve for collisions: a hit in the first
+    segment fails, another hit restarts with lc' doubled (at most ``max_restarts``), none succeeds; at most
+    ``max_rounds``. Then the refine phase if the feasibility ratio exceeds 1 + ``feasibility_tolerance``.
+    """
+    return run(optimizer_loop(term, cfg), OptInput(data, m, problem, ground, start_vel, start_acc))

@@ -1,0 +1,72 @@
+"""rollout.py end to end on a tiny run (the toy world, two trials, one method; the loop program is the one
+test_closed_loop compiles, so the persistent cache serves it), and its option errors."""
+
+import json
+
+import pytest
+
+import rollout
+from omega_jax.evaluation import video
+from omega_jax.loop import closed_loop
+
+try:
+    video.check_renderer()
+    RENDERS = True
+except RuntimeError:
+    RENDERS = False
+
+TINY = ["--worlds", "toy", "--trials", "2", "--methods", "agr", "--perception", "none", "--time-limit", "8",
+        "--latency-problems", "0", "--no-progress"]
+
+
+def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
+    videos = ["--videos", "1", "--video-size", "64", "48"] if RENDERS else []
+    result = rollout.main(TINY + ["--out", str(tmp_path)] + videos)
+    printed = capsys.readouterr().out
+    assert "| AGR-Planner (no perception) | toy | 2 |" in printed
+    for name in ("results.md", "results.csv", "results.json", "trials.json", "trajectories.npz", "summary.png",
+                 "moving_time.png", "trajectories.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    assert list(tmp_path.glob("local_map_*.png"))
+    trials = json.loads((tmp_path / "trials.json").read_text())
+    assert len(trials) == 2 and {t["outcome"] for t in trials} <= {"success", "collision", "timeout", "numerical"}
+    rows = json.loads((tmp_path / "results.json").read_text())["rows"]
+    assert rows[0]["trials"] == 2 and 0 <= rows[0]["ci_low"] <= rows[0]["success_rate"] <= rows[0]["ci_high"] <= 1
+    assert result["meta"]["world_sim_s_per_wall_s"] > 0
+    if RENDERS:  # one frame per tick of trial 1, up to the tick it ended in
+        from PIL import Image
+
+        ended = trials[1]["moving_time"] if trials[1]["success"] else float(TINY[TINY.index("--time-limit") + 1])
+        with Image.open(tmp_path / "video_AGR_Planner__no_perception__toy_1.gif") as gif:
+            assert gif.size == (64, 48) and gif.n_frames == round(ended / closed_loop.LoopConfig().tick_dt)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--methods", "rrt"], "--methods"),
+    (["--worlds", "mars"], "--worlds"),
+    (["--perception", "resnet"], "--perception"),
+    (["--checkpoint", "/nonexistent/ckpt"], "--checkpoint"),
+    (["--perception", "none", "--methods", "omega"], "need a network"),
+    (["--perception", "none", "--checkpoint", "."], "drop one of them"),
+    (["--methods", "agr", "omega", "agr"], "--methods: \\['agr'\\] given more than once"),
+    (["--worlds", "static", "static"], "--worlds: \\['static'\\] given more than once"),
+    (["--time-limit", "0"], "--time-limit must be > 0"),
+    (["--topo-segments", "-1"], "--topo-segments"),
+    (["--obstacle-threshold", "1.5"], "--obstacle-threshold"),
+    (["--evade-height", "-0.3"], "--evade-height"),
+    (["--plan-pool", "-1"], "--plan-pool"),
+    (["--devices", "0"], "--devices"),
+    (["--videos", "2"], "--videos: trial indices \\[2\\]"),
+    (["--videos", "0", "--video-size", "8", "8"], "16 pixels"),
+])
+def test_cli_rejects_bad_options(argv, message):
+    with pytest.raises(SystemExit, match=message):
+        rollout.main(argv + ["--no-progress"])
+
+
+def test_wilson_interval():
+    from omega_jax.evaluation.report import wilson_interval
+
+    lo, hi = wilson_interval(98, 100)
+    assert 0.92 < lo < 0.94 and 0.99 < hi <= 1.0
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)

@@ -1,0 +1,84 @@
+"""Every completion network as the closed loop's perception: a scan in, obstacle voxels of the network's grid out."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from omega_jax.loop import perception
+from omega_jax.sim import worlds
+from omega_jax.ssc import kitti, registry
+
+
+@pytest.mark.parametrize("name", sorted(registry.MODELS))
+def test_every_network_predicts_obstacles_from_a_scan(name):
+    """Random weights (what the loop falls back to): the outputs have the grid's shape, are finite, and obstacle
+    voxels are exactly those whose arg-max class is an obstacle class."""
+    net = perception.random_perception(name)
+    rng = np.random.default_rng(0)
+    pts = jnp.asarray(np.stack([rng.uniform(0.5, 6.0, 400), rng.uniform(-3.0, 3.0, 400), rng.uniform(0.0, 1.5, 400)], -1),
+                      jnp.float32)
+    cls = jnp.full(400, worlds.CLASS_NAMES.index("wall"))
+    inputs = perception.network_inputs(net.config, pts, jnp.ones(400, bool), cls, jnp.zeros(3), jnp.asarray(0.0), 0.1)
+    batch = jax.tree.map(lambda a: a[None], inputs)
+    obstacle, finite = jax.jit(lambda s, *b: perception.predict_obstacles(net, s, *b))(net.state, *batch)
+    assert obstacle.shape == (1, *net.config.grid_shape) and obstacle.dtype == jnp.bool_ and bool(finite[0])
+    logits = net.logits(net.state, *batch)
+    expected = perception.obstacle_classes(logits.shape[-1])[np.asarray(jnp.argmax(logits, -1))]
+    np.testing.assert_array_equal(np.asarray(obstacle), expected)
+    assert int(batch[1].sum()) > 100  # most points lie in the grid
+    # With a threshold: the softmax mass of the obstacle classes, computed here in float64.
+    z = np.asarray(logits, np.float64)
+    prob = np.exp(z - z.max(-1, keepdims=True))
+    mass = (prob * perception.obstacle_classes(z.shape[-1])).sum(-1) / prob.sum(-1)
+    threshold = float(np.median(mass))
+    sure, _ = jax.jit(lambda s, *b: perception.predict_obstacles(net, s, *b, threshold=threshold))(net.state, *batch)
+    near = np.abs(mass - threshold) < 1e-5
+    assert near.mean() < 0.1 and 0.3 < (mass >= threshold).mean() < 0.7
+    np.testing.assert_array_equal(np.asarray(sure)[~near], (mass >= threshold)[~near])
+
+
+def test_without_movers_the_moving_classes_are_not_obstacles():
+    """movers=False: a voxel is an obstacle exactly when its arg-max class is a static obstacle class, so voxels
+    whose arg-max is a vehicle or a person drop out and no others change."""
+    net = perception.random_perception("occmamba")
+    rng = np.random.default_rng(1)
+    pts = jnp.asarray(rng.uniform([0.5, -3.0, 0.0], [6.0, 3.0, 1.5], (400, 3)), jnp.float32)
+    movers = jnp.full(400, worlds.CLASS_NAMES.index("mover"))
+    inputs = perception.network_inputs(net.config, pts, jnp.ones(400, bool), movers, jnp.zeros(3), jnp.asarray(0.0), 0.1)
+    batch = jax.tree.map(lambda a: a[None], inputs)
+    every, _ = perception.predict_obstacles(net, net.state, *batch)
+    static, _ = perception.predict_obstacles(net, net.state, *batch, movers=False)
+    arg = np.asarray(jnp.argmax(net.logits(net.state, *batch), -1))
+    names = kitti.load_label_config().class_names
+    moving = np.isin(arg, [names.index(n) for n in perception.MOVER_CLASSES])
+    assert moving.any() and (~moving & np.asarray(every)).any()
+    np.testing.assert_array_equal(np.asarray(static), np.asarray(every) & ~moving)
+
+
+@pytest.mark.skipif(not perception.PRETRAINED.exists(), reason="the shipped checkpoint is not in this checkout")
+def test_the_shipped_network_is_loaded_by_default_and_sees_a_wall():
+    """load_perception() without a checkpoint gives the shipped tiny OccMamba. On a scan of a wall 3 m ahead
+    across a floor it marks the wall's voxels as obstacles and neither the floor nor the open air before the wall
+    (random weights mark most of the grid)."""
+    net = perception.load_perception("occmamba")
+    assert net.source == str(perception.PRETRAINED) and net.config.grid_shape == (32, 32, 16)
+    rng = np.random.default_rng(0)
+    n = 3000
+    wall = np.stack([3.0 + rng.normal(0, 0.01, n), rng.uniform(-2.5, 2.5, n), rng.uniform(0.0, 1.5, n)], -1)
+    floor = np.stack([rng.uniform(0.5, 2.9, n), rng.uniform(-2.5, 2.5, n), np.zeros(n)], -1)
+    cls = np.r_[np.full(n, worlds.CLASS_NAMES.index("wall")), np.full(n, worlds.CLASS_NAMES.index("floor"))]
+    inputs = perception.network_inputs(net.config, jnp.asarray(np.concatenate([wall, floor]), jnp.float32),
+                                       jnp.ones(2 * n, bool), jnp.asarray(cls), jnp.zeros(3), jnp.asarray(0.0), 0.1)
+    batch = jax.tree.map(lambda a: a[None], inputs)
+    obstacle, finite = jax.jit(lambda s, *b: perception.predict_obstacles(net, s, *b))(net.state, *batch)
+    obstacle, hit = np.asarray(obstacle[0]), np.asarray(inputs[2]) > 0
+    assert bool(finite[0])
+    ix = np.arange(32)[:, None, None]
+    iz = np.arange(16)[None, None, :]
+    wall_voxels = hit & (abs(ix - 3.0 / net.config.voxel_size) <= 1) & (iz >= 1)
+    floor_voxels = hit & (ix < 13) & (iz == np.argwhere(hit)[:, 2].min())
+    air_before = ~hit & (ix < 13) & (iz >= 4) & (iz <= 8)
+    assert wall_voxels.sum() > 100 and floor_voxels.sum() > 100
+    assert obstacle[wall_voxels].mean() > 0.9
+    assert obstacle[floor_voxels].mean() < 0.1 and obstacle[air_before].mean() < 0.05
