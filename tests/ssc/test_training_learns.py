@@ -4,7 +4,7 @@ copy-the-input baseline. Its own file, so that pytest-xdist (whole files per wor
 import json
 
 import numpy as np
-from test_training import _config
+from test_trainer import _config
 
 from omega_jax.ssc import data, metrics, trainer
 
