@@ -1,31 +1,34 @@
 """Geometry shared by every part: obstacle primitives with exact signed distances, the batched ray caster with the
-robot's depth camera and LiDAR models, and uniform cubic B-splines.
+robot's depth camera and LiDAR models, uniform cubic B-splines and voxel indexing.
 """
 
 from omega_jax.geometry.bspline import (
-                                        BASIS,
-                                        boundary_control_points,
-                                        derivative_control_points,
-                                        duration,
-                                        evaluate_bspline,
-                                        fit_bspline,
-                                        num_valid,
-                                        retime_bspline,
+    BASIS,
+    boundary_control_points,
+    derivative_control_points,
+    duration,
+    evaluate_bspline,
+    fit_bspline,
+    num_valid,
+    retime_bspline,
 )
 from omega_jax.geometry.primitives import KINDS, SOLIDS, Prims, Scene, bounding_radius, clearance, signed_distances
 from omega_jax.geometry.raycast import (
-                                        DepthCamera,
-                                        Lidar,
-                                        PointCloud,
-                                        RayHits,
-                                        cast,
-                                        cull,
-                                        cull_sectors,
-                                        depth_image,
-                                        scan,
+    DepthCamera,
+    Lidar,
+    PointCloud,
+    RayHits,
+    cast,
+    cull,
+    cull_sectors,
+    depth_image,
+    scan,
 )
+from omega_jax.geometry.voxels import voxel_index
 
-__all__ = ["bspline", "primitives", "raycast", "BASIS", "DepthCamera", "KINDS", "Lidar", "PointCloud", "Prims",
-           "RayHits", "SOLIDS", "Scene", "boundary_control_points", "bounding_radius", "cast", "clearance", "cull",
-           "cull_sectors", "depth_image", "derivative_control_points", "duration", "evaluate_bspline", "fit_bspline",
-           "num_valid", "retime_bspline", "scan", "signed_distances"]
+__all__ = [
+    "bspline", "primitives", "raycast", "voxels", "BASIS", "DepthCamera", "KINDS", "Lidar", "PointCloud", "Prims",
+    "RayHits", "SOLIDS", "Scene", "boundary_control_points", "bounding_radius", "cast", "clearance", "cull",
+    "cull_sectors", "depth_image", "derivative_control_points", "duration", "evaluate_bspline", "fit_bspline",
+    "num_valid", "retime_bspline", "scan", "signed_distances", "voxel_index",
+]

@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from omega_jax.geometry import voxels
+
 __all__ = ["MapConfig", "LocalMap", "empty_at", "empty_map", "recenter", "voxel_index", "integrate",
            "integrate_cloud", "mark_predicted", "known", "occupied", "query", "voxel_centres"]
 
@@ -88,8 +90,7 @@ def recenter(cfg: MapConfig, m: LocalMap, centre: jax.Array) -> LocalMap:
 
 def voxel_index(cfg: MapConfig, m: LocalMap, points: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Flat voxel indices (...,) of world points (..., 3) and whether they lie inside the map."""
-    ijk = jnp.floor((points - m.origin) / cfg.resolution).astype(jnp.int32)
-    inside = jnp.all((ijk >= 0) & (ijk < jnp.asarray(cfg.shape)), axis=-1)
+    ijk, inside = voxels.voxel_index(points, m.origin, cfg.resolution, cfg.shape)
     flat = jnp.ravel_multi_index(tuple(jnp.moveaxis(ijk, -1, 0)), cfg.shape, mode="clip")
     return flat, inside
 

@@ -12,6 +12,8 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from omega_jax.geometry import voxels
+
 __all__ = [
     "OccupancyMap",
     "floor_height",
@@ -66,10 +68,7 @@ def make_map(occupancy: jax.Array, origin: jax.Array, resolution: jax.Array, rad
 
 def voxel_index(m: OccupancyMap, p: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Integer voxel index (..., 3) of points p (..., 3) m, and whether it lies inside the grid (...)."""
-    idx = jnp.floor((p - m.origin) / m.resolution).astype(jnp.int32)
-    dims = jnp.array(m.occupied.shape, jnp.int32)
-    inside = jnp.all((idx >= 0) & (idx < dims), axis=-1)
-    return idx, inside
+    return voxels.voxel_index(p, m.origin, m.resolution, m.occupied.shape)
 
 
 def grid_value(m: OccupancyMap, grid: jax.Array, p: jax.Array, outside: bool) -> jax.Array:

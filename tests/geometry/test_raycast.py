@@ -11,6 +11,7 @@ import pytest
 from omega_jax.geometry import primitives, raycast
 from omega_jax.sim import worlds
 from omega_jax.sim.robot import RobotConfig
+from scenes import box_room
 
 ROBOT = RobotConfig()
 CYLINDER_DYNAMIC = dataclasses.replace(worlds.world_config("dynamic"), n_walls=10, n_movers=20, mover_geom="cylinder")
@@ -63,24 +64,9 @@ def test_cast_matches_mj_ray(cfg):
     assert all(n > 0 for n in n_hits.values()), n_hits  # every kind of object was actually hit
 
 
-def _box_room(half: float, height: float) -> primitives.Scene:
-    """Four walls enclosing [-half, half]^2 plus a floor, as a Scene built by hand."""
-    t = 0.1
-    pos = np.array([[half + t, 0, height / 2], [-half - t, 0, height / 2], [0, half + t, height / 2], [0, -half - t, height / 2]])
-    size = np.array([[t, half + 2 * t, height / 2]] * 2 + [[half + 2 * t, t, height / 2]] * 2)
-    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    empty = primitives.Prims(f(np.zeros((0, 3))), f(np.zeros((0, 3, 3))), f(np.zeros((0, 3))), jnp.zeros(0, jnp.int32), jnp.zeros(0, bool))
-    return primitives.Scene(
-        plane=primitives.Prims(f([[0, 0, 0]]), f(np.eye(3)[None]), f([[0, 0, 0.1]]), jnp.array([1]), jnp.array([True])),
-        box=primitives.Prims(f(pos), f(np.tile(np.eye(3), (4, 1, 1))), f(size), jnp.full(4, 2), jnp.ones(4, bool)),
-        capsule=empty,
-        cylinder=empty,
-    )
-
-
 def test_depth_camera_sees_a_wall_at_constant_depth():
     cam = raycast.DepthCamera(width=16, height=10, max_range=20.0, cull_k=None)
-    scene = _box_room(3.0, 4.0)
+    scene = box_room(3.0, 4.0)
     pos, rot = jnp.array([0.0, 0.0, 1.5]), jnp.eye(3)
     cloud = raycast.scan(cam, scene, pos, rot)
     depth = np.asarray(raycast.depth_image(cam, cloud))
@@ -103,7 +89,7 @@ def test_lidar_ranges_in_a_square_room():
     lidar = raycast.Lidar(n_azimuth=72, n_elevation=1, elevation_deg=(0.0, 0.0), max_range=20.0, offset=(0.0, 0.0, 0.0))
     yaw = 0.3
     rot = jnp.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]], jnp.float32)
-    cloud = raycast.scan(lidar, _box_room(2.0, 3.0), jnp.array([0.0, 0.0, 1.0]), rot)
+    cloud = raycast.scan(lidar, box_room(2.0, 3.0), jnp.array([0.0, 0.0, 1.0]), rot)
     az = np.linspace(-np.pi, np.pi, 72, endpoint=False) + yaw
     expected = 2.0 / np.maximum(np.abs(np.cos(az)), np.abs(np.sin(az)))
     np.testing.assert_allclose(np.asarray(cloud.dist), expected, atol=1e-4)

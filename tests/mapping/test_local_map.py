@@ -168,14 +168,13 @@ def test_prediction_columns_and_vmap():
 
 
 def test_lidar_cloud_in_a_room_marks_its_walls(integrate):
-    from test_raycast import _box_room
-
     from omega_jax.geometry import raycast
+    from scenes import box_room
 
     lidar = raycast.Lidar(n_azimuth=90, n_elevation=3, elevation_deg=(-5.0, 5.0), max_range=CFG.max_range, cull_k=None)
     yaw = 0.4
     rot = jnp.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]], jnp.float32)
-    cloud = raycast.scan(lidar, _box_room(1.25, 3.0), CENTRE, rot)  # walls mid-voxel, off the voxel boundaries
+    cloud = raycast.scan(lidar, box_room(1.25, 3.0), CENTRE, rot)  # walls mid-voxel, off the voxel boundaries
     m = lm.integrate_cloud(CFG, lm.empty_map(CFG, CENTRE), CENTRE, rot, lidar.offset, lidar.directions(), cloud.dist)
     # Every return, taken to the world frame, lands in an occupied voxel on a wall; the robot's own voxel is free.
     world = np.asarray(CENTRE) + np.asarray(cloud.points) @ np.asarray(rot).T
