@@ -29,7 +29,7 @@ the worlds that replan, each lane taking the next plan as its last one ends.
 Schedules (perception, periodic replanning) depend only on the tick counter, so they are real branches.
 
 The planner sees the local map with its z origin set so that the centre of its layer 0 is the wheels' driving
-height (``occupancy_map`` convention): with the map floor at z = 0 and 0.1 m voxels that shifts the voxel contents
+height (``inflated_map`` convention): with the map floor at z = 0 and 0.1 m voxels that shifts the voxel contents
 up by 0.05 m, well inside the robot-radius inflation.
 """
 
