@@ -77,7 +77,7 @@ def test_resume_after_sigkill_is_exact(trained, dataset, tmp_path):
     # A checkpoint every 3 steps: the kill after step 3's resumes mid-epoch (4 steps per epoch), data iterator too.
     killed = dataclasses.replace(config, run_dir=run_dir, checkpoint_every=3)
     script = (
-        "import sys, dataclasses; from pathlib import Path; from omega_jax import trainer, training, checkpoint;"
+        "import sys, dataclasses; from pathlib import Path; from omega_jax.ssc import checkpoint, train_step, trainer;"
         f"config = checkpoint.from_json(train_step.TrainConfig, {checkpoint.to_json(killed)!r});"
         "trainer.fit(config, progress=False)"
     )
