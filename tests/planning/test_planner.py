@@ -165,12 +165,13 @@ def test_failed_plan_is_retried_from_the_guide_path(default_single, no_retry):
     # tolerance) and counts both attempts' iterations.
     problems = random_problems(seed=0, count=30)
     from_guide_fn = jax.jit(_plan_fn(plan, PlannerConfig(init_from_guide=True)))
-    failed = [b for b in range(30) if int(no_retry(*_args(problems, b)).status) == NOT_CONVERGED]
+    plain = [no_retry(*_args(problems, b)) for b in range(30)]  # each problem planned once, without the retry
+    failed = [b for b in range(30) if int(plain[b].status) == NOT_CONVERGED]
     assert failed, "no benchmark problem needs the retry"
     rescued = 0
     for b in failed:
         args = _args(problems, b)
-        first, retried, from_guide = no_retry(*args), default_single(*args), from_guide_fn(*args)
+        first, retried, from_guide = plain[b], default_single(*args), from_guide_fn(*args)
         if int(retried.status) == OK and int(from_guide.status) == OK:
             rescued += 1
             both = int(first.iterations) + int(from_guide.iterations)
@@ -181,11 +182,11 @@ def test_failed_plan_is_retried_from_the_guide_path(default_single, no_retry):
     assert rescued >= 1
     # A plan that succeeds at once is not retried: its iterations are the first attempt's alone (a retry would add
     # a second attempt's), its curve that attempt's.
-    ok = next(b for b in range(30) if int(no_retry(*_args(problems, b)).status) == OK)
-    once, plain = default_single(*_args(problems, ok)), no_retry(*_args(problems, ok))
+    ok = next(b for b in range(30) if int(plain[b].status) == OK)
+    once = default_single(*_args(problems, ok))
     assert int(once.status) == OK
-    assert abs(int(once.iterations) - int(plain.iterations)) <= max(2, int(plain.iterations) // 4)
-    np.testing.assert_allclose(once.control_points, plain.control_points, atol=0.2)
+    assert abs(int(once.iterations) - int(plain[ok].iterations)) <= max(2, int(plain[ok].iterations) // 4)
+    np.testing.assert_allclose(once.control_points, plain[ok].control_points, atol=0.2)
 
 
 def _assert_batch_matches_loop(problems, batched, single):
