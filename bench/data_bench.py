@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
+from omega_jax.geometry import raycast
 from omega_jax.runtime import machine
 from omega_jax.ssc import data, kitti, synth
 
@@ -62,13 +63,12 @@ def main(args: Args) -> dict:
         results["generate_s"] = time.perf_counter() - start
 
         scene = synth.make_scene(np.random.default_rng(0), length=60.0, ground=-lidar.height)
-        arrays, _, _ = synth.pack_scene(scene)
-        dirs = jnp.asarray(synth.ray_directions(lidar))
-        cast = lambda: jax.block_until_ready(synth.cast_rays(jnp.zeros(3), dirs, *arrays, max_range=lidar.max_range))  # noqa: E731
+        scan = jax.jit(raycast.scan, static_argnums=0)
+        cast = lambda: jax.block_until_ready(scan(lidar.sensor(), scene, jnp.zeros(3), jnp.eye(3)))  # noqa: E731
         cast()
         results["cast_rays_s"] = _median_seconds(cast, args.repeats)
-        results["rays"] = int(dirs.shape[0])
-        results["primitives"] = int(sum(a.shape[0] for a in arrays))
+        results["rays"] = int(lidar.beams * lidar.azimuths)
+        results["primitives"] = int(sum(prims.count for _, prims in scene.groups()))
 
         frames = data.index_split(tmp, "train", label_config)
         results["load_sample_s"] = statistics.median(

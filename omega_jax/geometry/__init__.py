@@ -1,5 +1,5 @@
 """Geometry shared by every part: obstacle primitives with exact signed distances, the batched ray caster with the
-robot's depth camera and LiDAR models, uniform cubic B-splines and voxel indexing.
+robot's depth camera and LiDAR models, which voxels a LiDAR scan observed, uniform cubic B-splines and voxel indexing.
 """
 
 from omega_jax.geometry.bspline import (
@@ -24,11 +24,12 @@ from omega_jax.geometry.raycast import (
     depth_image,
     scan,
 )
+from omega_jax.geometry.visibility import observe
 from omega_jax.geometry.voxels import voxel_index
 
 __all__ = [
-    "bspline", "primitives", "raycast", "voxels", "BASIS", "DepthCamera", "KINDS", "Lidar", "PointCloud", "Prims",
+    "bspline", "primitives", "raycast", "visibility", "voxels", "BASIS", "DepthCamera", "KINDS", "Lidar", "PointCloud", "Prims",
     "RayHits", "SOLIDS", "Scene", "boundary_control_points", "bounding_radius", "cast", "clearance", "cull",
     "cull_sectors", "depth_image", "derivative_control_points", "duration", "evaluate_bspline", "fit_bspline",
-    "num_valid", "retime_bspline", "scan", "signed_distances", "voxel_index",
+    "num_valid", "observe", "retime_bspline", "scan", "signed_distances", "voxel_index",
 ]

@@ -18,7 +18,7 @@ import numpy as np
 
 from omega_jax.geometry.primitives import KINDS, Prims, Scene, bounding_radius
 
-__all__ = ["RayHits", "cast", "cull", "cull_sectors", "DepthCamera", "Lidar", "PointCloud", "scan", "depth_image"]
+__all__ = ["DepthCamera", "Lidar", "PointCloud", "RayHits", "cast", "cull", "cull_sectors", "depth_image", "scan"]
 
 _EPS = 1e-9
 
@@ -200,7 +200,9 @@ class DepthCamera:
 class Lidar:
     """Spinning 360-degree LiDAR: ``n_azimuth`` x ``n_elevation`` beams (deg, m). After ``cull_k``, each of
     ``sectors`` azimuth sectors is cast against the ``sector_k`` nearest primitives per kind that reach into it
-    (:func:`cull_sectors`; None or 1 sector: every beam against every kept primitive)."""
+    (:func:`cull_sectors`; ``sector_k`` None: every beam against every kept primitive, sector after sector, so that
+    memory grows with one sector's beams; 1 sector: every beam at once). ``elevation_deg`` (first, last) may
+    descend (beam rows from the top)."""
 
     n_azimuth: int = 180
     n_elevation: int = 16
@@ -270,10 +272,13 @@ def scan(sensor: DepthCamera | Lidar, scene: Scene, pos: jax.Array, rot: jax.Arr
     if sensor.cull_k is not None:
         scene = cull(scene, origin, rot[:, 0], sensor.half_angle(), sensor.max_range, sensor.cull_k)
     dirs = dirs_body @ rot.T
-    if isinstance(sensor, Lidar) and sensor.sector_k is not None and sensor.sectors > 1:
+    if isinstance(sensor, Lidar) and sensor.sectors > 1:
         rays, where, centres, half = sensor.sector_rays()
-        scenes = cull_sectors(scene, origin, rot, centres, half, sensor.max_range, sensor.sector_k)
-        by_sector = jax.vmap(lambda sc, d: cast(sc, origin, d, sensor.max_range))(scenes, dirs[rays])
+        if sensor.sector_k is not None:
+            scenes = cull_sectors(scene, origin, rot, centres, half, sensor.max_range, sensor.sector_k)
+            by_sector = jax.vmap(lambda sc, d: cast(sc, origin, d, sensor.max_range))(scenes, dirs[rays])
+        else:  # every kept primitive, one sector after the other (memory of one sector's rays x primitives)
+            by_sector = jax.lax.map(lambda d: cast(scene, origin, d, sensor.max_range), dirs[rays])
         hits = jax.tree.map(lambda a: a.reshape(-1)[where], by_sector)
     else:
         hits = cast(scene, origin, dirs, sensor.max_range)

@@ -14,8 +14,9 @@ layout and with the writers of :mod:`omega_jax.ssc.kitti`:
   in the LiDAR frame): a voxel gets an object's id (:data:`VOXEL_IDS`) when the object reaches into it (signed
   distance at the centre against the cube's extent along the surface normal: exact for flat faces), and the floor
   is the layer holding z = 0 (the LiDAR sits 0.25 m above the floor, so z = 0 is never on a voxel boundary);
-* ``voxels/NNNNNN.bin``: voxels holding scan points; ``.invalid``: voxels outside the world (beyond its walls or
-  below the floor); ``.occluded``: voxels inside the world that no ray of this scan reached or crossed;
+* ``voxels/NNNNNN.bin``: voxels holding scan points; ``.invalid``: voxels that no scan of the sequence (every
+  frame's, the sequence being the frame's window) observes; ``.occluded``: voxels the frame's own scan does not see
+  through, its occupied voxels included (both by :func:`omega_jax.geometry.visibility.observe`);
 * ``poses.txt``: the LiDAR pose of every frame in the world frame (3 x 4 row-major, KITTI convention).
 
 Raw ids: floor -> road (40), walls -> building (50), rings -> fence (51), movers -> moving-other-vehicle (259) for
@@ -32,8 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from omega_jax.geometry import primitives, raycast
-from omega_jax.mapping import local_map
+from omega_jax.geometry import primitives, raycast, visibility
 from omega_jax.sim import robot, simulator, worlds
 from omega_jax.sim._mjx import mjx
 from omega_jax.ssc import kitti
@@ -89,7 +89,6 @@ class _Exporter:
         self.sim = simulator.make_sim(simulator.SimConfig(world=worlds.world_config(args.world), mode="kinematic"))
         self.lidar = _lidar(args)
         self.centres = _grid_centres_lidar()
-        grid = local_map.MapConfig(shape=kitti.GRID_SHAPE, resolution=VOXEL, max_range=args.max_range)
         s = self.sim
         robot = s.cfg.robot
 
@@ -99,13 +98,7 @@ class _Exporter:
 
         def frame(state, t, pos, yaw):
             rot = jnp.array([[jnp.cos(yaw), -jnp.sin(yaw), 0.0], [jnp.sin(yaw), jnp.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
-            scn = scene_at(state, t)
-            cloud = raycast.scan(self.lidar, scn, pos, rot)
-            # Observed space in the KITTI grid: the LiDAR frame is the map frame, its corner at KITTI_ORIGIN.
-            empty = local_map.empty_at(grid, KITTI_ORIGIN)
-            seen = local_map.integrate(grid, empty, jnp.zeros(3), jnp.asarray(self.lidar.directions(), jnp.float32),
-                                       cloud.dist).observed
-            return cloud, seen
+            return raycast.scan(self.lidar, scene_at(state, t), pos, rot)
 
         def solid_class(scn, points, rot):
             def one(p):
@@ -130,23 +123,36 @@ class _Exporter:
             if float(self.clearance(scn, jnp.asarray(pos))) > 0:
                 return pos, float(rng.uniform(-np.pi, np.pi))
 
-    def voxel_labels(self, scn, sensor: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
-        """Complete raw-id labels and the invalid mask (both (256, 256, 32)) of the grid at this LiDAR pose."""
+    def voxel_labels(self, scn, sensor: np.ndarray, yaw: float) -> np.ndarray:
+        """Complete raw-id labels (256, 256, 32) of the grid at this LiDAR pose (0 outside the world)."""
         cfg = self.sim.cfg
-        c, s = np.cos(yaw), np.sin(yaw)
-        world = self.centres @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T + sensor
+        world = self.centres @ _yaw(yaw).T + sensor
         half = cfg.world.half_extent
         inside = np.all(np.abs(world[:, :2]) <= half, axis=1) & (world[:, 2] > -VOXEL / 2) & (world[:, 2] < cfg.world.size[2])
         cls = np.zeros(len(world), np.int64)
         idx = np.flatnonzero(inside)
         # Pad to a multiple of 2^16 so frames share a few compiled shapes.
         padded = np.resize(idx, -(-max(len(idx), 1) // 65536) * 65536)
-        rot = jnp.asarray([[c, -s, 0], [s, c, 0], [0, 0, 1]], jnp.float32)
+        rot = jnp.asarray(_yaw(yaw), jnp.float32)
         cls[padded] = np.asarray(self.solid_class(scn, jnp.asarray(world[padded], jnp.float32), rot))
         floor = inside & (world[:, 2] >= -VOXEL / 2) & (world[:, 2] < VOXEL / 2) & (cls == 0)
         cls[floor] = worlds.FLOOR
-        labels = _lut(VOXEL_IDS)[cls].astype(np.uint16).reshape(kitti.GRID_SHAPE)
-        return labels, ~inside.reshape(kitti.GRID_SHAPE)
+        return _lut(VOXEL_IDS)[cls].astype(np.uint16).reshape(kitti.GRID_SHAPE)
+
+    def observed(self, sensors: list[np.ndarray], yaws: list[float], dists: list[np.ndarray], k: int):
+        """Frame ``k``'s grid as the scans of the sequence observed it: (free, hit) of its own scan and seen, the
+        voxels some scan saw through or hit, all bool (256, 256, 32)."""
+        to_grid = _yaw(yaws[k]).T
+        seen = np.zeros(kitti.GRID_SHAPE, bool)
+        for j, (sensor, yaw, dist) in enumerate(zip(sensors, yaws, dists)):
+            free, hit = (np.asarray(a) for a in visibility.observe(
+                self.lidar, jnp.asarray(dist), jnp.asarray(to_grid @ (sensor - sensors[k]), jnp.float32),
+                jnp.asarray(to_grid @ _yaw(yaw), jnp.float32), jnp.asarray(KITTI_ORIGIN, jnp.float32),
+                kitti.GRID_SHAPE, VOXEL))  # fmt: skip
+            seen |= free | hit
+            if j == k:
+                own = (free, hit)
+        return *own, seen
 
     def sequence(self, seq: int) -> None:
         args, s = self.args, self.sim
@@ -155,27 +161,37 @@ class _Exporter:
         state = simulator.reset(s, layout)
         root = kitti.sequence_dir(args.out, seq)
         offset = np.asarray(self.lidar.offset, np.float32)
-        poses = []
+        sensors, yaws, dists, poses = [], [], [], []
+        remission = np.array([worlds.REMISSION[c] for c in range(len(worlds.REMISSION))], np.float32)
         for k in range(args.frames):
             t = jnp.asarray(k * args.frame_dt, jnp.float32)
             pos, yaw = self.free_pose(rng, self.scene_at(state, t))
-            cloud, seen = self.frame(state, t, jnp.asarray(pos), jnp.asarray(yaw, jnp.float32))
+            cloud = self.frame(state, t, jnp.asarray(pos), jnp.asarray(yaw, jnp.float32))
             hit = np.asarray(cloud.hit)
             pts = np.asarray(cloud.points)[hit] - offset
             cls = np.asarray(cloud.cls)[hit]
-            remission = np.array([worlds.REMISSION[c] for c in range(len(worlds.REMISSION))], np.float32)[cls]
             name = f"{FRAME_STRIDE * k:06d}"
-            kitti.write_scan(root / "velodyne" / f"{name}.bin", np.concatenate([pts, remission[:, None]], 1))
+            kitti.write_scan(root / "velodyne" / f"{name}.bin", np.concatenate([pts, remission[cls][:, None]], 1))
             kitti.write_point_labels(root / "labels" / f"{name}.label", _lut(POINT_IDS)[cls].astype(np.uint32))
-            sensor = pos + np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]) @ offset
-            labels, invalid = self.voxel_labels(self.scene_at(state, t), sensor, yaw)
-            kitti.write_voxel_labels(root / "voxels" / f"{name}.label", labels)
+            sensor = pos + _yaw(yaw) @ offset
+            kitti.write_voxel_labels(root / "voxels" / f"{name}.label", self.voxel_labels(self.scene_at(state, t), sensor, yaw))
             kitti.write_voxel_mask(root / "voxels" / f"{name}.bin", voxelize_points(pts, KITTI_ORIGIN, VOXEL, kitti.GRID_SHAPE))
-            kitti.write_voxel_mask(root / "voxels" / f"{name}.invalid", invalid)
-            kitti.write_voxel_mask(root / "voxels" / f"{name}.occluded", ~np.asarray(seen) & ~invalid)
-            c, sn = np.cos(yaw), np.sin(yaw)
-            poses.append(np.array([[c, -sn, 0, sensor[0]], [sn, c, 0, sensor[1]], [0, 0, 1, sensor[2]]]).ravel())
+            sensors.append(sensor)
+            yaws.append(yaw)
+            dists.append(np.asarray(cloud.dist))
+            poses.append(np.concatenate([_yaw(yaw), sensor[:, None]], 1).ravel())
+        for k in range(args.frames):
+            free, hit, seen = self.observed(sensors, yaws, dists, k)
+            name = f"{FRAME_STRIDE * k:06d}"
+            kitti.write_voxel_mask(root / "voxels" / f"{name}.invalid", ~seen)
+            kitti.write_voxel_mask(root / "voxels" / f"{name}.occluded", ~free | hit)
         np.savetxt(root / "poses.txt", np.array(poses), fmt="%.6e")
+
+
+def _yaw(yaw: float) -> np.ndarray:
+    """(3, 3) rotation by ``yaw`` rad about z."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def export(args: ExportArgs) -> Path:

@@ -1,4 +1,4 @@
-"""Synthetic SemanticKITTI: ray casting against a marching reference, rasterisation, layout, invariants, speed."""
+"""Synthetic SemanticKITTI: built scenes cast against a marching reference, rasterisation, layout, invariants, speed."""
 
 import dataclasses
 import time
@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from omega_jax.geometry import raycast
 from omega_jax.ssc import data, kitti, synth
 
 
@@ -118,51 +119,59 @@ def test_deterministic_for_a_seed(tmp_path):
     assert all((a / f).read_bytes() == (c / f).read_bytes() for f in files)
 
 
-def march(origin, direction, scene, step=1e-3, max_t=30.0):
+def march(origin, direction, geometry, step=1e-3, max_t=30.0):
     """First sample along the ray that lies inside a primitive: an independent, brute-force reference."""
     t = np.arange(step, max_t, step)[:, None]
     p = origin + t * direction
     inside = np.zeros(len(t), bool)
-    for lo_hi in scene["boxes"]:
+    for lo_hi in geometry["box"]:
         inside |= ((p >= lo_hi[:3]) & (p <= lo_hi[3:])).all(1)
-    for cx, cy, r, z0, z1 in scene["cylinders"]:
+    for cx, cy, r, z0, z1 in geometry["cylinder"]:
         inside |= ((p[:, 0] - cx) ** 2 + (p[:, 1] - cy) ** 2 <= r * r) & (p[:, 2] >= z0) & (p[:, 2] <= z1)
-    for cx, cy, cz, r in scene["spheres"]:
+    for cx, cy, cz, r in geometry["sphere"]:
         inside |= ((p - [cx, cy, cz]) ** 2).sum(1) <= r * r
     return t[np.argmax(inside), 0] if inside.any() else np.inf
 
 
-def test_ray_casting_matches_marching_reference():
+def test_built_scenes_cast_like_a_marching_reference():
+    """SceneBuilder's boxes, cylinders and spheres, cast by geometry.raycast, against the brute-force march."""
     rng = np.random.default_rng(0)
-    scene = {
-        "boxes": np.array([[4, -1, -1, 6, 1, 1], [-8, -8, -1.8, 8, 8, -1.5], [2, 3, -1, 3, 5, 2]], np.float32),
-        "cylinders": np.array([[0, -4, 0.3, -1.5, 2.0], [-5, 0, 0.5, -1.5, 0.5]], np.float32),
-        "spheres": np.array([[-3, 3, 0, 1.0], [5, -5, 1, 1.5]], np.float32),
+    geometry = {
+        "box": [[4, -1, -1, 6, 1, 1], [-8, -8, -1.8, 8, 8, -1.5], [2, 3, -1, 3, 5, 2]],
+        "cylinder": [[0, -4, 0.3, -1.5, 2.0], [-5, 0, 0.5, -1.5, 0.5]],
+        "sphere": [[-3, 3, 0, 1.0], [5, -5, 1, 1.5]],
     }
+    labels = {"box": (synth.CAR, synth.ROAD, synth.BUILDING), "cylinder": (synth.POLE, synth.TRUNK),
+              "sphere": (synth.VEGETATION, synth.VEGETATION)}  # fmt: skip
+    builder = synth.SceneBuilder()
+    for kind, rows in geometry.items():
+        for row, label in zip(rows, labels[kind]):
+            builder.add(kind, row, label)
+    scene = builder.build()
     dirs = rng.normal(size=(64, 3))
     dirs[:, 2] = np.abs(dirs[:, 2]) * -0.3
     dirs[:8] = [[1, 0, 0], [0, -1, 0], [-1, 0, 0], [0, 0, -1], [-1, 0, 0.3], [0.5, 0.7, 0], [0, -1, 0.2], [1, -1, 0]]
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    origin = np.zeros(3)
-    t, index = synth.cast_rays(jnp.zeros(3), jnp.asarray(dirs, jnp.float32), *(jnp.asarray(scene[k]) for k in scene),
-                               max_range=30.0, chunk=64)  # fmt: skip
-    t, index = np.asarray(t), np.asarray(index)
-    ref = np.array([march(origin, d, scene) for d in dirs])
+    hits = raycast.cast(scene, jnp.zeros(3), jnp.asarray(dirs, jnp.float32), 30.0)
+    t, cls = np.asarray(hits.dist), np.asarray(hits.cls)
+    ref = np.array([march(np.zeros(3), d, geometry) for d in dirs])
     assert np.isfinite(ref).sum() > 40
     np.testing.assert_array_equal(np.isfinite(t), np.isfinite(ref))
     np.testing.assert_allclose(t[np.isfinite(t)], ref[np.isfinite(ref)], atol=2e-3)
-    assert t[0] == pytest.approx(4.0) and index[0] == 0  # straight at the first box
-    assert t[1] == pytest.approx(3.7, abs=1e-5) and index[1] == 3  # side of the first cylinder
-    assert t[2] == pytest.approx(4.5, abs=1e-5) and index[2] == 4
-    assert t[3] == pytest.approx(1.5, abs=1e-5) and index[3] == 1  # the floor slab
+    assert t[0] == pytest.approx(4.0) and cls[0] == synth.CAR | 1 << 16  # straight at the first box, instance 1
+    assert t[1] == pytest.approx(3.7, abs=1e-5) and cls[1] == synth.POLE  # side of the first cylinder
+    assert t[2] == pytest.approx(4.5, abs=1e-5) and cls[2] == synth.TRUNK
+    assert t[3] == pytest.approx(1.5, abs=1e-5) and cls[3] == synth.ROAD  # the floor slab
 
 
 def test_rasterize_brackets_sampled_occupancy():
-    scene_builder = synth.SceneBuilder()
-    scene_builder.add("box", (0.33, 0.1, 0.05, 1.07, 0.5, 0.9), synth.CAR, 0)
-    scene_builder.add("cylinder", (1.5, 1.0, 0.25, 0.1, 1.3), synth.POLE, 1)
-    scene_builder.add("sphere", (0.6, 1.3, 0.7, 0.45), synth.VEGETATION, 2)
-    scene = scene_builder.build()
+    box, cylinder, sphere = (0.33, 0.1, 0.05, 1.07, 0.5, 0.9), (1.5, 1.0, 0.25, 0.1, 1.3), (0.6, 1.3, 0.7, 0.45)
+    builder = synth.SceneBuilder()
+    builder.add("box", box, synth.CAR)
+    builder.add("cylinder", cylinder, synth.POLE)
+    builder.add("sphere", sphere, synth.VEGETATION)
+    scene = builder.build()
+    box, sph = np.array(box), np.array(sphere)
     shape, vs = (12, 12, 8), 0.2
     grid = synth.rasterize(scene, np.zeros(3), shape, vs)
     # Sample each voxel densely (including its faces): a voxel with a sample inside a primitive must be painted,
@@ -170,39 +179,33 @@ def test_rasterize_brackets_sampled_occupancy():
     s = np.linspace(0, vs, 9)
     offsets = np.stack(np.meshgrid(s, s, s, indexing="ij"), -1).reshape(-1, 3)
     labels = (synth.CAR, synth.POLE, synth.VEGETATION)
+    cx, cy, r, z0, z1 = cylinder
     for (x, y, z), value in np.ndenumerate(grid):
         p = np.array([x, y, z]) * vs + offsets
-        box = ((p >= scene.boxes[0, :3]) & (p <= scene.boxes[0, 3:])).all(1).any()
-        cx, cy, r, z0, z1 = scene.cylinders[0]
-        cyl = (((p[:, 0] - cx) ** 2 + (p[:, 1] - cy) ** 2 <= r * r) & (p[:, 2] >= z0) & (p[:, 2] <= z1)).any()
-        sph = (((p - scene.spheres[0, :3]) ** 2).sum(1) <= scene.spheres[0, 3] ** 2).any()
-        hits = [lab for lab, h in zip(labels, (box, cyl, sph)) if h]
+        in_box = ((p >= box[:3]) & (p <= box[3:])).all(1).any()
+        in_cyl = (((p[:, 0] - cx) ** 2 + (p[:, 1] - cy) ** 2 <= r * r) & (p[:, 2] >= z0) & (p[:, 2] <= z1)).any()
+        in_sph = (((p - sph[:3]) ** 2).sum(1) <= sph[3] ** 2).any()
+        hits = sorted((lab for lab, h in zip(labels, (in_box, in_cyl, in_sph)) if h), key=synth.PAINT_ORDER.get)
         if hits:
-            assert value == hits[-1], (x, y, z)  # the highest-order primitive paints last
+            assert value == hits[-1], (x, y, z)  # the highest paint order paints last
         if value:
             grown = np.array([x, y, z]) * vs + np.stack(np.meshgrid(*[np.linspace(-0.03, vs + 0.03, 11)] * 3, indexing="ij"), -1).reshape(-1, 3)
-            outside = np.maximum(np.maximum(scene.boxes[0, :3] - grown, grown - scene.boxes[0, 3:]), 0)
+            outside = np.maximum(np.maximum(box[:3] - grown, grown - box[3:]), 0)
             near_box = ((outside**2).sum(1) <= 0.03**2).any()
             near_cyl = ((np.hypot(grown[:, 0] - cx, grown[:, 1] - cy) <= r + 0.03) & (grown[:, 2] >= z0 - 0.03)
                         & (grown[:, 2] <= z1 + 0.03)).any()  # fmt: skip
-            near_sph = (np.linalg.norm(grown - scene.spheres[0, :3], axis=1) <= scene.spheres[0, 3] + 0.03).any()
+            near_sph = (np.linalg.norm(grown - sph[:3], axis=1) <= sph[3] + 0.03).any()
             assert near_box or near_cyl or near_sph, (x, y, z)
     assert {int(v) for v in np.unique(grid)} == {0, *labels}
 
 
-def test_seen_through_stops_at_a_wall():
-    lidar = dataclasses.replace(synth.LidarConfig(), beams=16, azimuths=360, fov_up=10.0, fov_down=-10.0)
-    dirs = synth.ray_directions(lidar)
-    assert dirs.shape == (16 * 360, 3) and np.allclose(np.linalg.norm(dirs, axis=1), 1.0, atol=1e-6)
-    # A wall at x = 10 m seen along +x: the range image holds 10 / cos(angle) there, nothing elsewhere.
-    forward = dirs[:, 0] > 0.3
-    image = np.where(forward, 10.0 / np.maximum(dirs[:, 0], 1e-6), 0.0).reshape(16, 360).astype(np.float32)
-    free = np.asarray(synth.seen_through(jnp.zeros(3), jnp.asarray(image), jnp.asarray([-20.0, -1.0, -0.2]), (200, 10, 2),
-                                         0.2, lidar))  # fmt: skip
-    x_centre = -20.0 + (np.arange(200) + 0.5) * 0.2
-    assert free[(x_centre > 1.0) & (x_centre < 9.7)].all()
-    assert not free[x_centre > 9.95].any()
-    assert not free[x_centre < -0.5].any()  # no return behind: no free-space information
+def test_lidar_is_an_hdl64e_from_the_top_beam():
+    lidar = synth.LidarConfig().sensor()
+    dirs = lidar.directions()
+    assert dirs.shape == (64 * 2048, 3) and np.allclose(np.linalg.norm(dirs, axis=1), 1.0)
+    elevation = np.degrees(np.arcsin(dirs[:, 2])).reshape(64, 2048)
+    np.testing.assert_allclose(elevation[[0, -1], 0], [2.0, -24.8], atol=1e-9)
+    assert lidar.offset == (0.0, 0.0, 0.0) and lidar.sector_k is None and lidar.cull_k is None  # exact scans
 
 
 def test_cli(tmp_path, capsys):
