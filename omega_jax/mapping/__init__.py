@@ -1,4 +1,5 @@
-"""The robot's local occupancy map with the query-based update of the network's predictions."""
+"""The robot's local occupancy map with the query-based update of the network's predictions, and the tracker of
+moving obstacles built from sensor returns."""
 
 from omega_jax.mapping.local_map import (
     LocalMap,
@@ -15,8 +16,53 @@ from omega_jax.mapping.local_map import (
     voxel_centres,
     voxel_index,
 )
+from omega_jax.mapping.tracker import (
+    Detections,
+    TrackerConfig,
+    TrackState,
+    candidates,
+    centroid_bias,
+    cv_predict,
+    cv_update,
+    detect,
+    explained_by_map,
+    init_tracks,
+    label_components,
+    on_tracks,
+    predicted,
+    track_scan,
+    update,
+)
 
 __all__ = [
-    "local_map", "LocalMap", "MapConfig", "empty_at", "empty_map", "integrate", "integrate_cloud", "known",
-    "mark_predicted", "occupied", "query", "recenter", "voxel_centres", "voxel_index",
+    "Detections",
+    "LocalMap",
+    "MapConfig",
+    "TrackState",
+    "TrackerConfig",
+    "candidates",
+    "centroid_bias",
+    "cv_predict",
+    "cv_update",
+    "detect",
+    "empty_at",
+    "empty_map",
+    "explained_by_map",
+    "init_tracks",
+    "integrate",
+    "integrate_cloud",
+    "known",
+    "label_components",
+    "local_map",
+    "mark_predicted",
+    "occupied",
+    "on_tracks",
+    "predicted",
+    "query",
+    "recenter",
+    "track_scan",
+    "tracker",
+    "update",
+    "voxel_centres",
+    "voxel_index",
 ]
