@@ -4,6 +4,11 @@ Conventions (EGO-Planner's ``UniformBspline``): order 3, control points Q_0..Q_{
 true on the first n rows of a fixed (N, 3) array), knot interval ``dt``; the curve lives on
 [0, (n-3) dt] and segment k (t in [k dt, (k+1) dt)) uses Q_k..Q_{k+3}. Rows past n are padding and
 never influence the curve.
+
+The basis is evaluated in one place: ``locate_segment`` (segment and local parameter of a time),
+``segment_coefficients`` (power-basis coefficients of a segment's four control points) and ``segment_derivatives``
+(position, velocity, acceleration by Horner); ``evaluate_bspline`` and the controller's reference
+(``omega_jax.sim.control.reference_at``) are both built from them.
 """
 
 from __future__ import annotations
@@ -19,8 +24,11 @@ __all__ = [
     "duration",
     "evaluate_bspline",
     "fit_bspline",
+    "locate_segment",
     "num_valid",
     "retime_bspline",
+    "segment_coefficients",
+    "segment_derivatives",
 ]
 
 # p(s) = [1, s, s^2, s^3] @ BASIS @ [Q_k, Q_k+1, Q_k+2, Q_k+3], s in [0, 1].
@@ -37,24 +45,55 @@ def duration(mask: jax.Array, dt: jax.Array) -> jax.Array:
     return (num_valid(mask) - 3) * dt
 
 
+def locate_segment(x: jax.Array, num_segments) -> tuple[jax.Array, jax.Array]:
+    """Segment index k (...) int32 in [0, num_segments - 1] and local parameter s = x - k (...) in [0, 1] of the times
+    x (...) in knot intervals (t / dt), which the caller has clamped to [0, num_segments]."""
+    k = jnp.minimum(jnp.floor(x).astype(jnp.int32), num_segments - 1)
+    return k, x - k
+
+
+def segment_coefficients(windows: jax.Array) -> jax.Array:
+    """Power-basis coefficients c (..., 4, 3) of segments from their control points Q_k..Q_k+3 (..., 4, 3) m:
+    p(s) = c_0 + c_1 s + c_2 s^2 + c_3 s^3 = [1, s, s^2, s^3] @ BASIS @ window, s in [0, 1]."""
+    return jnp.einsum("ij,...jd->...id", jnp.asarray(BASIS, windows.dtype), windows)
+
+
+def segment_derivatives(coefficients: jax.Array, s: jax.Array, dt: jax.Array, k: jax.Array | None = None):
+    """Position (m), velocity (m/s) and acceleration (m/s^2), each (..., 3), at local parameters s (...) by Horner.
+
+    coefficients: power-basis coefficients (``segment_coefficients``) of the segment of each sample (..., 4, 3), or
+    of every segment (S, 4, 3) with k (...) the segment of each sample; dt () s the knot interval.
+    """
+    # How the coefficients are read decides how XLA fuses the terms, and so where it contracts a product and a sum
+    # into one fused multiply-add (last-bit rounding): a single segment's are read where used, gathered ones once.
+    if k is None:
+        def c(i):
+            return coefficients[..., i, :]
+    else:
+        gathered = [coefficients[k, i] for i in range(4)]
+
+        def c(i):
+            return gathered[i]
+
+    s = s[..., None]
+    pos = c(0) + s * (c(1) + s * (c(2) + s * c(3)))
+    vel = (c(1) + s * (2.0 * c(2) + 3.0 * s * c(3))) / dt
+    acc = (2.0 * c(2) + 6.0 * s * c(3)) / dt**2
+    return pos, vel, acc
+
+
 def evaluate_bspline(control_points: jax.Array, mask: jax.Array, dt: jax.Array, t: jax.Array):
     """Position, velocity and acceleration, each (..., 3), at times t (...) s (clamped to the span).
 
     control_points (N, 3) m, mask (N,) bool, dt () s.
     """
     n = num_valid(mask)
-    t = jnp.clip(t, 0.0, (n - 3) * dt)
-    k = jnp.clip(jnp.floor(t / dt).astype(jnp.int32), 0, n - 4)
-    s = (t / dt - k)[..., None]
+    k, s = locate_segment(jnp.clip(t, 0.0, (n - 3) * dt) / dt, n - 3)
     # The power-basis coefficients of every segment once, then Horner per sample: cheaper than a 4 x 4 product
     # per sample when samples outnumber segments (the tail rows' windows are never used).
     rows = jnp.minimum(jnp.arange(control_points.shape[0])[:, None] + jnp.arange(4), control_points.shape[0] - 1)
-    segments = jnp.einsum("ij,kjd->kid", jnp.asarray(BASIS, control_points.dtype), control_points[rows])  # (N, 4, 3)
-    c0, c1, c2, c3 = (segments[k, i] for i in range(4))  # each (..., 3)
-    pos = c0 + s * (c1 + s * (c2 + s * c3))
-    vel = (c1 + s * (2.0 * c2 + 3.0 * s * c3)) / dt
-    acc = (2.0 * c2 + 6.0 * s * c3) / dt**2
-    return pos, vel, acc
+    segments = segment_coefficients(control_points[rows])  # (N, 4, 3)
+    return segment_derivatives(segments, s, dt, k)
 
 
 def derivative_control_points(control_points: jax.Array, dt: jax.Array):

@@ -1,10 +1,10 @@
 """Reference trajectories and the low-level controllers of the air-ground robot.
 
 The planner hands over a uniform cubic B-spline plus a ground/air mode per segment; :func:`reference_at` evaluates
-it in closed form. In the air an SE(3) geometric controller (Lee, Leok, McClamroch 2010) tracks position, velocity,
-acceleration and yaw; on the ground the thrust is tilted along the heading just enough to push the robot forward
-while the passive wheels carry its weight and resist sideways motion. Both force laws are always computed and the
-mode selects one (cheap, and branch-free under vmap).
+it in closed form with the geometry's basis (``omega_jax.geometry.bspline``). In the air an SE(3) geometric
+controller (Lee, Leok, McClamroch 2010) tracks position, velocity, acceleration and yaw; on the ground the thrust is
+tilted along the heading just enough to push the robot forward while the passive wheels carry its weight and resist
+sideways motion. Both force laws are always computed and the mode selects one (cheap, and branch-free under vmap).
 """
 
 from __future__ import annotations
@@ -16,14 +16,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from omega_jax.geometry.bspline import locate_segment, segment_coefficients, segment_derivatives
 from omega_jax.sim.robot import GRAVITY, RobotConfig
 
-__all__ = ["ControlConfig", "Reference", "Spline", "reference_at", "spline_through", "quat_to_rot", "desired_force",
-           "mixer_matrix", "rotor_thrusts", "mix"]
+__all__ = [
+    "ControlConfig",
+    "Reference",
+    "Spline",
+    "desired_force",
+    "mix",
+    "mixer_matrix",
+    "quat_to_rot",
+    "reference_at",
+    "rotor_thrusts",
+    "spline_through",
+]
 
 _E3 = jnp.array([0.0, 0.0, 1.0])
-# Uniform cubic B-spline basis: p(u) = [1, u, u^2, u^3] M P.
-_BSPLINE = jnp.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]) / 6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,15 +83,12 @@ class Spline:
 def reference_at(spline: Spline, t: jax.Array) -> Reference:
     """The reference at time t (s): position, velocity, acceleration, yaw along the velocity, segment mode."""
     n_seg = spline.ctrl.shape[0] - 3
-    s = jnp.clip(t / spline.dt, 0.0, n_seg)
-    seg = jnp.minimum(jnp.floor(s).astype(jnp.int32), n_seg - 1)
-    u = s - seg
-    pts = jax.lax.dynamic_slice_in_dim(spline.ctrl, seg, 4, axis=0)
-    coef = _BSPLINE @ pts  # (4, 3) power-basis coefficients
-    pos = coef[0] + u * (coef[1] + u * (coef[2] + u * coef[3]))
+    seg, u = locate_segment(jnp.clip(t / spline.dt, 0.0, n_seg), n_seg)
+    coef = segment_coefficients(jax.lax.dynamic_slice_in_dim(spline.ctrl, seg, 4, axis=0))
     moving = (t >= 0) & (t <= spline.duration)  # clamped ends hold still
-    vel = jnp.where(moving, (coef[1] + u * (2 * coef[2] + 3 * u * coef[3])) / spline.dt, 0.0)
-    acc = jnp.where(moving, (2 * coef[2] + 6 * u * coef[3]) / spline.dt**2, 0.0)
+    pos, vel, acc = segment_derivatives(coef, u, spline.dt)
+    vel = jnp.where(moving, vel, 0.0)
+    acc = jnp.where(moving, acc, 0.0)
     return Reference(pos, vel, acc, jnp.arctan2(vel[1], vel[0]), spline.ground[seg])
 
 

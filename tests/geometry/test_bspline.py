@@ -4,7 +4,14 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.interpolate import BSpline
 
-from omega_jax.geometry.bspline import evaluate_bspline, fit_bspline, retime_bspline
+from omega_jax.geometry.bspline import (
+    evaluate_bspline,
+    fit_bspline,
+    locate_segment,
+    retime_bspline,
+    segment_coefficients,
+    segment_derivatives,
+)
 
 N = 16
 
@@ -26,6 +33,21 @@ def test_evaluate_matches_scipy():
     np.testing.assert_allclose(pos, ref(t), atol=1e-4)
     np.testing.assert_allclose(vel, ref(t, 1), atol=1e-3)
     np.testing.assert_allclose(acc, ref(t, 2), atol=1e-2)
+
+
+def test_segment_pieces_locate_knots_and_match_the_curve():
+    q, mask, dt = _curve()
+    k, s = locate_segment(jnp.array([0.0, 0.5, 3.0, 8.75, 9.0]), 9)
+    np.testing.assert_array_equal(k, [0, 0, 3, 8, 8])  # the end belongs to the last segment, at s = 1
+    np.testing.assert_array_equal(s, [0.0, 0.5, 0.0, 0.75, 1.0])
+    windows = jnp.asarray(q)[np.asarray(k)[:, None] + np.arange(4)]  # (5, 4, 3) each sample's segment
+    per_sample = segment_derivatives(segment_coefficients(windows), s, dt)
+    rows = np.minimum(np.arange(N)[:, None] + np.arange(4), N - 1)
+    every = segment_derivatives(segment_coefficients(jnp.asarray(q)[rows]), s, dt, k)
+    curve = evaluate_bspline(jnp.asarray(q), jnp.asarray(mask), dt, jnp.array([0.0, 0.5, 3.0, 8.75, 9.0]) * dt)
+    for a, b, c in zip(per_sample, every, curve):
+        np.testing.assert_allclose(a, c, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(b, c, rtol=1e-5, atol=1e-5)
 
 
 def test_fit_reproduces_samples_and_boundary_derivatives():
