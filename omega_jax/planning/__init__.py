@@ -1,5 +1,5 @@
-"""AGR-Planner and the ESDF baseline: the kinodynamic search, EGO-Planner's anchor pairs, the B-spline optimiser and
-its line search, the planner's inflated grid, moving obstacles and lane pools for batched planning.
+"""AGR-Planner and the ESDF baseline: the kinodynamic search, EGO-Planner's anchor pairs, the B-spline cost, its
+optimiser and line search, the planner's inflated grid, moving obstacles and lane pools for batched planning.
 """
 
 from omega_jax.planning.anchor_pairs import (
@@ -13,14 +13,18 @@ from omega_jax.planning.anchor_pairs import (
     segment_labels,
 )
 from omega_jax.planning.bspline_optimizer import (
-    CollisionTerm,
-    CostTerms,
     OptimizerConfig,
     OptInput,
     OptResult,
+    check_trajectory,
+    optimize,
+    optimizer_loop,
+)
+from omega_jax.planning.costs import (
+    CollisionTerm,
+    CostTerms,
     Problem,
     assemble,
-    check_trajectory,
     cost_terms,
     curvature_cost,
     dynamic_cost,
@@ -28,10 +32,9 @@ from omega_jax.planning.bspline_optimizer import (
     feasibility_ratio,
     fitness_cost,
     ground_curvatures,
-    optimize,
-    optimizer_loop,
     smoothness_cost,
     terminal_cost,
+    weighted_cost,
 )
 from omega_jax.planning.inflated_map import (
     OccupancyMap,
@@ -89,17 +92,18 @@ from omega_jax.planning.planner_esdf import (
 )
 
 __all__ = [
-    "anchor_pairs", "bspline_optimizer", "inflated_map", "kinodynamic_astar", "lane_pool", "linesearch", "movers",
-    "planner", "planner_esdf", "CollisionTerm", "CostTerms", "EsdfCollision", "GOAL_IN_OBSTACLE", "KinoAstarConfig",
-    "KinoPath", "Loop", "NOT_CONVERGED", "OFF_MAP", "OK", "OccupancyMap", "OptInput", "OptResult", "OptimizerConfig",
-    "PairCollision", "PairData", "PairSet", "PlanResult", "PlannerConfig", "Problem", "REACHED", "RUNNING",
-    "START_IN_OBSTACLE", "SearchInput", "add_pairs", "assemble", "assemble_ground", "batch_maps", "check_trajectory",
-    "clearances", "cost_terms", "curvature_cost", "dynamic_cost", "dynamic_hits", "edt_1d", "empty_pairs", "esdf",
-    "feasibility_cost", "feasibility_ratio", "fitness_cost", "flip_segments", "floor_height", "ground_curvatures",
-    "ground_height", "height_above_floor", "inflate", "initial_from_guide", "initial_min_jerk", "input_set",
-    "is_occupied", "known_collision", "least_gaps", "make_map", "mover_gaps", "obvp_cost", "obvp_heuristic",
-    "optimize", "optimizer_loop", "pair_term", "plan", "plan_batch", "plan_batch_with_collision", "plan_esdf",
-    "plan_esdf_batch", "plan_with_collision", "polygon_collision_points", "run", "run_pooled",
-    "scale_by_zoom_linesearch", "search_input", "search_loop", "segment_labels", "smoothness_cost", "squared_edt",
-    "terminal_cost", "trial_stepsize", "trilinear", "voxel_index", "when",
+    "anchor_pairs", "bspline_optimizer", "costs", "inflated_map", "kinodynamic_astar", "lane_pool", "linesearch",
+    "movers", "planner", "planner_esdf", "CollisionTerm", "CostTerms", "EsdfCollision", "GOAL_IN_OBSTACLE",
+    "KinoAstarConfig", "KinoPath", "Loop", "NOT_CONVERGED", "OFF_MAP", "OK", "OccupancyMap", "OptInput",
+    "OptResult", "OptimizerConfig", "PairCollision", "PairData", "PairSet", "PlanResult", "PlannerConfig",
+    "Problem", "REACHED", "RUNNING", "START_IN_OBSTACLE", "SearchInput", "add_pairs", "assemble", "assemble_ground",
+    "batch_maps", "check_trajectory", "clearances", "cost_terms", "curvature_cost", "dynamic_cost", "dynamic_hits",
+    "edt_1d", "empty_pairs", "esdf", "feasibility_cost", "feasibility_ratio", "fitness_cost", "flip_segments",
+    "floor_height", "ground_curvatures", "ground_height", "height_above_floor", "inflate", "initial_from_guide",
+    "initial_min_jerk", "input_set", "is_occupied", "known_collision", "least_gaps", "make_map", "mover_gaps",
+    "obvp_cost", "obvp_heuristic", "optimize", "optimizer_loop", "pair_term", "plan", "plan_batch",
+    "plan_batch_with_collision", "plan_esdf", "plan_esdf_batch", "plan_with_collision", "polygon_collision_points",
+    "run", "run_pooled", "scale_by_zoom_linesearch", "search_input", "search_loop", "segment_labels",
+    "smoothness_cost", "squared_edt", "terminal_cost", "trial_stepsize", "trilinear", "voxel_index",
+    "weighted_cost", "when",
 ]

@@ -41,14 +41,8 @@ from omega_jax.planning.anchor_pairs import (
     polygon_collision_points,
     segment_labels,
 )
-from omega_jax.planning.bspline_optimizer import (
-    CostTerms,
-    OptimizerConfig,
-    OptInput,
-    OptResult,
-    Problem,
-    optimizer_loop,
-)
+from omega_jax.planning.bspline_optimizer import OptimizerConfig, OptInput, OptResult, optimizer_loop
+from omega_jax.planning.costs import CostTerms, Problem
 from omega_jax.planning.inflated_map import (
     OccupancyMap,
     floor_height,
@@ -509,7 +503,7 @@ def plan(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal, c
     start_pos, start_vel, start_acc, goal (3,) in m, m/s, m/s^2. ``config`` is static under jit.
     movers (M, 5) or None: moving obstacles predicted at constant velocity (x, y m at the start time, vx, vy
     m/s, collision radius m: theirs plus the robot's); the back end keeps the curve clear of them in time
-    (``bspline_optimizer.dynamic_cost``) and its checks test them; the kinodynamic search avoids them in time.
+    (``costs.dynamic_cost``) and its checks test them; the kinodynamic search avoids them in time.
     goal_vel (3,) m/s or None (at rest): the velocity at the goal (EGO-Swarm's local target velocity: a robot
     replanning toward a receding target need not brake for each); the curve's end rows keep it.
     """

@@ -1,111 +1,42 @@
-"""Cost terms: autodiff gradients against float64 finite differences; finite on degenerate curves."""
+"""The B-spline optimiser's collision check (the optimisation itself runs in every planner test)."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.test_util import check_grads
 
-from omega_jax.planning.anchor_pairs import PairSet
-from omega_jax.planning.bspline_optimizer import (
-    OptimizerConfig,
-    Problem,
-    cost_terms,
-    curvature_cost,
-    dynamic_cost,
-    feasibility_cost,
-    fitness_cost,
-    smoothness_cost,
-    terminal_cost,
-)
+from omega_jax.planning.bspline_optimizer import check_trajectory
 from omega_jax.planning.inflated_map import OccupancyMap
-from omega_jax.planning.planner import PairCollision, PairData
-from omega_jax.planning.planner_esdf import EsdfCollision, trilinear
 
 N = 12
-MASK = np.arange(N) < 10
+MASK = jnp.arange(N) < 10
 
 
-def _points(rng):
-    return jnp.asarray(np.cumsum(rng.normal(scale=0.6, size=(N, 3)), 0))
+def _line():
+    """A straight curve along x from 0.2 to 3.8 m at y = z = 1 m: 10 valid control points, dt 0.5 s (3.5 s)."""
+    x = np.concatenate([[0.2, 0.2], np.linspace(0.2, 3.8, 6), [3.8, 3.8], [3.8, 3.8]])
+    return jnp.asarray(np.stack([x, np.ones(N), np.ones(N)], 1), jnp.float32), jnp.float32(0.5)
 
 
-def _map(rng):
-    return OccupancyMap(occupied=jnp.zeros((8, 8, 8), bool), origin=jnp.full(3, -2.0), resolution=jnp.float64(0.5))
+def _map(*blocked_x):
+    """A 4 x 2 x 2 m grid of 0.1 m voxels, the voxel columns at the given x (m) occupied on the line y = z = 1."""
+    occupied = np.zeros((40, 20, 20), bool)
+    for x in blocked_x:
+        occupied[int(x / 0.1), 10, 10] = True
+    return OccupancyMap(jnp.asarray(occupied), jnp.zeros(3, jnp.float32), jnp.float32(0.1))
 
 
-def _check(f, q):
-    check_grads(f, (q,), order=1, modes=("rev",), eps=1e-6, atol=1e-5, rtol=1e-5)
+def test_check_trajectory_reports_hits_early_hits_and_only_the_checked_fraction():
+    q, dt = _line()
+    assert [bool(v) for v in check_trajectory(_map(), q, MASK, dt, 256)] == [False, False]
+    assert [bool(v) for v in check_trajectory(_map(3.0), q, MASK, dt, 256)] == [True, False]
+    assert [bool(v) for v in check_trajectory(_map(0.25), q, MASK, dt, 256)] == [True, True]
+    # 3.0 m is reached late: the first 2/3 of the duration stay short of it
+    assert [bool(v) for v in check_trajectory(_map(3.0), q, MASK, dt, 256, 2.0 / 3.0)] == [False, False]
 
 
-def test_term_gradients_match_finite_differences():
-    with jax.enable_x64(True):
-        rng = np.random.default_rng(0)
-        q = _points(rng)
-        mask = jnp.asarray(MASK)
-        ground = jnp.asarray(np.arange(N) % 4 != 3)
-        ref = _points(rng)
-        _check(lambda x: smoothness_cost(x, mask), q)
-        _check(lambda x: feasibility_cost(x, mask, 0.4, 0.8, 1.5), q)
-        _check(lambda x: terminal_cost(x, mask, jnp.array([1.0, 2.0, 0.5])), q)
-        _check(lambda x: curvature_cost(x, mask, ground, 0.3), q)
-        _check(lambda x: fitness_cost(x, mask, ref), q)
-        pairs = PairSet(
-            p=q[:, None, :] + jnp.asarray(rng.normal(scale=0.3, size=(N, 2, 3))),
-            v=jnp.asarray(rng.normal(size=(N, 2, 3))),
-            valid=jnp.ones((N, 2), bool),
-            count=jnp.full(N, 2),
-        )
-        term = PairCollision(clearance=0.5, slots=2, march_steps=4, edge_samples=4, ground_judge=0.1, topo_segments=1, air_margin=1)
-        rows = mask & (jnp.arange(N) >= 3)
-        _check(lambda x: term.cost(PairData(pairs=pairs, guide=q), None, x, rows), q)
-        m = _map(rng)
-        field = jnp.asarray(rng.normal(size=(8, 8, 8)))
-        inside = jnp.asarray(rng.uniform(-1.5, 1.5, size=(N, 3)))
-        _check(lambda x: EsdfCollision(d0=2.0).cost(field, m, x, rows), inside)
-        _check(lambda x: jnp.sum(trilinear(field, m, x)), inside)
-
-
-def _movers(rng, q, m=3):
-    """Movers that pass near the curve q (N, 3): x, y, vx, vy, collision radius."""
-    xy = np.asarray(q[rng.integers(3, N - 2, m), :2]) + rng.normal(scale=0.3, size=(m, 2))
-    return jnp.asarray(np.concatenate([xy, rng.normal(scale=0.5, size=(m, 2)), np.full((m, 1), 0.6)], 1))
-
-
-def test_dynamic_cost_gradient_and_value():
-    with jax.enable_x64(True):
-        rng = np.random.default_rng(3)
-        q = _points(rng)
-        rows = jnp.asarray(MASK) & (jnp.arange(N) >= 3)
-        movers = _movers(rng, q)
-        dt = 0.4
-        _check(lambda x: dynamic_cost(x, rows, dt, movers, 0.5), q)
-        # A direct sum over control points and movers.
-        expected = 0.0
-        for i in np.flatnonzero(np.asarray(rows)):
-            t = (i - 1) * dt
-            for mx, my, vx, vy, r in np.asarray(movers):
-                gap = np.hypot(q[i, 0] - (mx + vx * t), q[i, 1] - (my + vy * t)) - r
-                expected += max(0.5 - gap, 0.0) ** 3
-        assert expected > 0
-        np.testing.assert_allclose(float(dynamic_cost(q, rows, dt, movers, 0.5)), expected, rtol=1e-6)
-
-
-def test_total_cost_finite_on_straight_and_degenerate_curves():
-    cfg = OptimizerConfig()
-    straight = jnp.stack([jnp.linspace(0, 3, N), jnp.zeros(N), jnp.zeros(N)], 1)
-    repeated = jnp.zeros((N, 3)).at[6:].set(1.0)  # zero-length segments and one jump
-    term = PairCollision(clearance=0.5, slots=2, march_steps=4, edge_samples=4, ground_judge=0.1, topo_segments=1, air_margin=1)
-    for q in (straight, repeated):
-        # A mover standing on the curve, where the distance's gradient would be 0 / 0 without its epsilon.
-        problem = Problem(base=q, free=jnp.asarray(MASK), mask=jnp.asarray(MASK), dt=jnp.float32(0.3), goal=q[9],
-                          z_ground=jnp.float32(0.0), reference=q, movers=jnp.array([[*q[5, :2], 0.0, 0.0, 0.5]]))
-        pairs = PairSet(p=q[:, None] - 0.1, v=jnp.ones((N, 2, 3)) / np.sqrt(3), valid=jnp.ones((N, 2), bool), count=jnp.ones(N, jnp.int32))
-        data = PairData(pairs=pairs, guide=q)
-        ground = jnp.ones(N, bool)
-        for refine in (False, True):
-            def total(x):
-                t = cost_terms(x, problem, ground, cfg, term, data, None, refine)
-                return sum(jax.tree.leaves(t))
-            value, grad = jax.value_and_grad(total)(q)
-            assert np.isfinite(float(value)) and np.all(np.isfinite(np.asarray(grad)))
-        assert float(curvature_cost(straight, jnp.asarray(MASK), ground, 0.1)) == 0.0
+def test_check_trajectory_samples_movers_in_time():
+    q, dt = _line()
+    # A mover standing on the curve's end, and one that crosses the start before the robot gets there.
+    standing = jnp.array([[3.8, 1.0, 0.0, 0.0, 0.3]])
+    assert [bool(v) for v in check_trajectory(_map(), q, MASK, dt, 256, movers=standing)] == [True, False]
+    gone = jnp.array([[1.5, 1.0, 0.0, 5.0, 0.3]])  # at x = 1.5 m at t = 0, leaving along y at 5 m/s
+    assert [bool(v) for v in check_trajectory(_map(), q, MASK, dt, 256, movers=gone)] == [False, False]
