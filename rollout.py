@@ -2,7 +2,8 @@
 
 The default run is small (2 layouts of the ``static`` and ``dynamic`` kinds, OMEGA and AGR-Planner without
 perception) and prints the results table; ``--protocol paper`` is the paper's 200 trials with the four methods of
-its ablation. ``python rollout.py --help`` lists the options. The package does the work
+its ablation. ``python rollout.py --help`` lists the options, the closed loop's whole configuration among them
+(``--loop.batching.plan-pool 128``, ``--loop.sim.mode kinematic``, ...). The package does the work
 (:mod:`omega_jax.evaluation.protocol`); this file only reads the command line.
 """
 
@@ -19,6 +20,7 @@ from omega_jax.evaluation import protocol  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> dict:
+    # tyro reports a config's own check (e.g. --loop.safety.evade-height -1) and exits with status 2.
     return protocol.run(tyro.cli(protocol.ProtocolConfig, args=argv))
 
 

@@ -26,6 +26,7 @@ import perception_bench
 import tyro
 
 from omega_jax.loop import closed_loop
+from omega_jax.loop import config as loop_config
 from omega_jax.runtime import parallel
 from omega_jax.sim import simulator, worlds
 from omega_jax.ssc import registry, train_step
@@ -42,7 +43,7 @@ class Args:
     worlds_per_device: int = 64
     world: str = "static"
     plan_batch: int = 0  # rollouts: worlds per planner call (0 = all of a device's worlds in one vmap)
-    plan_pool: int = 0  # rollouts: > 0 runs the planner calls through lane pools this wide (LoopConfig.plan_pool)
+    plan_pool: int = 0  # rollouts: > 0 runs the planner calls through lane pools this wide (BatchingConfig.plan_pool)
     chunks: int = 3  # timed rollout chunks (20 ticks each) after the compiling one
     repeats: int = 5
     max_seconds: float = 60.0
@@ -75,8 +76,9 @@ def train_row(args: Args, n: int) -> dict:
 
 def rollout_row(args: Args, n: int) -> dict:
     mesh = parallel.make_mesh(n)
-    cfg = closed_loop.LoopConfig(sim=simulator.SimConfig(world=worlds.world_config(args.world)),
-                                 plan_batch=args.plan_batch, plan_pool=args.plan_pool, time_limit=1e6)
+    cfg = loop_config.LoopConfig(sim=simulator.SimConfig(world=worlds.world_config(args.world)), time_limit=1e6,
+                                 batching=loop_config.BatchingConfig(plan_batch=args.plan_batch,
+                                                                     plan_pool=args.plan_pool))
     loop = closed_loop.ClosedLoop(cfg, mesh=mesh if n > 1 else None)
     layouts = simulator.sample_layouts(loop.sim, jax.random.key(args.seed), n * args.worlds_per_device)
     ws = loop.init(layouts)
@@ -86,10 +88,10 @@ def rollout_row(args: Args, n: int) -> dict:
     times = []
     for c in range(1, args.chunks + 1):
         start = time.perf_counter()
-        ws, _ = jax.block_until_ready(loop.chunk(ws, c * cfg.chunk_ticks))
+        ws, _ = jax.block_until_ready(loop.chunk(ws, c * cfg.batching.chunk_ticks))
         times.append(time.perf_counter() - start)
     seconds = float(np.median(times))
-    steps = n * args.worlds_per_device * cfg.chunk_ticks * cfg.sensor_steps
+    steps = n * args.worlds_per_device * cfg.batching.chunk_ticks * cfg.sensing.sensor_steps
     return {"devices": n, "chunk_s": seconds, "first_chunk_s": compile_s, "world_steps_per_s": steps / seconds,
             "worlds": n * args.worlds_per_device, "chunks": len(times)}
 

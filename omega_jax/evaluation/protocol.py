@@ -21,7 +21,8 @@ import jax
 import numpy as np
 
 from omega_jax.evaluation import report, video
-from omega_jax.loop import closed_loop, perception
+from omega_jax.loop import closed_loop, perception, replan, state
+from omega_jax.loop.config import LoopConfig
 from omega_jax.runtime import compile_cache, machine, parallel
 from omega_jax.sim import simulator, worlds
 from omega_jax.ssc import registry
@@ -35,16 +36,18 @@ METHODS = {  # name -> (planner, uses perception)
     "esdf_occmamba": ("esdf", True),
     "esdf": ("esdf", False),
 }
-PROTOCOLS = {  # name -> (worlds per kind, methods, time limit s)
-    "default": (2, ("omega", "agr"), 40.0),
-    "paper": (100, tuple(METHODS), 40.0),
+PROTOCOLS = {  # name -> (worlds per kind, methods)
+    "default": (2, ("omega", "agr")),
+    "paper": (100, tuple(METHODS)),
 }
 KIND_SEED = {"static": 0, "dynamic": 100_000, "toy": 200_000}
 
 
 @dataclasses.dataclass(frozen=True)
 class ProtocolConfig:
-    """Closed-loop rollouts of OMEGA and baselines."""
+    """Closed-loop rollouts of OMEGA and baselines. ``loop`` is the closed loop's whole configuration (on the
+    command line ``--loop.FIELD`` and ``--loop.PART.FIELD``); its world (``loop.sim.world``) and planner kind are
+    set by ``worlds`` and ``methods``."""
 
     protocol: Literal["default", "paper"] = "default"
     methods: tuple[str, ...] | None = None  # default: the protocol's (omega agr esdf_occmamba esdf)
@@ -53,14 +56,7 @@ class ProtocolConfig:
     worlds: tuple[str, ...] = ("static", "dynamic")
     trials: int | None = None  # per world kind (default: the protocol's)
     seed: int = 0
-    time_limit: float | None = None  # s (default: the protocol's)
-    mode: Literal["dynamic", "kinematic"] = "dynamic"
-    topo_segments: int | None = None  # AGR-Planner topological segments (default: PlannerConfig's)
-    plan_batch: int = 1  # worlds per planner call in the loop (1 on CPU; 0 = all at once, for GPUs)
-    plan_pool: int = 0  # > 0: the loop's planner calls go through lane pools this wide instead (GPUs; LoopConfig.plan_pool)
-    guide_fallback: bool = False  # track the kinodynamic search's path when the planner's back end fails
-    evade_height: float = 0.0  # m: a robot on its wheels evading movers hovers this high (LoopConfig.evade_height)
-    obstacle_threshold: float | None = None  # predicted obstacle: softmax mass of obstacle classes >= this (default: arg-max)
+    loop: LoopConfig = LoopConfig()
     latency_problems: int = 8  # recorded planning problems timed per method (0: skip the timing)
     devices: int | None = None  # split the worlds over this many devices (default: all visible)
     out: Path = Path("runs/rollout")
@@ -99,17 +95,11 @@ def check_args(args: ProtocolConfig) -> tuple[tuple[str, ...], str | None]:
         raise SystemExit(f"--latency-problems must be >= 0, got {args.latency_problems}")
     if args.trials is not None and args.trials < 1:
         raise SystemExit(f"--trials must be >= 1, got {args.trials}")
-    if args.time_limit is not None and not args.time_limit > 0:
-        raise SystemExit(f"--time-limit must be > 0 s, got {args.time_limit}")
-    if args.topo_segments is not None and args.topo_segments < 0:
-        raise SystemExit(f"--topo-segments must be >= 0, got {args.topo_segments}")
-    for flag, value in (("--plan-batch", args.plan_batch), ("--plan-pool", args.plan_pool)):
-        if value < 0:
-            raise SystemExit(f"{flag} must be >= 0, got {value}")
-    if args.evade_height < 0:
-        raise SystemExit(f"--evade-height must be >= 0 m, got {args.evade_height}")
-    if args.obstacle_threshold is not None and not 0.0 < args.obstacle_threshold <= 1.0:
-        raise SystemExit(f"--obstacle-threshold must be in (0, 1], got {args.obstacle_threshold}")
+    default = LoopConfig()
+    if args.loop.sim.world != default.sim.world:
+        raise SystemExit("--loop.sim.world.*: the protocol sets each world kind's config; choose kinds with --worlds")
+    if args.loop.planner_kind != default.planner_kind:
+        raise SystemExit("--loop.planner-kind: the protocol sets the planner by method; choose them with --methods")
     try:
         parallel.make_mesh(args.devices)
     except ValueError as err:
@@ -135,16 +125,10 @@ def method_label(method: str, net: str | None) -> str:
     return f"{planner_name} + {net}" if METHODS[method][1] else f"{planner_name} (no perception)"
 
 
-def loop_config(args: ProtocolConfig, kind: str, planner_kind: str) -> closed_loop.LoopConfig:
-    limit = PROTOCOLS[args.protocol][2] if args.time_limit is None else args.time_limit
-    plan_cfg = closed_loop.PLANNER
-    if args.topo_segments is not None:
-        plan_cfg = dataclasses.replace(plan_cfg, topo_segments=args.topo_segments)
-    return closed_loop.LoopConfig(sim=simulator.SimConfig(world=worlds.world_config(kind), mode=args.mode),
-                                  planner=plan_cfg, planner_kind=planner_kind, time_limit=limit,
-                                  plan_batch=args.plan_batch, plan_pool=args.plan_pool,
-                                  guide_fallback=args.guide_fallback,
-                                  obstacle_threshold=args.obstacle_threshold, evade_height=args.evade_height)
+def loop_config(args: ProtocolConfig, kind: str, planner_kind: str) -> LoopConfig:
+    """``args.loop`` in world kind ``kind`` with planner ``planner_kind``."""
+    sim = dataclasses.replace(args.loop.sim, world=worlds.world_config(kind))
+    return dataclasses.replace(args.loop, sim=sim, planner_kind=planner_kind)
 
 
 def _layouts(s: simulator.Sim, seeds: list[int]) -> worlds.Layout:
@@ -188,8 +172,9 @@ def run_kind(args: ProtocolConfig, kind: str, methods: tuple[str, ...], net, mes
                 bar.close()
             latency = float("nan")
             if args.latency_problems:
-                n = min(args.latency_problems, trials) if cfg.plan_batch and not cfg.plan_pool else trials
-                latency = closed_loop.planning_latency(cfg, jax.tree.map(lambda a: a[:n], ws.problem))
+                one_by_one = cfg.batching.plan_batch and not cfg.batching.plan_pool
+                n = min(args.latency_problems, trials) if one_by_one else trials
+                latency = replan.planning_latency(cfg, jax.tree.map(lambda a: a[:n], ws.problem))
             records += report.trial_records(label, kind, seeds, closed_loop.trial_metrics(ws), latency)
             traces[(label, kind)] = (trace, ws, layouts, loop)
             timing["wall_s"] += sum(w for _, w in chunks)
@@ -199,9 +184,9 @@ def run_kind(args: ProtocolConfig, kind: str, methods: tuple[str, ...], net, mes
     return records, traces, timing
 
 
-def _ticks_run(trace: closed_loop.Trace, w: int) -> int:
+def _ticks_run(trace: state.Trace, w: int) -> int:
     """Ticks of world w up to and including the one its trial ended in."""
-    running = trace.outcome[:, w] == closed_loop.RUNNING
+    running = trace.outcome[:, w] == state.RUNNING
     return len(running) if running.all() else int(np.argmin(running)) + 1
 
 
@@ -219,18 +204,17 @@ def write_figures(out: Path, rows, records, traces) -> list[Path]:
         for w in range(min(2, trace.pos.shape[1])):
             layout = {k: np.asarray(v[w]) for k, v in vars(layouts).items()}
             last = _ticks_run(trace, w)
-            outcome = closed_loop.OUTCOMES[int(np.asarray(ws.outcome)[w])]
+            outcome = state.OUTCOMES[int(np.asarray(ws.outcome)[w])]
             panels.append({"title": f"{label} / {kind} #{w}: {outcome}", "world": world, "layout": layout,
                            "pos": np.concatenate([layout["start"][None], trace.pos[:last, w]]),
                            "airborne": np.concatenate([[False], trace.airborne[:last, w]]),
                            "start": layout["start"], "goal": layout["goal"]})
     paths.append(report.plot_trajectories(panels, out / "trajectories.png"))
-    for (label, kind), (trace, ws, _, _) in traces.items():
+    for (label, kind), (trace, ws, _, loop) in traces.items():
         m = jax.tree.map(lambda a: np.asarray(a[0]), ws.map)
-        paths.append(report.plot_local_map(m.logodds, m.observed, m.origin, closed_loop.MAP.resolution,
-                                                   out / f"local_map_{_file_name(f'{label}_{kind}')}.png",
-                                                   np.asarray(ws.sim.data.qpos[0, :3]),
-                                                   f"{label} / {kind} #0 at the end"))
+        paths.append(report.plot_local_map(m.logodds, m.observed, m.origin, loop.config.map.resolution,
+                                           out / f"local_map_{_file_name(f'{label}_{kind}')}.png",
+                                           np.asarray(ws.sim.data.qpos[0, :3]), f"{label} / {kind} #0 at the end"))
     return paths
 
 
@@ -242,7 +226,7 @@ def write_videos(out: Path, traces, trials: tuple[int, ...], cfg: video.VideoCon
         for w in trials:
             n = _ticks_run(trace, w)
             times = tick_dt * np.arange(1, n + 1)
-            outcome = closed_loop.OUTCOMES[int(np.asarray(ws.outcome)[w])]
+            outcome = state.OUTCOMES[int(np.asarray(ws.outcome)[w])]
             captions = [f"{label} / {kind} #{w}  {t:4.1f} s  {'air' if air else 'ground'}"
                         for t, air in zip(times, trace.airborne[:n, w])]
             captions[-1] += f"  {outcome}"

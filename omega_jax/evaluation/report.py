@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from omega_jax.evaluation import video
-from omega_jax.loop import closed_loop
+from omega_jax.loop import state
 from omega_jax.sim import worlds
 
 __all__ = ["COLUMNS", "PLAN_STATUSES", "wilson_interval", "trial_records", "summarize", "markdown_table",
@@ -49,7 +49,7 @@ def trial_records(method: str, world: str, seeds: Sequence[int], metrics: dict[s
     records = []
     for i, seed in enumerate(seeds):
         rec = {"method": method, "world": world, "seed": int(seed),
-               "outcome": closed_loop.OUTCOMES[int(metrics["outcome"][i])], "success": bool(metrics["success"][i])}
+               "outcome": state.OUTCOMES[int(metrics["outcome"][i])], "success": bool(metrics["success"][i])}
         for key in ("moving_time", "path_length", "energy", "air_time", "min_clearance"):
             value = float(metrics[key][i])
             rec[key] = value if math.isfinite(value) else None

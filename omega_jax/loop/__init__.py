@@ -1,48 +1,23 @@
-"""The closed loop that joins perception, mapping, planning and simulation, the completion network's adapter, and the
-simulated worlds written as SemanticKITTI data.
+"""The closed loop that joins perception, mapping, planning and simulation: its configuration (``config``), per-world
+state (``state``), mover tracking (``tracking``), replanning policy (``policy``) and step (``replan``), the jitted loop
+(``closed_loop``), the completion network's adapter (``perception``), and the simulated worlds written as
+SemanticKITTI data (``sim_dataset``).
 """
 
-from omega_jax.loop.closed_loop import (
+from omega_jax.loop.closed_loop import ClosedLoop, airborne_height, trial_metrics
+from omega_jax.loop.config import (
     BATCH_PLANNERS,
-    COLLISION,
     LIDAR,
     MAP,
-    NUMERICAL,
-    OUTCOMES,
     PLANNER,
     PLANNERS,
-    RUNNING,
-    SUCCESS,
-    TIMEOUT,
-    ClosedLoop,
+    BatchingConfig,
+    FusionConfig,
     LoopConfig,
-    Movers,
-    PlanProblem,
-    Trace,
-    Tracks,
-    WorldState,
-    airborne_height,
-    escape_start,
-    evade_point,
-    hold_point,
-    hold_spline,
-    init_world,
-    local_target,
-    mover_sweep,
-    no_tracks,
-    planner_grid,
-    planner_inputs,
-    planner_movers,
-    planning_latency,
-    seen_movers,
-    spline_clear,
-    spline_from_guide,
-    spline_from_plan,
-    target_velocity,
-    tracked_movers,
-    trajectory_unsafe,
-    trial_metrics,
-    update_tracks,
+    MoverConfig,
+    SafetyConfig,
+    SensingConfig,
+    TargetConfig,
 )
 from omega_jax.loop.perception import (
     GRID,
@@ -58,16 +33,58 @@ from omega_jax.loop.perception import (
     random_perception,
     to_local_map,
 )
+from omega_jax.loop.policy import (
+    escape_start,
+    evade_point,
+    hold_point,
+    hold_spline,
+    inflated_grid,
+    local_target,
+    planner_grid,
+    planner_inputs,
+    spline_clear,
+    spline_from_guide,
+    spline_from_plan,
+    target_velocity,
+    trajectory_unsafe,
+)
+from omega_jax.loop.replan import Motion, planning_latency, replan_pooled, replan_world, replan_worlds
 from omega_jax.loop.sim_dataset import FRAME_STRIDE, POINT_IDS, VOXEL, VOXEL_IDS, ExportArgs, export, main
+from omega_jax.loop.state import (
+    COLLISION,
+    NUMERICAL,
+    OUTCOMES,
+    RUNNING,
+    STATUS_COUNT,
+    SUCCESS,
+    TIMEOUT,
+    PlanProblem,
+    Stats,
+    Trace,
+    WorldState,
+    init_world,
+)
+from omega_jax.loop.tracking import (
+    Movers,
+    Tracks,
+    mover_sweep,
+    no_tracks,
+    planner_movers,
+    seen_movers,
+    tracked_movers,
+    update_tracks,
+)
 
 __all__ = [
-    "closed_loop", "perception", "sim_dataset", "BATCH_PLANNERS", "COLLISION", "ClosedLoop", "ExportArgs",
-    "FRAME_STRIDE", "GRID", "GROUND_CLASSES", "LIDAR", "LoopConfig", "MAP", "MOVER_CLASSES", "Movers", "NUMERICAL",
-    "OUTCOMES", "PLANNER", "PLANNERS", "POINT_IDS", "PRETRAINED", "Perception", "PlanProblem", "RUNNING", "SUCCESS",
-    "TIMEOUT", "Trace", "Tracks", "VOXEL", "VOXEL_IDS", "WorldState", "airborne_height", "checkpoint_perception",
-    "escape_start", "evade_point", "export", "hold_point", "hold_spline", "init_world", "load_perception",
-    "local_target", "main", "mover_sweep", "network_inputs", "no_tracks", "obstacle_classes", "planner_grid",
-    "planner_inputs", "planner_movers", "planning_latency", "predict_obstacles", "random_perception", "seen_movers",
-    "spline_clear", "spline_from_guide", "spline_from_plan", "target_velocity", "to_local_map", "tracked_movers",
-    "trajectory_unsafe", "trial_metrics", "update_tracks",
+    "closed_loop", "config", "perception", "policy", "replan", "sim_dataset", "state", "tracking",
+    "BATCH_PLANNERS", "COLLISION", "ClosedLoop", "BatchingConfig", "ExportArgs", "FRAME_STRIDE", "FusionConfig", "GRID",
+    "GROUND_CLASSES", "LIDAR", "LoopConfig", "MAP", "MOVER_CLASSES", "Motion", "MoverConfig", "Movers", "NUMERICAL",
+    "OUTCOMES", "PLANNER", "PLANNERS", "POINT_IDS", "PRETRAINED", "Perception", "PlanProblem", "RUNNING",
+    "STATUS_COUNT", "SUCCESS", "SafetyConfig", "SensingConfig", "Stats", "TIMEOUT", "TargetConfig", "Trace", "Tracks",
+    "VOXEL", "VOXEL_IDS", "WorldState", "airborne_height", "checkpoint_perception", "escape_start", "evade_point",
+    "export", "hold_point", "hold_spline", "inflated_grid", "init_world", "load_perception", "local_target", "main",
+    "mover_sweep", "network_inputs", "no_tracks", "obstacle_classes", "planner_grid", "planner_inputs",
+    "planner_movers", "planning_latency", "predict_obstacles", "random_perception", "replan_pooled", "replan_world",
+    "replan_worlds", "seen_movers", "spline_clear", "spline_from_guide", "spline_from_plan", "target_velocity",
+    "to_local_map", "tracked_movers", "trajectory_unsafe", "trial_metrics", "update_tracks",
 ]

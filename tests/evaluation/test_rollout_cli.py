@@ -2,12 +2,13 @@
 test_closed_loop compiles, so the persistent cache serves it), and its option errors."""
 
 import json
+import re
 
 import pytest
 
 import rollout
 from omega_jax.evaluation import video
-from omega_jax.loop import closed_loop
+from omega_jax.loop import LoopConfig
 
 try:
     video.check_renderer()
@@ -15,7 +16,7 @@ try:
 except RuntimeError:
     RENDERS = False
 
-TINY = ["--worlds", "toy", "--trials", "2", "--methods", "agr", "--perception", "none", "--time-limit", "8",
+TINY = ["--worlds", "toy", "--trials", "2", "--methods", "agr", "--perception", "none", "--loop.time-limit", "8",
         "--latency-problems", "0", "--no-progress"]
 
 
@@ -36,9 +37,9 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     if RENDERS:  # one frame per tick of trial 1, up to the tick it ended in
         from PIL import Image
 
-        ended = trials[1]["moving_time"] if trials[1]["success"] else float(TINY[TINY.index("--time-limit") + 1])
+        ended = trials[1]["moving_time"] if trials[1]["success"] else float(TINY[TINY.index("--loop.time-limit") + 1])
         with Image.open(tmp_path / "video_AGR_Planner__no_perception__toy_1.gif") as gif:
-            assert gif.size == (64, 48) and gif.n_frames == round(ended / closed_loop.LoopConfig().tick_dt)
+            assert gif.size == (64, 48) and gif.n_frames == round(ended / LoopConfig().tick_dt)
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -50,18 +51,23 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     (["--perception", "none", "--checkpoint", "."], "drop one of them"),
     (["--methods", "agr", "omega", "agr"], "--methods: \\['agr'\\] given more than once"),
     (["--worlds", "static", "static"], "--worlds: \\['static'\\] given more than once"),
-    (["--time-limit", "0"], "--time-limit must be > 0"),
-    (["--topo-segments", "-1"], "--topo-segments"),
-    (["--obstacle-threshold", "1.5"], "--obstacle-threshold"),
-    (["--evade-height", "-0.3"], "--evade-height"),
-    (["--plan-pool", "-1"], "--plan-pool"),
+    (["--loop.time-limit", "0"], "LoopConfig.time_limit must be > 0"),
+    (["--loop.fusion.obstacle-threshold", "1.5"], "FusionConfig.obstacle_threshold"),
+    (["--loop.safety.evade-height", "-0.3"], "SafetyConfig.evade_height"),
+    (["--loop.batching.plan-pool", "-1"], "BatchingConfig.plan_pool"),
+    (["--loop.planner-kind", "esdf"], "--loop.planner-kind: the protocol sets the planner by method"),
+    (["--loop.sim.world.n-walls", "7"], "--loop.sim.world"),
     (["--devices", "0"], "--devices"),
     (["--videos", "2"], "--videos: trial indices \\[2\\]"),
     (["--videos", "0", "--video-size", "8", "8"], "16 pixels"),
 ])
-def test_cli_rejects_bad_options(argv, message):
-    with pytest.raises(SystemExit, match=message):
+def test_cli_rejects_bad_options(argv, message, capsys):
+    """Before anything runs: the protocol's checks exit with their message, a config's own checks through tyro
+    (status 2, the message on stderr)."""
+    with pytest.raises(SystemExit) as exc:
         rollout.main(argv + ["--no-progress"])
+    text = capsys.readouterr().err if exc.value.code == 2 else str(exc.value)
+    assert re.search(message, " ".join(text.split())), text
 
 
 def test_wilson_interval():

@@ -1,12 +1,16 @@
 """Every completion network as the closed loop's perception: a scan in, obstacle voxels of the network's grid out."""
 
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from omega_jax.loop import config as loop_config
 from omega_jax.loop import perception
-from omega_jax.sim import worlds
+from omega_jax.mapping import local_map
+from omega_jax.sim import robot, worlds
 from omega_jax.ssc import kitti, registry
 
 
@@ -82,3 +86,38 @@ def test_the_shipped_network_is_loaded_by_default_and_sees_a_wall():
     assert wall_voxels.sum() > 100 and floor_voxels.sum() > 100
     assert obstacle[wall_voxels].mean() > 0.9
     assert obstacle[floor_voxels].mean() < 0.1 and obstacle[air_before].mean() < 0.05
+
+
+def test_perception_grid_round_trip():
+    """A point cloud voxelised into the network grid and that grid looked up at the local map's voxel centres
+    marks the map voxels holding the points (robot turned 90 degrees: the frames are applied both ways)."""
+    net_cfg = types.SimpleNamespace(**perception.GRID)  # the grid fields of a network config; no network is built
+    pos, yaw, wheel = jnp.array([1.0, 2.0, 0.1]), jnp.asarray(np.pi / 2), 0.1
+    pts = jnp.array([[1.05, 4.05, 0.55], [0.55, 3.05, 1.32], [1.0, 0.0, 0.5]])  # the last is behind the robot
+    points, mask, occ = perception.network_inputs(net_cfg, pts, jnp.ones(3, bool), jnp.array([2, 3, 2]), pos, yaw, wheel)
+    np.testing.assert_array_equal(np.asarray(mask), [True, True, False])
+    assert int(occ.sum()) == 2 and np.all(np.asarray(points[2]) == 0)
+    mcfg = loop_config.MAP
+    m = local_map.empty_map(mcfg, pos.at[2].set(0.0))
+    marked, covered = perception.to_local_map(net_cfg, mcfg, m, occ.astype(bool), pos, yaw, wheel)
+    flat, inside = local_map.voxel_index(mcfg, m, pts[:2])
+    assert bool(jnp.all(inside)) and bool(jnp.all(marked.ravel()[flat]))
+    assert 2 * 8 <= int(marked.sum()) <= 2 * 27  # one 0.2 m voxel covers 8 map voxels (more when straddling)
+    # The footprint: map voxels whose centres, in the virtual LiDAR frame (numpy: turned back by -yaw about the
+    # sensor), fall in the network's box; here the half of the map ahead of the robot (+y), floor to top.
+    c = np.asarray(local_map.voxel_centres(mcfg, m)).reshape(-1, 3)
+    sensor = np.array([*(np.asarray(pos[:2]) + np.array([[0.0, -1.0], [1.0, 0.0]]) @ robot.LIDAR_OFFSET[:2]),
+                       wheel + robot.LIDAR_OFFSET[2]])
+    d = c - sensor
+    local = np.stack([d[:, 1], -d[:, 0], d[:, 2]], axis=1)  # rotation by -90 degrees
+    lo = np.asarray(net_cfg.origin)
+    hi = lo + np.asarray(net_cfg.grid_shape) * net_cfg.voxel_size
+    box = np.all((local >= lo) & (local < hi), axis=1)
+    clear = np.min(np.abs(np.concatenate([local - lo, local - hi], axis=1)), axis=1) > 1e-4  # centres on a face
+    np.testing.assert_array_equal(np.asarray(covered).ravel()[clear], box[clear])  # round either way in float32
+    assert clear.mean() > 0.95
+    assert 0.4 < box.mean() < 0.6 and not np.asarray(marked).ravel()[~box].any()
+    obstacle = perception.obstacle_classes(20)
+    assert not obstacle[0] and not obstacle[9] and obstacle[13] and obstacle[14] and obstacle[5]
+    static = perception.obstacle_classes(20, movers=False)  # SemanticKITTI's 1-8: vehicles and people
+    np.testing.assert_array_equal(static, obstacle & (np.arange(20) > 8))

@@ -21,6 +21,7 @@ import numpy as np
 import optax
 
 from omega_jax.loop import closed_loop
+from omega_jax.loop import config as loop_config
 from omega_jax.runtime import parallel
 from omega_jax.sim import simulator
 from omega_jax.ssc import data, train_step, trainer
@@ -62,7 +63,7 @@ def train(model: str, dataset: Path, out: Path) -> None:
 
 
 def rollout(out: Path) -> None:
-    cfg = closed_loop.LoopConfig(time_limit=2.0)
+    cfg = loop_config.LoopConfig(time_limit=2.0)
     results, loops = {}, {}
     for name, mesh, order in (("one", None, 1), ("all", parallel.make_mesh(), 1), ("all_reversed", parallel.make_mesh(), -1)):
         loop = loops.setdefault(name.split("_")[0], closed_loop.ClosedLoop(cfg, mesh=mesh))
