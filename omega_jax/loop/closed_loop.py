@@ -103,16 +103,31 @@ def _perceive(cfg: LoopConfig, net: perception.Perception, net_state, ws: WorldS
 
 
 def _physics(cfg: LoopConfig, s: simulator.Sim, ws: WorldState) -> WorldState:
-    """``sensing.sensor_steps`` steps of control and physics of one world; accumulates its time in the air."""
+    """``sensing.sensor_steps`` steps of control and physics of one world; accumulates its time in the air. A
+    pending planner answer is tracked from the physics step at its t0 on, and then becomes the trajectory."""
     airborne_z = airborne_height(cfg)
+
+    def reference(t):
+        ref = control.reference_at(ws.spline, t - ws.plan_t0)
+        if ws.pending is None:
+            return ref
+        due = t >= ws.pending.t0  # the pending answer is in effect from its t0 on
+        new = control.reference_at(ws.pending.spline, jnp.where(due, t - ws.pending.t0, 0.0))
+        return jax.tree.map(lambda a, b: jnp.where(due, a, b), new, ref)
 
     def body(carry, _):
         state, air = carry
-        state = simulator.step(s, state, control.reference_at(ws.spline, state.t - ws.plan_t0))
+        state = simulator.step(s, state, reference(state.t))
         return (state, air + jnp.where(state.data.qpos[2] > airborne_z, cfg.sim.dt, 0.0)), None
 
     (state, air), _ = jax.lax.scan(body, (ws.sim, ws.stats.air_time), None, length=cfg.sensing.sensor_steps)
-    return ws.replace(sim=state, stats=ws.stats.replace(air_time=air))
+    ws = ws.replace(sim=state, stats=ws.stats.replace(air_time=air))
+    if ws.pending is None:
+        return ws
+    due = ws.pending.t0 <= state.t  # took effect during the tick: it becomes the trajectory tracked
+    return ws.replace(spline=jax.tree.map(lambda a, b: jnp.where(due, a, b), ws.pending.spline, ws.spline),
+                      plan_t0=jnp.where(due, ws.pending.t0, ws.plan_t0),
+                      pending=ws.pending.replace(t0=jnp.where(due, jnp.inf, ws.pending.t0)))
 
 
 def _score(cfg: LoopConfig, before: WorldState, ws: WorldState, last: jax.Array) -> WorldState:

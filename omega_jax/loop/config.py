@@ -15,8 +15,8 @@ from omega_jax.mapping import local_map, tracker
 from omega_jax.planning import bspline_optimizer, kinodynamic_astar, planner, planner_esdf
 from omega_jax.sim import robot, simulator, worlds
 
-__all__ = ["MOVER_SOURCES", "PLANNERS", "BATCH_PLANNERS", "LIDAR", "MAP", "PLANNER", "SensingConfig", "FusionConfig", "TargetConfig",
-           "SafetyConfig", "MoverConfig", "BatchingConfig", "LoopConfig"]
+__all__ = ["MOVER_SOURCES", "PLANNERS", "BATCH_PLANNERS", "LIDAR", "MAP", "PLANNER", "SensingConfig", "FusionConfig",
+           "TargetConfig", "SafetyConfig", "MoverConfig", "LatencyConfig", "BatchingConfig", "LoopConfig"]
 
 MOVER_SOURCES = ("oracle", "tracker")
 PLANNERS = {"agr": planner.plan, "esdf": planner_esdf.plan_esdf}
@@ -131,6 +131,16 @@ class MoverConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class LatencyConfig:
+    """Compute latencies in simulated time: while the planner computes, the world and the robot move on."""
+
+    planner: float = 0.0  # s from a planner call to its answer taking effect (0: at once; the world waits)
+
+    def __post_init__(self):
+        _check(self, non_negative=("planner",))
+
+
+@dataclasses.dataclass(frozen=True)
 class BatchingConfig:
     """How a batch of worlds runs the planner, and the jitted chunk's length. Results do not depend on it beyond
     XLA's rounding of the different programs."""
@@ -156,6 +166,7 @@ class LoopConfig:
     targets: TargetConfig = TargetConfig()
     safety: SafetyConfig = SafetyConfig()
     movers: MoverConfig = MoverConfig()
+    latency: LatencyConfig = LatencyConfig()
     batching: BatchingConfig = BatchingConfig()
     replan_every: int = 5  # ticks between periodic replans (0.5 s at the default tick)
     goal_radius: float = 0.5  # m; success is the robot within this of the goal

@@ -58,10 +58,15 @@ class Motion:
 
 
 def _start_state(cfg: LoopConfig, ws: WorldState, motion: Motion):
-    """Planner start (pos, vel, acc) from the measured state and the reference acceleration; on the ground z is
-    the driving height and vertical velocity zero. Also whether the robot is on the ground."""
+    """Planner start (pos, vel, acc) from the measured state and the reference acceleration, or, with planner
+    latency L, the current trajectory's reference L s ahead, where the robot will be when the answer takes effect
+    (EGO-Planner's start on its trajectory ahead); on the ground z is the driving height and vertical velocity
+    zero. Also whether the robot is on the ground."""
     pos, vel = motion.qpos[:3], motion.qvel[:3]
     ref = control.reference_at(ws.spline, motion.t - ws.plan_t0)
+    if cfg.latency.planner > 0:
+        ref = control.reference_at(ws.spline, motion.t - ws.plan_t0 + cfg.latency.planner)
+        pos, vel = ref.pos, ref.vel
     wheel = cfg.sim.robot.wheel_radius
     ground = pos[2] < wheel + cfg.planner.ground_judge
     pos = jnp.where(ground, pos.at[2].set(wheel), pos)
@@ -90,6 +95,8 @@ def _replan_request(cfg: LoopConfig, ws: WorldState, motion: Motion, periodic: j
     om = policy.inflated_grid(cfg, occ, origin)
     unsafe = policy.trajectory_unsafe(cfg, om, ws.spline, motion.t - ws.plan_t0, predicted)
     need = (periodic | unsafe) & (ws.outcome == RUNNING)
+    if ws.pending is not None:  # one planner call at a time: none while an answer is pending
+        need &= ~ws.pending.active
     pos, vel, acc, ground = _start_state(cfg, ws, motion)
     start = policy.escape_start(cfg, om, pos, motion.goal)
     escaped = jnp.any(start != pos)
@@ -130,6 +137,14 @@ def _replan_apply(cfg: LoopConfig, ws: WorldState, t: jax.Array, req: _Request, 
         unsafe=st.unsafe + i32(unsafe & (ws.outcome == RUNNING)),
         stops=st.stops + i32(stop),
     )
+    if ws.pending is not None:  # the answer takes effect after the planner's latency
+        answer = jax.tree.map(lambda a, b: jnp.where(ok, a, b), planned, policy.hold_spline(cfg, hold, hold_ground))
+        pending = ws.pending.replace(
+            spline=jax.tree.map(lambda a, b: jnp.where(ok | stop, a, b), answer, ws.pending.spline),
+            t0=jnp.where(ok | stop, t + cfg.latency.planner, ws.pending.t0))
+        return ws.replace(failure_streak=jnp.where(ok, 0, ws.failure_streak + i32(need)), stats=stats,
+                          problem=jax.tree.map(lambda a, b: jnp.where(need, a, b), problem, ws.problem),
+                          pending=pending)
     return ws.replace(
         spline=spline,
         plan_t0=jnp.where(ok | stop, t, ws.plan_t0),

@@ -18,7 +18,7 @@ from omega_jax.planning import planner
 from omega_jax.sim import control, simulator, worlds
 
 __all__ = ["OUTCOMES", "RUNNING", "SUCCESS", "COLLISION", "TIMEOUT", "NUMERICAL", "STATUS_COUNT", "PlanProblem",
-           "Stats", "WorldState", "Trace", "init_world"]
+           "Pending", "Stats", "WorldState", "Trace", "init_world"]
 
 OUTCOMES = ("running", "success", "collision", "timeout", "numerical")
 RUNNING, SUCCESS, COLLISION, TIMEOUT, NUMERICAL = range(len(OUTCOMES))
@@ -78,6 +78,20 @@ class Stats:
 
 
 @flax.struct.dataclass
+class Pending:
+    """A planner answer not yet in effect (``LatencyConfig.planner`` > 0): the trajectory it gives and the time t0
+    () s from which the controller tracks it (inf: none pending; the spline's time origin is t0)."""
+
+    spline: control.Spline
+    t0: jax.Array
+
+    @property
+    def active(self) -> jax.Array:
+        """() bool: an answer is pending."""
+        return jnp.isfinite(self.t0)
+
+
+@flax.struct.dataclass
 class WorldState:
     """One world of the loop.
 
@@ -85,7 +99,8 @@ class WorldState:
     started at plan_t0 () s; outcome: an :data:`OUTCOMES` code () int32 and t_end () s when it was decided (the moving
     time of a success); failure_streak () int32: failed plans since the last success (the next local target skips
     that many candidates); stats: :class:`Stats`; problem: the last planner call's inputs; tracks: the mover
-    tracker's memory (``loop.tracking.Tracks`` of the oracle, or ``mapping.tracker.TrackState``).
+    tracker's memory (``loop.tracking.Tracks`` of the oracle, or ``mapping.tracker.TrackState``); pending: the
+    planner's answer not yet in effect (:class:`Pending`; None without planner latency).
     """
 
     sim: simulator.SimState
@@ -98,6 +113,7 @@ class WorldState:
     stats: Stats
     problem: PlanProblem
     tracks: Tracks | tracker.TrackState
+    pending: Pending | None = None
 
 
 @flax.struct.dataclass
@@ -117,6 +133,12 @@ def _no_tracks(cfg: LoopConfig) -> Tracks | tracker.TrackState:
     return no_tracks(cfg.sim.world.n_movers)
 
 
+def _no_pending(cfg: LoopConfig, start: jax.Array) -> Pending | None:
+    if cfg.latency.planner == 0:
+        return None
+    return Pending(hold_spline(cfg, start, jnp.asarray(True)), jnp.asarray(jnp.inf, jnp.float32))
+
+
 def init_world(cfg: LoopConfig, s: simulator.Sim, layout: worlds.Layout) -> WorldState:
     """A world at rest at its start with an empty map and a hold trajectory (the first tick plans)."""
     state = simulator.reset(s, layout)
@@ -129,4 +151,4 @@ def init_world(cfg: LoopConfig, s: simulator.Sim, layout: worlds.Layout) -> Worl
     i = jnp.asarray(0, jnp.int32)
     return WorldState(sim=state, map=m, spline=hold_spline(cfg, start, jnp.asarray(True)), plan_t0=zero, outcome=i,
                       t_end=zero, failure_streak=i, stats=Stats.zeros(), problem=problem,
-                      tracks=_no_tracks(cfg))
+                      tracks=_no_tracks(cfg), pending=_no_pending(cfg, start))

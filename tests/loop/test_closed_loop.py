@@ -12,7 +12,7 @@ import pytest
 from agreement import LOOP_HORIZON_TICKS
 from omega_jax.loop import closed_loop, config, perception, state
 from omega_jax.mapping import tracker
-from omega_jax.sim import simulator, worlds
+from omega_jax.sim import control, simulator, worlds
 
 CFG = config.LoopConfig(time_limit=8.0)
 REACH, CRASH = 0, 1
@@ -171,3 +171,47 @@ def test_tracker_from_returns_follows_the_movers():
     assert gaps.size >= 2, gaps
     assert np.mean(gaps <= 0.35) >= 0.8, gaps
     assert vel_errors and np.median(vel_errors) <= 0.3, vel_errors
+
+
+def test_a_pending_plan_takes_effect_at_its_time():
+    """Planner latency: an answer pending from t0 is tracked from the physics step at t0 on (kinematic mode puts
+    the robot on the reference, so its position after the tick is the new spline's at the tick's end less t0)
+    and then becomes the trajectory; one pending after the tick leaves the robot on the old trajectory."""
+    cfg = config.LoopConfig(sim=simulator.SimConfig(world=worlds.world_config("toy"), mode="kinematic"),
+                            latency=config.LatencyConfig(planner=0.05))
+    s = simulator.make_sim(cfg.sim)
+    layout = jax.tree.map(lambda a: a[0], simulator.sample_layouts(s, jax.random.key(0), 1))
+    ws = state.init_world(cfg, s, layout)
+    start, goal = np.asarray(layout.start), np.asarray(layout.goal)
+    ahead = (goal - start) * np.array([1.0, 1.0, 0.0])
+    ahead /= np.linalg.norm(ahead)
+    k = cfg.planner.num_ctrl - 4
+    moving = control.spline_through(start + np.outer(np.arange(k) * 0.05, ahead), 0.025, np.ones(k + 1, bool))
+    physics = jax.jit(lambda w: closed_loop._physics(cfg, s, w))
+    tick = cfg.tick_dt
+    for t0, switched in ((0.05, True), (0.5, False)):
+        w = ws.replace(pending=state.Pending(moving, jnp.asarray(t0, jnp.float32)))
+        after = physics(w)
+        pos = np.asarray(after.sim.data.qpos[:3])
+        if switched:
+            want = np.asarray(control.reference_at(moving, jnp.asarray(tick - t0)).pos)
+            step = float(np.linalg.norm(np.asarray(control.reference_at(moving, jnp.asarray(tick - t0)).vel))) * 0.005
+            assert np.linalg.norm(pos[:2] - want[:2]) <= step + 1e-4, (pos, want)
+            assert np.linalg.norm(pos[:2] - start[:2]) > 0.01  # it moved
+            assert float(after.plan_t0) == pytest.approx(t0) and not bool(after.pending.active)
+            np.testing.assert_array_equal(np.asarray(after.spline.ctrl), np.asarray(moving.ctrl))
+        else:
+            np.testing.assert_allclose(pos[:2], start[:2], atol=1e-4)
+            assert bool(after.pending.active) and float(after.plan_t0) == 0.0
+
+
+def test_with_planner_latency_the_robot_still_reaches_the_goal():
+    """The whole loop with a 50 ms planner latency (plans start from the trajectory 50 ms ahead and take effect
+    then; no second call while one is pending) reaches the toy world's goal without collision."""
+    cfg = dataclasses.replace(CFG, latency=config.LatencyConfig(planner=0.05))
+    lp = closed_loop.ClosedLoop(cfg)
+    layouts = simulator.sample_layouts(lp.sim, jax.random.key(0), 1)
+    ws, trace = lp.run(layouts)
+    m = closed_loop.trial_metrics(ws)
+    assert m["outcome"][0] == state.SUCCESS, m["outcome"]
+    assert m["replans"][0] >= 2 and m["nan_plans"][0] == 0
