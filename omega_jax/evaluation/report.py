@@ -1,9 +1,13 @@
 """Results of closed-loop rollouts: per-trial records, the summary table (95% Wilson intervals on success rates),
-Markdown / CSV / JSON writers and the matplotlib figures (PNG).
+the paired comparisons of methods (:mod:`omega_jax.evaluation.paired`), Markdown / CSV / JSON writers and the
+matplotlib figures (PNG).
 
 A trial is a flat dict (:func:`trial_records`): method, world, seed, outcome and the per-trial metrics of
-:func:`omega_jax.loop.closed_loop.trial_metrics`. Means of moving time and energy are over successful trials (a
-failed trial's time and energy measure how it failed, not the route), the other means over all trials.
+:func:`omega_jax.loop.closed_loop.trial_metrics`. A summary row gives both success definitions of
+:func:`paired.succeeded`: ``success`` (goal reached without collision) and ``collision_free`` (no collision and no
+numerical failure: timeouts count as collision-free; the paper's success rate). Means of moving time and energy
+are over successful trials (a failed trial's time and energy measure how it failed, not the route), the other
+means over all trials.
 """
 
 from __future__ import annotations
@@ -16,15 +20,17 @@ from pathlib import Path
 
 import numpy as np
 
-from omega_jax.evaluation import video
+from omega_jax.evaluation import paired, video
+from omega_jax.evaluation.paired import wilson_interval
 from omega_jax.loop import state
 from omega_jax.sim import worlds
 
-__all__ = ["COLUMNS", "PLAN_STATUSES", "wilson_interval", "trial_records", "summarize", "markdown_table",
-           "provenance_line", "write_results", "plot_summary", "plot_moving_time", "draw_layout", "draw_trajectory",
+__all__ = ["COLUMNS", "PLAN_STATUSES", "LEGEND", "PAIRED_LEGEND", "wilson_interval", "trial_records", "summarize",
+           "markdown_table", "provenance_line", "write_results", "plot_summary", "plot_moving_time", "draw_layout", "draw_trajectory",
            "plot_trajectories", "plot_local_map"]
 
-COLUMNS = ("method", "world", "trials", "successes", "success_rate", "ci_low", "ci_high", "collisions", "timeouts",
+COLUMNS = ("method", "world", "trials", "successes", "success_rate", "ci_low", "ci_high", "collision_free",
+           "collision_free_rate", "collision_free_ci_low", "collision_free_ci_high", "collisions", "timeouts",
            "numerical", "moving_time_s", "moving_time_std_s", "path_length_m", "energy_J", "air_time_s", "replans",
            "planning_ms")
 PLAN_STATUSES = ("ok", "start_in_obstacle", "goal_in_obstacle", "no_path", "not_converged", "off_map")  # planner codes
@@ -32,20 +38,9 @@ _INT_METRICS = ("replans", "plan_failures", "guide_plans", "escapes", "nan_plans
                 "nan_perceptions")
 
 
-def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
-    """95% (by default) Wilson score interval of a binomial proportion; (nan, nan) for no trials."""
-    if trials <= 0:
-        return math.nan, math.nan
-    p = successes / trials
-    denom = 1 + z * z / trials
-    centre = (p + z * z / (2 * trials)) / denom
-    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
 def trial_records(method: str, world: str, seeds: Sequence[int], metrics: dict[str, np.ndarray],
                   planning_ms: float) -> list[dict]:
-    """One dict per world of a batch: ``metrics`` from ``closed_loop.trial_metrics``."""
+    """One dict per world of a batch: ``metrics`` from ``loop.closed_loop.trial_metrics``."""
     records = []
     for i, seed in enumerate(seeds):
         rec = {"method": method, "world": world, "seed": int(seed),
@@ -69,11 +64,15 @@ def _row(method: str, world: str, trials: list[dict]) -> dict:
     n = len(trials)
     wins = [t for t in trials if t["success"]]
     lo, hi = wilson_interval(len(wins), n)
+    safe = sum(paired.succeeded(t, "collision_free") for t in trials)
+    safe_lo, safe_hi = wilson_interval(safe, n)
     times = [t["moving_time"] for t in wins]
     count = lambda outcome: sum(t["outcome"] == outcome for t in trials)  # noqa: E731
     return {
         "method": method, "world": world, "trials": n, "successes": len(wins),
-        "success_rate": len(wins) / n if n else math.nan, "ci_low": lo, "ci_high": hi,
+        "success_rate": len(wins) / n if n else math.nan, "ci_low": lo, "ci_high": hi, "collision_free": safe,
+        "collision_free_rate": safe / n if n else math.nan, "collision_free_ci_low": safe_lo,
+        "collision_free_ci_high": safe_hi,
         "collisions": count("collision"), "timeouts": count("timeout"), "numerical": count("numerical"),
         "moving_time_s": _mean(times), "moving_time_std_s": float(np.std(times)) if times else math.nan,
         "path_length_m": _mean(t["path_length"] for t in trials), "energy_J": _mean(t["energy"] for t in wins),
@@ -83,8 +82,11 @@ def _row(method: str, world: str, trials: list[dict]) -> dict:
 
 
 def summarize(trials: list[dict]) -> list[dict]:
-    """Table rows per method and world (in order of appearance), plus an ``all`` row per method when it ran
-    more than one world kind."""
+    """Table rows (:data:`COLUMNS`) per method and world (in order of appearance), plus an ``all`` row per method
+    when it ran more than one world kind. ``successes`` / ``success_rate`` / ``ci_low`` / ``ci_high``: goal reached
+    without collision; ``collision_free`` / ``collision_free_rate`` / ``collision_free_ci_low`` /
+    ``collision_free_ci_high``: no collision and no numerical failure, so a timeout counts as collision-free (the
+    paper's success rate); both with 95% Wilson intervals."""
     rows = []
     for method in dict.fromkeys(t["method"] for t in trials):
         mine = [t for t in trials if t["method"] == method]
@@ -103,17 +105,20 @@ def _fmt(row: dict, key: str) -> str:
         return "-"
     if key == "success_rate":
         return f"{100 * v:.0f}% [{100 * row['ci_low']:.0f}, {100 * row['ci_high']:.0f}]"
+    if key == "collision_free_rate":
+        return f"{100 * v:.0f}% [{100 * row['collision_free_ci_low']:.0f}, {100 * row['collision_free_ci_high']:.0f}]"
     return f"{v:.2f}" if isinstance(v, float) else str(v)
 
 
-_SHOWN = ("method", "world", "trials", "success_rate", "collisions", "timeouts", "numerical", "moving_time_s",
-          "path_length_m", "energy_J", "air_time_s", "replans", "planning_ms")
-_HEADERS = ("method", "world", "trials", "success (95% CI)", "collision", "timeout", "numerical", "moving time (s)",
+_SHOWN = ("method", "world", "trials", "success_rate", "collision_free_rate", "collisions", "timeouts", "numerical",
+          "moving_time_s", "path_length_m", "energy_J", "air_time_s", "replans", "planning_ms")
+_HEADERS = ("method", "world", "trials", "success: goal, no collision (95% CI)",
+            "collision-free: timeouts count (95% CI)", "collision", "timeout", "numerical", "moving time (s)",
             "path (m)", "energy (J)", "air time (s)", "replans", "plan (ms)")
 
 
 def markdown_table(rows: list[dict]) -> str:
-    """The table as GitHub Markdown (success rate with its Wilson interval; moving time and energy over
+    """The table as GitHub Markdown (both success rates with their Wilson intervals; moving time and energy over
     successful trials)."""
     lines = ["| " + " | ".join(_HEADERS) + " |", "|" + " --- |" * len(_HEADERS)]
     lines += ["| " + " | ".join(_fmt(r, k) for k in _SHOWN) + " |" for r in rows]
@@ -133,18 +138,35 @@ def _clean(value):
     return None if isinstance(value, float) and not math.isfinite(value) else value
 
 
+LEGEND = ("success: goal reached without collision; collision-free: no collision and no numerical failure "
+          "(a timeout counts as collision-free: the paper's success rate). Moving time and energy: means over "
+          "successful trials.")
+PAIRED_LEGEND = ("Paired comparisons on the same layouts (matched by world and seed), A - B: counts of layouts "
+                 "where both / only A / only B / neither succeed, the difference of rates in percentage points with "
+                 "Newcombe's 95% interval for paired proportions, McNemar's exact two-sided p; moving time and "
+                 "energy: mean paired difference over the n layouts where both reached the goal, paired bootstrap "
+                 f"95% interval ({paired.BOOTSTRAP_RESAMPLES} resamples, seed {paired.BOOTSTRAP_SEED}).")
+
+
 def write_results(rows: list[dict], trials: list[dict], out: Path, meta: dict) -> dict[str, Path]:
-    """results.md, results.csv, results.json (rows + ``meta``: command, machine, timings) and trials.json."""
+    """results.md (the table, then the paired table of :func:`paired.paired_rows` when there are two methods or
+    more), results.csv (rows), results.json (``rows``, ``paired`` and ``meta``: command, machine, timings) and
+    trials.json. A ValueError (methods' seeds differ) comes after trials.json is written."""
     out.mkdir(parents=True, exist_ok=True)
     paths = {name: out / name for name in ("results.md", "results.csv", "results.json", "trials.json")}
-    paths["results.md"].write_text(markdown_table(rows) + "\n\n" + provenance_line(meta) + "\n")
+    paths["trials.json"].write_text(json.dumps(trials, indent=1))
+    pairs = paired.paired_rows(trials)
+    text = markdown_table(rows) + "\n\n" + LEGEND + "\n"
+    if pairs:
+        text += "\n" + paired.paired_markdown_table(pairs) + "\n\n" + PAIRED_LEGEND + "\n"
+    paths["results.md"].write_text(text + "\n" + provenance_line(meta) + "\n")
     with paths["results.csv"].open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
         writer.writeheader()
         writer.writerows(rows)
-    clean_rows = [{k: _clean(v) for k, v in r.items()} for r in rows]
-    paths["results.json"].write_text(json.dumps({"meta": meta, "rows": clean_rows}, indent=1))
-    paths["trials.json"].write_text(json.dumps(trials, indent=1))
+    tables = {key: [{k: _clean(v) for k, v in r.items()} for r in table] for key, table in (("rows", rows),
+                                                                                               ("paired", pairs))}
+    paths["results.json"].write_text(json.dumps({"meta": meta, **tables}, indent=1))
     return paths
 
 
