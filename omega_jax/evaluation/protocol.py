@@ -3,7 +3,8 @@
 ``default`` is a small run (2 layouts of the ``static`` and ``dynamic`` kinds, OMEGA and AGR-Planner without
 perception); ``paper`` is the paper's 200 trials (100 static + 100 dynamic, fixed seeds) with the four methods of
 its ablation: OMEGA (OccMamba + AGR-Planner), AGR-Planner without perception, the ESDF planner with OccMamba and
-without. :func:`run` writes (``ProtocolConfig.out``) results.md / .csv / .json, trials.json, trajectories.npz,
+without; and the oracle bound AGR-Planner + oracle completion (the true scene in the network's grid, fused by the
+same rule), labelled as such. :func:`run` writes (``ProtocolConfig.out``) results.md / .csv / .json, trials.json, trajectories.npz,
 the PNG figures and, with ``videos``, GIF videos of chosen trials. Planning time is the planner's own latency,
 measured after the rollouts by separate timed calls on the recorded planning problems, batched as in the loop.
 ``rollout.py`` is its command line.
@@ -30,11 +31,12 @@ from omega_jax.ssc import registry
 __all__ = ["METHODS", "PROTOCOLS", "KIND_SEED", "ProtocolConfig", "check_args", "method_label", "loop_config",
            "run_kind", "write_figures", "write_videos", "save_traces", "run"]
 
-METHODS = {  # name -> (planner, uses perception)
-    "omega": ("agr", True),
-    "agr": ("agr", False),
-    "esdf_occmamba": ("esdf", True),
-    "esdf": ("esdf", False),
+METHODS = {  # name -> (planner, completion: "network", "oracle" (the true scene in the network's grid) or None)
+    "omega": ("agr", "network"),
+    "agr": ("agr", None),
+    "esdf_occmamba": ("esdf", "network"),
+    "esdf": ("esdf", None),
+    "agr_oracle": ("agr", "oracle"),
 }
 PROTOCOLS = {  # name -> (worlds per kind, methods)
     "default": (2, ("omega", "agr")),
@@ -87,10 +89,10 @@ def check_args(args: ProtocolConfig) -> tuple[tuple[str, ...], str | None]:
     if args.checkpoint is not None and args.perception == "none":
         raise SystemExit(f"--checkpoint {args.checkpoint} with --perception none: drop one of them")
     if args.perception == "none":
-        needing = [m for m in names if METHODS[m][1]]
+        needing = [m for m in names if METHODS[m][1] == "network"]
         if args.methods and needing:
             raise SystemExit(f"--perception none: methods {needing} need a network")
-        names = tuple(m for m in names if not METHODS[m][1])
+        names = tuple(m for m in names if METHODS[m][1] != "network")
     if args.latency_problems < 0:
         raise SystemExit(f"--latency-problems must be >= 0, got {args.latency_problems}")
     if args.trials is not None and args.trials < 1:
@@ -100,6 +102,8 @@ def check_args(args: ProtocolConfig) -> tuple[tuple[str, ...], str | None]:
         raise SystemExit("--loop.sim.world.*: the protocol sets each world kind's config; choose kinds with --worlds")
     if args.loop.planner_kind != default.planner_kind:
         raise SystemExit("--loop.planner-kind: the protocol sets the planner by method; choose them with --methods")
+    if args.loop.fusion.completion != default.fusion.completion:
+        raise SystemExit("--loop.fusion.completion: the protocol sets it by method (agr_oracle); use --methods")
     try:
         parallel.make_mesh(args.devices)
     except ValueError as err:
@@ -114,7 +118,7 @@ def check_args(args: ProtocolConfig) -> tuple[tuple[str, ...], str | None]:
             video.check_renderer()
         except (ValueError, RuntimeError) as err:
             raise SystemExit(f"--videos: {err}") from err
-    uses_net = any(METHODS[m][1] for m in names)
+    uses_net = any(METHODS[m][1] == "network" for m in names)
     return tuple(names), (args.perception if uses_net else None)
 
 
@@ -122,13 +126,17 @@ def method_label(method: str, net: str | None) -> str:
     planner_name = {"agr": "AGR-Planner", "esdf": "ESDF"}[METHODS[method][0]]
     if method == "omega":
         return "OMEGA" if net == "occmamba" else f"OMEGA ({net})"
-    return f"{planner_name} + {net}" if METHODS[method][1] else f"{planner_name} (no perception)"
+    completion = METHODS[method][1]
+    if completion == "oracle":
+        return f"{planner_name} + oracle completion"
+    return f"{planner_name} + {net}" if completion else f"{planner_name} (no perception)"
 
 
-def loop_config(args: ProtocolConfig, kind: str, planner_kind: str) -> LoopConfig:
-    """``args.loop`` in world kind ``kind`` with planner ``planner_kind``."""
+def loop_config(args: ProtocolConfig, kind: str, planner_kind: str, completion: str = "network") -> LoopConfig:
+    """``args.loop`` in world kind ``kind`` with planner ``planner_kind`` and completion kind ``completion``."""
     sim = dataclasses.replace(args.loop.sim, world=worlds.world_config(kind))
-    return dataclasses.replace(args.loop, sim=sim, planner_kind=planner_kind)
+    fusion = dataclasses.replace(args.loop.fusion, completion=completion)
+    return dataclasses.replace(args.loop, sim=sim, planner_kind=planner_kind, fusion=fusion)
 
 
 def _layouts(s: simulator.Sim, seeds: list[int]) -> worlds.Layout:
@@ -158,16 +166,18 @@ def run_kind(args: ProtocolConfig, kind: str, methods: tuple[str, ...], net, mes
     trials = args.trials or PROTOCOLS[args.protocol][0]
     seeds = [args.seed * 1_000_000 + KIND_SEED[kind] + i for i in range(trials)]
     records, traces, timing = [], {}, {"wall_s": 0.0, "world_sim_s": 0.0, "steady_wall_s": 0.0, "steady_world_sim_s": 0.0}
-    for planner_kind in dict.fromkeys(METHODS[m][0] for m in methods):
-        mine = [m for m in methods if METHODS[m][0] == planner_kind]
-        cfg = loop_config(args, kind, planner_kind)
-        loop = closed_loop.ClosedLoop(cfg, net if any(METHODS[m][1] for m in mine) else None,
+    # Methods that share a planner and a completion kind share one compiled loop.
+    groups = dict.fromkeys((METHODS[m][0], METHODS[m][1] == "oracle") for m in methods)
+    for planner_kind, oracle in groups:
+        mine = [m for m in methods if (METHODS[m][0], METHODS[m][1] == "oracle") == (planner_kind, oracle)]
+        cfg = loop_config(args, kind, planner_kind, "oracle" if oracle else "network")
+        loop = closed_loop.ClosedLoop(cfg, net if any(METHODS[m][1] == "network" for m in mine) else None,
                                       mesh if mesh.size > 1 else None)
         layouts = _layouts(loop.sim, seeds)
         for method in mine:
             label = method_label(method, net.name if net else None)
             update, chunks, bar = _progress(args, cfg.num_ticks * cfg.tick_dt, f"{label} / {kind}")
-            ws, trace = loop.run(layouts, use_perception=METHODS[method][1], progress=update)
+            ws, trace = loop.run(layouts, use_perception=METHODS[method][1] is not None, progress=update)
             if bar is not None:
                 bar.close()
             latency = float("nan")

@@ -12,7 +12,16 @@ from omega_jax.geometry.bspline import (
     num_valid,
     retime_bspline,
 )
-from omega_jax.geometry.primitives import KINDS, SOLIDS, Prims, Scene, bounding_radius, clearance, signed_distances
+from omega_jax.geometry.primitives import (
+    KINDS,
+    SOLIDS,
+    Prims,
+    Scene,
+    bounding_radius,
+    clearance,
+    signed_distances,
+    voxel_class,
+)
 from omega_jax.geometry.raycast import (
     DepthCamera,
     Lidar,
@@ -31,5 +40,5 @@ __all__ = [
     "bspline", "primitives", "raycast", "visibility", "voxels", "BASIS", "DepthCamera", "KINDS", "Lidar", "PointCloud", "Prims",
     "RayHits", "SOLIDS", "Scene", "boundary_control_points", "bounding_radius", "cast", "clearance", "cull",
     "cull_sectors", "depth_image", "derivative_control_points", "duration", "evaluate_bspline", "fit_bspline",
-    "num_valid", "observe", "retime_bspline", "scan", "signed_distances", "voxel_index",
+    "num_valid", "observe", "retime_bspline", "scan", "signed_distances", "voxel_index", "voxel_class",
 ]

@@ -11,7 +11,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-__all__ = ["KINDS", "SOLIDS", "Prims", "Scene", "bounding_radius", "signed_distances", "clearance"]
+__all__ = ["KINDS", "SOLIDS", "Prims", "Scene", "bounding_radius", "signed_distances", "clearance", "voxel_class"]
 
 KINDS = ("plane", "box", "capsule", "cylinder")
 SOLIDS = ("box", "capsule", "cylinder")
@@ -111,3 +111,12 @@ def clearance(scene: Scene, p: jax.Array, radius: float) -> tuple[jax.Array, jax
     d, c = jnp.concatenate(dists), jnp.concatenate(classes)
     i = jnp.argmin(d)
     return d[i] - radius, c[i]
+
+
+def voxel_class(scene: Scene, p: jax.Array, half: float, axes: jax.Array) -> jax.Array:
+    """() int32: the class of the nearest solid obstacle when the cube of centre p (3,) m, half size ``half`` m and
+    axes the columns of ``axes`` (3, 3) meets it, else 0: the voxel rule of generated labels. A cube meets a
+    surface of normal n at signed distance d from its centre iff d <= half |axes^T n|_1, exact for flat faces and
+    close for curved ones (n is the gradient of the distance)."""
+    (d, cls), grad = jax.value_and_grad(lambda q: clearance(scene, q, 0.0), has_aux=True)(p)
+    return jnp.where(d <= half * jnp.sum(jnp.abs(axes.T @ grad)), cls, 0).astype(jnp.int32)

@@ -77,18 +77,30 @@ def airborne_height(cfg: LoopConfig) -> float:
     return cfg.sim.robot.wheel_radius + cfg.planner.ground_judge
 
 
-def _perceive(cfg: LoopConfig, net: perception.Perception, net_state, ws: WorldState, cloud) -> WorldState:
-    """The network on every world's cloud (one batch), its obstacles fused into the maps of the worlds on the ground
-    (of all of them with ``fusion.perceive_airborne``)."""
+def _perceive(cfg: LoopConfig, s: simulator.Sim, net: perception.Perception | None, net_state, ws: WorldState,
+              cloud) -> WorldState:
+    """The network on every world's cloud (one batch), or the oracle's true scene in the same grid
+    (``fusion.completion`` "oracle"), its obstacles fused into the maps of the worlds on the ground (of all of them with
+    ``fusion.perceive_airborne``)."""
     wheel = cfg.sim.robot.wheel_radius
     pos = ws.sim.data.qpos[:, :3]
     yaw = jax.vmap(_yaw)(ws.sim.data)
-    inputs = jax.vmap(lambda p, h, c, x, y: perception.network_inputs(net.config, p, h, c, x, y, wheel))(
-        *cloud, pos, yaw)
-    # Tracked movers stay out of the map (see _sense), so the voxels the network gives a moving class do too.
-    obstacle, finite = perception.predict_obstacles(net, net_state, *inputs, threshold=cfg.fusion.obstacle_threshold,
-                                                    movers=not cfg.tracks_movers)
-    pred, covered = jax.vmap(lambda m, o, x, y: perception.to_local_map(net.config, cfg.map, m, o, x, y, wheel))(
+    if cfg.fusion.completion == "oracle":
+        grid = perception.ORACLE_GRID
+        # Tracked movers stay out of the map (see _sense); otherwise the oracle's grid shows them where they are.
+        mover = worlds.CLASS_NAMES.index("mover") if cfg.tracks_movers else None
+        obstacle = jax.vmap(lambda st, x, y: perception.oracle_obstacles(grid, simulator.scene(s, st), x, y, wheel,
+                                                                         mover))(ws.sim, pos, yaw)
+        finite = jnp.ones(pos.shape[0], bool)
+    else:
+        grid = net.config
+        inputs = jax.vmap(lambda p, h, c, x, y: perception.network_inputs(grid, p, h, c, x, y, wheel))(
+            *cloud, pos, yaw)
+        # Tracked movers stay out of the map (see _sense), so the voxels the network gives a moving class do too.
+        obstacle, finite = perception.predict_obstacles(net, net_state, *inputs,
+                                                        threshold=cfg.fusion.obstacle_threshold,
+                                                        movers=not cfg.tracks_movers)
+    pred, covered = jax.vmap(lambda m, o, x, y: perception.to_local_map(grid, cfg.map, m, o, x, y, wheel))(
         ws.map, obstacle, pos, yaw)
     centres = jax.vmap(functools.partial(local_map.voxel_centres, cfg.map))(ws.map)
     pred = pred & (jnp.linalg.norm(centres - pos[:, None, None, None], axis=-1) > cfg.fusion.self_clear)
@@ -149,9 +161,9 @@ def _tick(cfg: LoopConfig, s: simulator.Sim, net, net_state, use_net, ws: WorldS
     """One sensor tick of all worlds (leading axis W) at tick index k."""
     before = ws
     ws, cloud = jax.vmap(lambda w: _sense(cfg, s, w))(ws)
-    if net is not None:
+    if net is not None or cfg.fusion.completion == "oracle":
         run = use_net & (k % cfg.fusion.perception_every == 0)
-        ws = jax.lax.cond(run, lambda w: _perceive(cfg, net, net_state, w, cloud), lambda w: w, ws)
+        ws = jax.lax.cond(run, lambda w: _perceive(cfg, s, net, net_state, w, cloud), lambda w: w, ws)
     periodic = k % cfg.replan_every == 0
     movers = None
     if cfg.tracks_movers and cfg.movers.source == "tracker":
@@ -213,8 +225,8 @@ class ClosedLoop:
 
     def chunk(self, ws: WorldState, k0: int, use_perception: bool = False) -> tuple[WorldState, Trace]:
         """``batching.chunk_ticks`` ticks from tick ``k0`` (jitted; the same program with and without perception)."""
-        if use_perception and self.net is None:
-            raise ValueError("use_perception=True needs a ClosedLoop built with a network")
+        if use_perception and self.net is None and self.config.fusion.completion != "oracle":
+            raise ValueError("use_perception=True needs a ClosedLoop built with a network (or the oracle completion)")
         sim_arrays, net_state = self._shared
         return self._chunk(sim_arrays, ws, jnp.asarray(k0, jnp.int32), net_state, jnp.asarray(use_perception))
 

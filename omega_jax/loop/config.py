@@ -15,10 +15,12 @@ from omega_jax.mapping import local_map, tracker
 from omega_jax.planning import bspline_optimizer, kinodynamic_astar, planner, planner_esdf
 from omega_jax.sim import robot, simulator, worlds
 
-__all__ = ["MOVER_SOURCES", "PLANNERS", "BATCH_PLANNERS", "LIDAR", "MAP", "PLANNER", "SensingConfig", "FusionConfig",
-           "TargetConfig", "SafetyConfig", "MoverConfig", "LatencyConfig", "BatchingConfig", "LoopConfig"]
+__all__ = ["MOVER_SOURCES", "COMPLETIONS", "PLANNERS", "BATCH_PLANNERS", "LIDAR", "MAP", "PLANNER", "SensingConfig",
+           "FusionConfig", "TargetConfig", "SafetyConfig", "MoverConfig", "LatencyConfig", "BatchingConfig",
+           "LoopConfig"]
 
 MOVER_SOURCES = ("oracle", "tracker")
+COMPLETIONS = ("network", "oracle")
 PLANNERS = {"agr": planner.plan, "esdf": planner_esdf.plan_esdf}
 BATCH_PLANNERS = {"agr": planner.plan_batch, "esdf": planner_esdf.plan_esdf_batch}
 
@@ -64,8 +66,10 @@ class SensingConfig:
 
 @dataclasses.dataclass(frozen=True)
 class FusionConfig:
-    """How the completion network's predictions enter the local map (``mapping.local_map.mark_predicted``)."""
+    """How the completion network's predictions (or, as an oracle bound, the true scene in the network's grid)
+    enter the local map (``mapping.local_map.mark_predicted``)."""
 
+    completion: str = "network"  # "network": the completion network's; "oracle": the true scene in its grid
     perception_every: int = 5  # ticks between network runs
     self_clear: float = 0.9  # m; predicted voxels this close to the robot are dropped (it stands there)
     perceive_airborne: bool = False  # fuse scans taken in the air too (off: the map keeps the last ground run's)
@@ -73,6 +77,8 @@ class FusionConfig:
 
     def __post_init__(self):
         _check(self, non_negative=("self_clear",), at_least_one=("perception_every",))
+        if self.completion not in COMPLETIONS:
+            raise ValueError(f"FusionConfig.completion must be one of {COMPLETIONS}, got {self.completion!r}")
         if self.obstacle_threshold is not None and not 0.0 < self.obstacle_threshold <= 1.0:
             raise ValueError(f"FusionConfig.obstacle_threshold must be in (0, 1] or None, "
                              f"got {self.obstacle_threshold}")

@@ -24,13 +24,15 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from omega_jax.geometry import primitives
+from omega_jax.geometry.primitives import Scene
 from omega_jax.mapping import local_map
 from omega_jax.sim import robot, worlds
 from omega_jax.ssc import checkpoint, kitti, registry
 
-__all__ = ["GRID", "GROUND_CLASSES", "MOVER_CLASSES", "PRETRAINED", "Perception", "random_perception",
-           "checkpoint_perception", "load_perception", "obstacle_classes", "network_inputs", "to_local_map",
-           "predict_obstacles"]
+__all__ = ["GRID", "GROUND_CLASSES", "MOVER_CLASSES", "PRETRAINED", "GridConfig", "ORACLE_GRID", "Perception",
+           "random_perception", "checkpoint_perception", "load_perception", "obstacle_classes", "network_inputs",
+           "to_local_map", "predict_obstacles", "oracle_obstacles"]
 
 # Crop of the official grid used by the closed loop (and by the pretrained tiny model).
 GRID = {"grid_shape": (32, 32, 16), "origin": (0.0, -3.2, -0.4), "voxel_size": 0.2}
@@ -38,6 +40,19 @@ GROUND_CLASSES = ("road", "parking", "sidewalk", "other-ground", "terrain")
 # SemanticKITTI's classes of things that move (vehicles and people); the export labels the movers other-vehicle.
 MOVER_CLASSES = ("car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist", "motorcyclist")
 PRETRAINED = checkpoint.PRETRAINED_DIR / "occmamba_tiny_sim"
+
+
+@dataclasses.dataclass(frozen=True)
+class GridConfig:
+    """A completion grid in the virtual LiDAR frame: shape (X, Y, Z) voxels, origin (3,) m of its corner, voxel
+    size m (the fields of every network config that the loop reads)."""
+
+    grid_shape: tuple[int, int, int]
+    origin: tuple[float, float, float]
+    voxel_size: float
+
+
+ORACLE_GRID = GridConfig(**GRID)  # the oracle completion's grid: the loop network's
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -153,3 +168,16 @@ def predict_obstacles(perception: Perception, state, points: jax.Array, point_ma
     else:
         obstacle = jnp.sum(jnp.where(classes, jax.nn.softmax(logits, axis=-1), 0.0), axis=-1) >= threshold
     return obstacle & finite[:, None, None, None], finite
+
+
+def oracle_obstacles(grid: GridConfig, scene: Scene, pos: jax.Array, yaw: jax.Array, wheel_radius: float,
+                     exclude_class: int | None = None) -> jax.Array:
+    """(X, Y, Z) bool: the true obstacle voxels of ``grid`` placed at the robot (``pos`` (3,), ``yaw`` ()) as the
+    network's grid is, by the voxel rule of generated labels (``geometry.primitives.voxel_class``), voxels of
+    scene class ``exclude_class`` left out: what a perfect completion network would predict (an oracle)."""
+    origin, rot = _frame(pos, yaw, wheel_radius)
+    ijk = jnp.stack(jnp.meshgrid(*(jnp.arange(n) for n in grid.grid_shape), indexing="ij"), -1)
+    centres = origin + (jnp.asarray(grid.origin) + (ijk + 0.5) * grid.voxel_size) @ rot.T
+    cls = jax.vmap(lambda p: primitives.voxel_class(scene, p, grid.voxel_size / 2, rot))(centres.reshape(-1, 3))
+    solid = (cls > 0) if exclude_class is None else (cls > 0) & (cls != exclude_class)
+    return solid.reshape(grid.grid_shape)

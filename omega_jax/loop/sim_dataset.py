@@ -101,13 +101,7 @@ class _Exporter:
             return raycast.scan(self.lidar, scene_at(state, t), pos, rot)
 
         def solid_class(scn, points, rot):
-            def one(p):
-                (d, cls), grad = jax.value_and_grad(lambda q: primitives.clearance(scn, q, 0.0), has_aux=True)(p)
-                # A voxel (cube of half size h, axes = LiDAR axes) meets a surface of normal n at distance d iff
-                # d <= h |n|_1 (exact for flat faces, close for the curved ones).
-                return jnp.where(d <= VOXEL / 2 * jnp.sum(jnp.abs(rot.T @ grad)), cls, 0)
-
-            return jax.vmap(one)(points)
+            return jax.vmap(lambda p: primitives.voxel_class(scn, p, VOXEL / 2, rot))(points)
 
         self.frame = jax.jit(frame)
         self.scene_at = jax.jit(scene_at)

@@ -57,6 +57,7 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     (["--loop.batching.plan-pool", "-1"], "BatchingConfig.plan_pool"),
     (["--loop.planner-kind", "esdf"], "--loop.planner-kind: the protocol sets the planner by method"),
     (["--loop.sim.world.n-walls", "7"], "--loop.sim.world"),
+    (["--loop.fusion.completion", "oracle"], "--loop.fusion.completion: the protocol sets it by method"),
     (["--devices", "0"], "--devices"),
     (["--videos", "2"], "--videos: trial indices \\[2\\]"),
     (["--videos", "0", "--video-size", "8", "8"], "16 pixels"),

@@ -104,3 +104,35 @@ def test_signed_distance_gradients_are_unit_normals_everywhere(kind):
                    for e in np.eye(3)], 1)
     close = np.linalg.norm(fd - g, axis=1) < 1e-2
     assert close.mean() > 0.9  # finite differences disagree only across medial-axis creases
+
+
+def test_voxel_class_is_the_cube_face_overlap():
+    """``voxel_class`` against a brute-force test: a cube beside a box's face (turned about z by a random angle)
+    meets the box iff one of its 9 x 9 x 9 sample points lies in it; cubes within 5 mm of touching are skipped
+    (sampling cannot settle them). Away from every box it is 0, inside one its class."""
+    rng = np.random.default_rng(0)
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    size = np.array([1.0, 0.1, 0.75])
+    empty = primitives.Prims(f(np.zeros((0, 3))), f(np.zeros((0, 3, 3))), f(np.zeros((0, 3))), jnp.zeros(0, jnp.int32),
+                             jnp.zeros(0, bool))
+    scene = primitives.Scene(plane=empty, box=primitives.Prims(f([[0, 0, 0.75]]), f(np.eye(3)[None]), f([size]),
+                                                                jnp.array([7]), jnp.array([True])),
+                             capsule=empty, cylinder=empty)
+    h = 0.1
+    u = np.linspace(-1, 1, 9)
+    offsets = h * np.stack(np.meshgrid(u, u, u, indexing="ij"), -1).reshape(-1, 3)
+    fn = jax.jit(lambda p, axes: primitives.voxel_class(scene, p, h, axes))
+    checked = 0
+    for _ in range(200):
+        yaw = rng.uniform(-np.pi, np.pi)
+        axes = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1.0]])
+        centre = np.array([rng.uniform(-0.8, 0.8), rng.choice([-1, 1]) * rng.uniform(0.0, 0.35), rng.uniform(0.2, 1.3)])
+        samples = centre + offsets @ axes.T
+        inside = np.all(np.abs(samples - [0, 0, 0.75]) <= size, axis=1)
+        reach = h * (abs(axes[1, 0]) + abs(axes[1, 1]))  # the cube's half extent along the face normal (y)
+        if abs(abs(centre[1]) - size[1] - reach) < 5e-3:
+            continue
+        checked += 1
+        assert (int(fn(f(centre), f(axes))) == 7) == bool(inside.any()), (centre, yaw)
+    assert checked > 150
+    assert int(fn(f([0.0, 2.0, 0.5]), f(np.eye(3)))) == 0 and int(fn(f([0.0, 0.0, 0.5]), f(np.eye(3)))) == 7

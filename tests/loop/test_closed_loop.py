@@ -1,6 +1,7 @@
 """Closed loop in the toy world: reaches the goal under jit, worlds of a batch do not interact and follow their
 runs alone, a collision is a failure, runs are deterministic, pooled planning follows the vmap, network runs are fused
-only on the ground. One compiled loop (2 worlds, no network) serves most."""
+only on the ground; the tracker from returns follows the movers, planner latency delays plans in simulated time, the
+oracle completion fuses the true scene. One compiled loop (2 worlds, no network) serves most."""
 
 import dataclasses
 
@@ -10,8 +11,9 @@ import numpy as np
 import pytest
 
 from agreement import LOOP_HORIZON_TICKS
+from omega_jax.geometry import primitives
 from omega_jax.loop import closed_loop, config, perception, state
-from omega_jax.mapping import tracker
+from omega_jax.mapping import local_map, tracker
 from omega_jax.sim import control, simulator, worlds
 
 CFG = config.LoopConfig(time_limit=8.0)
@@ -131,7 +133,7 @@ def test_network_runs_are_fused_only_on_the_ground():
         qpos = ws.sim.data.qpos.at[1, 2].set(1.5)
         ws = ws.replace(sim=ws.sim.replace(data=ws.sim.data.replace(qpos=qpos)))
         ws, cloud = jax.jit(jax.vmap(lambda w: closed_loop._sense(cfg, s, w)))(ws)
-        after = jax.jit(lambda w, c: closed_loop._perceive(cfg, net, net.state, w, c))(ws, cloud)
+        after = jax.jit(lambda w, c: closed_loop._perceive(cfg, s, net, net.state, w, c))(ws, cloud)
         np.testing.assert_array_equal(np.asarray(after.stats.perceptions), [1, int(airborne_too)])
         assert np.asarray(after.map.completed[0]).mean() > 0.3
         flying = jax.tree.map(lambda a: np.asarray(a[1]), (ws.map, after.map))
@@ -215,3 +217,27 @@ def test_with_planner_latency_the_robot_still_reaches_the_goal():
     m = closed_loop.trial_metrics(ws)
     assert m["outcome"][0] == state.SUCCESS, m["outcome"]
     assert m["replans"][0] >= 2 and m["nan_plans"][0] == 0
+
+
+def test_oracle_completion_fuses_the_true_scene_without_a_network():
+    """``fusion.completion`` "oracle" needs no network: the loop fuses the true scene in the network's grid by the
+    same rule as the network's predictions (perceptions counted, voxels completed), and every voxel it adds to the
+    map as an obstacle without observing it lies on a true obstacle (within a grid voxel's half diagonal)."""
+    cfg = dataclasses.replace(CFG, fusion=config.FusionConfig(completion="oracle"))
+    lp = closed_loop.ClosedLoop(cfg)
+    layouts = simulator.sample_layouts(lp.sim, jax.random.key(0), 2)
+    ws, _ = lp.chunk(lp.init(layouts), 0, use_perception=True)
+    assert np.all(np.asarray(ws.stats.perceptions) >= 1) and np.asarray(ws.map.completed).mean() > 0.2
+    half_diagonal = np.sqrt(3) * 0.1
+    added = 0
+    for w in range(2):
+        m = jax.tree.map(lambda a: a[w], ws.map)
+        predicted = np.asarray(local_map.occupied(m)) & ~np.asarray(m.observed)
+        centres = np.asarray(local_map.voxel_centres(cfg.map, m))[predicted]
+        scene = simulator.scene(lp.sim, jax.tree.map(lambda a: a[w], ws.sim))
+        clear = jax.vmap(lambda p: primitives.clearance(scene, p, 0.0)[0])(jnp.asarray(centres))
+        assert np.all(np.asarray(clear) <= half_diagonal + cfg.map.resolution), np.asarray(clear).max()
+        added += len(centres)
+    assert added > 0
+    with pytest.raises(ValueError, match="oracle completion"):
+        closed_loop.ClosedLoop(CFG).chunk(lp.init(layouts), 0, use_perception=True)

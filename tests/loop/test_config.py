@@ -24,10 +24,14 @@ def test_config_errors():
         config.SensingConfig(sensor_steps=0)
     with pytest.raises(ValueError, match="FusionConfig.obstacle_threshold"):
         config.FusionConfig(obstacle_threshold=1.5)
+    with pytest.raises(ValueError, match="FusionConfig.completion"):
+        config.FusionConfig(completion="dream")
+    with pytest.raises(ValueError, match="MoverConfig.source"):
+        config.MoverConfig(source="telepathy")
     cases = [(config.TargetConfig, name) for name in ("clearance", "mover_time", "speed", "unseen_drop")]
     cases += [(config.SafetyConfig, name) for name in ("escape_radius", "evade_time", "evade_height")]
     cases += [(config.MoverConfig, name) for name in ("memory", "horizon", "clearance", "give_way")]
-    cases += [(config.FusionConfig, "self_clear"), (config.BatchingConfig, "plan_batch")]
+    cases += [(config.FusionConfig, "self_clear"), (config.BatchingConfig, "plan_batch"), (config.LatencyConfig, "planner")]
     for cls, name in cases:
         with pytest.raises(ValueError, match=f"{cls.__name__}.{name}"):
             cls(**{name: -0.1})

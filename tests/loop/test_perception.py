@@ -121,3 +121,32 @@ def test_perception_grid_round_trip():
     assert not obstacle[0] and not obstacle[9] and obstacle[13] and obstacle[14] and obstacle[5]
     static = perception.obstacle_classes(20, movers=False)  # SemanticKITTI's 1-8: vehicles and people
     np.testing.assert_array_equal(static, obstacle & (np.arange(20) > 8))
+
+
+def test_oracle_obstacles_are_the_true_scene_in_the_networks_grid():
+    """The oracle completion in a walled room, robot at yaw 0: a grid voxel is an obstacle exactly where its cube
+    overlaps a wall (a brute-force box overlap test, checked on the voxels whose overlap does not hinge on a wall's
+    edge), and nowhere else; the excluded class drops them all."""
+    from scenes import box_room
+
+    scene = box_room(2.0, 2.0)
+    grid, wheel = perception.ORACLE_GRID, 0.1
+    pos, yaw = jnp.array([0.0, 0.0, wheel]), jnp.asarray(0.0)
+    got = np.asarray(jax.jit(lambda: perception.oracle_obstacles(grid, scene, pos, yaw, wheel))())
+    sensor = np.array([robot.LIDAR_OFFSET[0], robot.LIDAR_OFFSET[1], wheel + robot.LIDAR_OFFSET[2]])
+    ijk = np.stack(np.meshgrid(*(np.arange(n) for n in grid.grid_shape), indexing="ij"), -1).reshape(-1, 3)
+    centres = sensor + np.asarray(grid.origin) + (ijk + 0.5) * grid.voxel_size
+    h = grid.voxel_size / 2
+    want = np.zeros(len(centres), bool)
+    clear_cut = np.ones(len(centres), bool)
+    for b, s in zip(np.asarray(scene.box.pos), np.asarray(scene.box.size)):
+        gap = np.abs(centres - b) - s  # per axis: > 0 outside the box's slab
+        overlap = np.all(gap <= h, axis=1)
+        want |= overlap
+        near = np.all(gap <= 3 * h, axis=1)
+        clear_cut &= ~near | (np.sum(gap > 1e-6, axis=1) <= 1)  # near a wall only by one face
+    got = got.reshape(-1)
+    assert want.sum() > 100 and clear_cut.mean() > 0.9
+    np.testing.assert_array_equal(got[clear_cut], want[clear_cut])
+    none = perception.oracle_obstacles(grid, scene, pos, yaw, wheel, exclude_class=int(scene.box.cls[0]))
+    assert not np.asarray(none).any()
