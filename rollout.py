@@ -21,7 +21,8 @@ from omega_jax.evaluation import protocol  # noqa: E402
 
 def main(argv: list[str] | None = None) -> dict:
     # tyro reports a config's own check (e.g. --loop.safety.evade-height -1) and exits with status 2.
-    return protocol.run(tyro.cli(protocol.ProtocolConfig, args=argv))
+    # Options may follow the sensor's subcommand (loop.sensing.sensor:camera).
+    return protocol.run(tyro.cli(protocol.ProtocolConfig, args=argv, config=(tyro.conf.CascadeSubcommandArgs,)))
 
 
 if __name__ == "__main__":

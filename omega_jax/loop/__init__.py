@@ -7,6 +7,7 @@ SemanticKITTI data (``sim_dataset``).
 from omega_jax.loop.closed_loop import ClosedLoop, airborne_height, trial_metrics
 from omega_jax.loop.config import (
     BATCH_PLANNERS,
+    CAMERA,
     COMPLETIONS,
     LIDAR,
     MAP,
@@ -84,16 +85,16 @@ from omega_jax.loop.tracking import (
 
 __all__ = [
     "closed_loop", "config", "perception", "policy", "replan", "sim_dataset", "state", "tracking", "BATCH_PLANNERS",
-    "BatchingConfig", "COLLISION", "COMPLETIONS", "ClosedLoop", "ExportArgs", "FRAME_STRIDE", "FusionConfig",
-    "GRID", "GROUND_CLASSES", "GridConfig", "LIDAR", "LatencyConfig", "LoopConfig", "MAP", "MOVER_CLASSES",
-    "MOVER_SOURCES", "Motion", "MoverConfig", "Movers", "NUMERICAL", "ORACLE_GRID", "OUTCOMES", "PLANNER",
-    "PLANNERS", "POINT_IDS", "PRETRAINED", "Pending", "Perception", "PlanProblem", "RUNNING", "STATUS_COUNT",
-    "SUCCESS", "SafetyConfig", "SensingConfig", "Stats", "TIMEOUT", "TargetConfig", "Trace", "Tracks", "VOXEL",
-    "VOXEL_IDS", "WorldState", "airborne_height", "checkpoint_perception", "escape_start", "evade_point", "export",
-    "hold_point", "hold_spline", "inflated_grid", "init_world", "load_perception", "local_target", "main",
-    "mover_sweep", "network_inputs", "no_tracks", "obstacle_classes", "oracle_obstacles", "planner_grid",
-    "planner_inputs", "planner_movers", "planning_latency", "predict_obstacles", "random_perception",
-    "replan_pooled", "replan_world", "replan_worlds", "seen_movers", "spline_clear", "spline_from_guide",
-    "spline_from_plan", "target_velocity", "to_local_map", "tracked_movers", "trajectory_unsafe", "trial_metrics",
-    "update_tracks",
+    "BatchingConfig", "CAMERA", "COLLISION", "COMPLETIONS", "ClosedLoop", "ExportArgs", "FRAME_STRIDE",
+    "FusionConfig", "GRID", "GROUND_CLASSES", "GridConfig", "LIDAR", "LatencyConfig", "LoopConfig", "MAP",
+    "MOVER_CLASSES", "MOVER_SOURCES", "Motion", "MoverConfig", "Movers", "NUMERICAL", "ORACLE_GRID", "OUTCOMES",
+    "PLANNER", "PLANNERS", "POINT_IDS", "PRETRAINED", "Pending", "Perception", "PlanProblem", "RUNNING",
+    "STATUS_COUNT", "SUCCESS", "SafetyConfig", "SensingConfig", "Stats", "TIMEOUT", "TargetConfig", "Trace",
+    "Tracks", "VOXEL", "VOXEL_IDS", "WorldState", "airborne_height", "checkpoint_perception", "escape_start",
+    "evade_point", "export", "hold_point", "hold_spline", "inflated_grid", "init_world", "load_perception",
+    "local_target", "main", "mover_sweep", "network_inputs", "no_tracks", "obstacle_classes", "oracle_obstacles",
+    "planner_grid", "planner_inputs", "planner_movers", "planning_latency", "predict_obstacles",
+    "random_perception", "replan_pooled", "replan_world", "replan_worlds", "seen_movers", "spline_clear",
+    "spline_from_guide", "spline_from_plan", "target_velocity", "to_local_map", "tracked_movers",
+    "trajectory_unsafe", "trial_metrics", "update_tracks",
 ]

@@ -44,10 +44,10 @@ __all__ = ["airborne_height", "ClosedLoop", "trial_metrics"]
 
 
 def _sense(cfg: LoopConfig, s: simulator.Sim, ws: WorldState):
-    """LiDAR scan and map update of one world; returns the world and the cloud (world points (R, 3), hit (R,),
+    """Scan (the LiDAR or the depth camera) and map update of one world; returns the world and the cloud (world points (R, 3), hit (R,),
     classes (R,)) for perception."""
     pos, rot, _, _ = simulator.robot_pose(ws.sim.data)
-    cloud = raycast.scan(cfg.sensing.lidar, simulator.scene(s, ws.sim), pos, rot)
+    cloud = raycast.scan(cfg.sensing.sensor, simulator.scene(s, ws.sim), pos, rot)
     world_pts = pos + cloud.points @ rot.T
     obstacle = cloud.hit & (world_pts[:, 2] >= cfg.sensing.ground_cut)
     dist = jnp.where(obstacle, cloud.dist, jnp.inf)
@@ -57,13 +57,13 @@ def _sense(cfg: LoopConfig, s: simulator.Sim, ws: WorldState):
     # movers' from their class; the tracker claims the returns near its tracks (``mapping.tracker``).
     mark, tracks = None, ws.tracks
     if cfg.tracks_movers and cfg.movers.source == "tracker":
-        sensor = pos + rot @ jnp.asarray(cfg.sensing.lidar.offset, pos.dtype)
+        sensor = pos + rot @ jnp.asarray(cfg.sensing.sensor.offset, pos.dtype)
         tracks, _, mark = tracker.track_scan(cfg.movers.tracker, cfg.map, ws.tracks, m, world_pts, cloud.hit, sensor,
                                              ws.sim.t)
     elif cfg.tracks_movers:
         mark = cloud.cls != worlds.CLASS_NAMES.index("mover")
-    dirs = jnp.asarray(cfg.sensing.lidar.directions(), jnp.float32)
-    m = local_map.integrate_cloud(cfg.map, m, pos, rot, cfg.sensing.lidar.offset, dirs, dist, mark)
+    dirs = jnp.asarray(cfg.sensing.sensor.directions(), jnp.float32)
+    m = local_map.integrate_cloud(cfg.map, m, pos, rot, cfg.sensing.sensor.offset, dirs, dist, mark)
     return ws.replace(map=m, tracks=tracks), (world_pts, cloud.hit, cloud.cls)
 
 

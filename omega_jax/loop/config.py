@@ -9,15 +9,18 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Annotated, Union
+
+import tyro
 
 from omega_jax.geometry import raycast
 from omega_jax.mapping import local_map, tracker
 from omega_jax.planning import bspline_optimizer, kinodynamic_astar, planner, planner_esdf
 from omega_jax.sim import robot, simulator, worlds
 
-__all__ = ["MOVER_SOURCES", "COMPLETIONS", "PLANNERS", "BATCH_PLANNERS", "LIDAR", "MAP", "PLANNER", "SensingConfig",
-           "FusionConfig", "TargetConfig", "SafetyConfig", "MoverConfig", "LatencyConfig", "BatchingConfig",
-           "LoopConfig"]
+__all__ = ["MOVER_SOURCES", "COMPLETIONS", "PLANNERS", "BATCH_PLANNERS", "LIDAR", "CAMERA", "MAP", "PLANNER",
+           "SensingConfig", "FusionConfig", "TargetConfig", "SafetyConfig", "MoverConfig", "LatencyConfig",
+           "BatchingConfig", "LoopConfig"]
 
 MOVER_SOURCES = ("oracle", "tracker")
 COMPLETIONS = ("network", "oracle")
@@ -27,6 +30,11 @@ BATCH_PLANNERS = {"agr": planner.plan_batch, "esdf": planner_esdf.plan_esdf_batc
 # 360-degree LiDAR of the loop, mounted where the export's sensor sits (perception's training data).
 LIDAR = raycast.Lidar(n_azimuth=180, n_elevation=16, elevation_deg=(-15.0, 15.0), max_range=10.0,
                       offset=robot.LIDAR_OFFSET)
+# A forward depth camera with the D435i's field of view (87 x 58 degrees) and the reference simulators' 8 m sensing
+# horizon, 80 x 48 rays, mounted where the LiDAR is (its map integration reaches MAP.max_range, 5 m); every ray
+# against every primitive (no culling: exact however many obstacles are in view).
+CAMERA = raycast.DepthCamera(width=80, height=48, hfov_deg=87.0, vfov_deg=58.0, max_range=8.0,
+                             offset=robot.LIDAR_OFFSET, cull_k=None)
 # 6.4 x 6.4 x 3.2 m around the robot at 0.1 m, floor at z = 0: high enough to fly over the 2 m walls; each network
 # run replaces the last one's predicted voxels.
 MAP = local_map.MapConfig(shape=(64, 64, 32), resolution=0.1, z_min=0.0, max_range=5.0, replace_predictions=True)
@@ -37,6 +45,11 @@ MAP = local_map.MapConfig(shape=(64, 64, 32), resolution=0.1, z_min=0.0, max_ran
 PLANNER = planner.PlannerConfig(robot_radius=0.35, max_inflation_voxels=4, init_from_guide=True, kappa_max=100.0,
                                 astar=kinodynamic_astar.KinoAstarConfig(mover_time=0.0),
                                 solver=bspline_optimizer.OptimizerConfig(check_fraction=2.0 / 3.0))
+
+
+# The loop's sensor; on the command line a subcommand whose defaults are the loop's LIDAR or CAMERA.
+Sensor = Union[Annotated[raycast.Lidar, tyro.conf.subcommand("lidar", default=LIDAR)],  # noqa: UP007 (tyro)
+               Annotated[raycast.DepthCamera, tyro.conf.subcommand("camera", default=CAMERA)]]
 
 
 def _check(cfg, positive=(), non_negative=(), at_least_one=()) -> None:
@@ -54,9 +67,10 @@ def _check(cfg, positive=(), non_negative=(), at_least_one=()) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class SensingConfig:
-    """The robot's sensor and how its returns enter the local map."""
+    """The robot's sensor and how its returns enter the local map. On the command line the sensor is a subcommand:
+    ``loop.sensing.sensor:lidar`` (the default) or ``loop.sensing.sensor:camera``."""
 
-    lidar: raycast.Lidar = LIDAR  # the sensor (:data:`LIDAR`: 360 degrees, 16 beams, 10 m)
+    sensor: Sensor = LIDAR  # :data:`LIDAR` (360 degrees, 16 beams, 10 m) or :data:`CAMERA` (forward, 87 x 58 degrees)
     sensor_steps: int = 20  # physics steps per tick, the sensor period (20 x 5 ms = 0.1 s, the LiDAR's 10 Hz)
     ground_cut: float = 0.05  # m; returns below this height are the floor: they only clear free space
 

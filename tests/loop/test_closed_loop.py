@@ -241,3 +241,32 @@ def test_oracle_completion_fuses_the_true_scene_without_a_network():
     assert added > 0
     with pytest.raises(ValueError, match="oracle completion"):
         closed_loop.ClosedLoop(CFG).chunk(lp.init(layouts), 0, use_perception=True)
+
+
+def test_the_depth_camera_sees_only_ahead():
+    """``sensing.sensor`` CAMERA: one scan from the start observes map voxels only inside the camera's horizontal
+    field of view (87 degrees, plus a voxel's width of slack), where the LiDAR observes all around; a jitted chunk
+    of the loop with the camera runs and stays finite."""
+    cfg = dataclasses.replace(CFG, sensing=config.SensingConfig(sensor=config.CAMERA))
+    s = simulator.make_sim(cfg.sim)
+    layouts = simulator.sample_layouts(s, jax.random.key(0), 2)
+    observed = {}
+    for name, c in (("camera", cfg), ("lidar", CFG)):
+        ws = jax.vmap(lambda lay, c=c: state.init_world(c, s, lay))(layouts)
+        ws, _ = jax.jit(jax.vmap(lambda w, c=c: closed_loop._sense(c, s, w)))(ws)
+        observed[name] = ws
+    for w in range(2):
+        m = jax.tree.map(lambda a: a[w], observed["camera"].map)
+        pos, rot, _, _ = simulator.robot_pose(jax.tree.map(lambda a: a[w], observed["camera"].sim.data))
+        sensor = np.asarray(pos + rot @ jnp.asarray(config.CAMERA.offset))
+        centres = np.asarray(local_map.voxel_centres(cfg.map, m))[np.asarray(m.observed)]
+        rel = centres[:, :2] - sensor[:2]
+        forward = np.asarray(rot)[:2, 0] / np.linalg.norm(np.asarray(rot)[:2, 0])
+        angle = np.degrees(np.arccos(np.clip(rel @ forward / np.linalg.norm(rel, axis=1), -1, 1)))
+        slack = np.degrees(np.arctan2(cfg.map.resolution, np.linalg.norm(rel, axis=1)))
+        assert len(centres) > 100 and np.all(angle <= 87.0 / 2 + slack + 1e-3), angle.max()
+        lidar_map = jax.tree.map(lambda a: a[w], observed["lidar"].map)
+        assert np.asarray(lidar_map.observed).sum() > 2 * len(centres)
+    lp = closed_loop.ClosedLoop(cfg)
+    ws, trace = lp.chunk(lp.init(layouts), 0)
+    assert np.all(np.isfinite(trace.pos)) and np.all(np.asarray(ws.stats.replans) >= 1)
