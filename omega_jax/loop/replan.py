@@ -63,9 +63,11 @@ def _start_state(cfg: LoopConfig, ws: WorldState, motion: Motion):
     (EGO-Planner's start on its trajectory ahead); on the ground z is the driving height and vertical velocity
     zero. Also whether the robot is on the ground."""
     pos, vel = motion.qpos[:3], motion.qvel[:3]
-    ref = control.reference_at(ws.spline, motion.t - ws.plan_t0)
+    t = motion.t - ws.plan_t0
     if cfg.latency.planner > 0:
-        ref = control.reference_at(ws.spline, motion.t - ws.plan_t0 + cfg.latency.planner)
+        t = t + cfg.latency.planner
+    ref = control.reference_at(ws.spline, t)
+    if cfg.latency.planner > 0:
         pos, vel = ref.pos, ref.vel
     wheel = cfg.sim.robot.wheel_radius
     ground = pos[2] < wheel + cfg.planner.ground_judge
