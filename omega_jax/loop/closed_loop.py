@@ -3,8 +3,9 @@
 One jitted ``lax.scan`` over sensor ticks advances a batch of worlds (one :class:`~omega_jax.loop.state.WorldState`
 per world, leading axis W). Each tick (``sensing.sensor_steps`` physics steps, 0.1 s by default, the LiDAR's 10 Hz):
 
-1. sense: a scan; returns below ``sensing.ground_cut`` are the floor (height-based ground removal) and only clear
-   free space; the robot-centred local map is re-centred and integrated;
+1. sense: a scan, with the sensor's range noise and dropouts (``sensing.noise``); returns below
+   ``sensing.ground_cut`` are the floor (height-based ground removal) and only clear free space; the robot-centred
+   local map is re-centred and integrated;
 2. perceive, every ``fusion.perception_every`` ticks when enabled: the whole cloud in the network's grid
    (:mod:`omega_jax.loop.perception`), predicted obstacles fused by ``local_map.mark_predicted``;
 3. track the movers the scan saw (:mod:`omega_jax.loop.tracking`);
@@ -32,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import PartitionSpec
 
-from omega_jax.geometry import raycast
+from omega_jax.geometry import raycast, sensor_noise
 from omega_jax.loop import perception, replan, tracking
 from omega_jax.loop.config import LoopConfig
 from omega_jax.loop.state import COLLISION, NUMERICAL, RUNNING, SUCCESS, TIMEOUT, Trace, WorldState, init_world
@@ -44,10 +45,15 @@ __all__ = ["airborne_height", "ClosedLoop", "trial_metrics"]
 
 
 def _sense(cfg: LoopConfig, s: simulator.Sim, ws: WorldState):
-    """Scan (the LiDAR or the depth camera) and map update of one world; returns the world and the cloud (world points (R, 3), hit (R,),
-    classes (R,)) for perception."""
+    """Scan (the LiDAR or the depth camera, with its noise) and map update of one world; returns the world and the
+    cloud (world points (R, 3), hit (R,), classes (R,)) for perception and tracking."""
     pos, rot, _, _ = simulator.robot_pose(ws.sim.data)
     cloud = raycast.scan(cfg.sensing.sensor, simulator.scene(s, ws.sim), pos, rot)
+    valid = None
+    if cfg.sensing.noise.active:
+        key, draw = jax.random.split(jax.random.wrap_key_data(ws.key))
+        cloud, valid = sensor_noise.add_noise(cfg.sensing.noise, cfg.sensing.sensor, draw, cloud)
+        ws = ws.replace(key=jax.random.key_data(key))
     world_pts = pos + cloud.points @ rot.T
     obstacle = cloud.hit & (world_pts[:, 2] >= cfg.sensing.ground_cut)
     dist = jnp.where(obstacle, cloud.dist, jnp.inf)
@@ -63,7 +69,7 @@ def _sense(cfg: LoopConfig, s: simulator.Sim, ws: WorldState):
     elif cfg.tracks_movers:
         mark = cloud.cls != worlds.CLASS_NAMES.index("mover")
     dirs = jnp.asarray(cfg.sensing.sensor.directions(), jnp.float32)
-    m = local_map.integrate_cloud(cfg.map, m, pos, rot, cfg.sensing.sensor.offset, dirs, dist, mark)
+    m = local_map.integrate_cloud(cfg.map, m, pos, rot, cfg.sensing.sensor.offset, dirs, dist, mark, valid)
     return ws.replace(map=m, tracks=tracks), (world_pts, cloud.hit, cloud.cls)
 
 

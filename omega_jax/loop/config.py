@@ -13,7 +13,7 @@ from typing import Annotated, Union
 
 import tyro
 
-from omega_jax.geometry import raycast
+from omega_jax.geometry import raycast, sensor_noise
 from omega_jax.mapping import local_map, tracker
 from omega_jax.planning import bspline_optimizer, kinodynamic_astar, planner, planner_esdf
 from omega_jax.sim import robot, simulator, worlds
@@ -37,7 +37,7 @@ CAMERA = raycast.DepthCamera(width=80, height=48, hfov_deg=87.0, vfov_deg=58.0, 
                              offset=robot.LIDAR_OFFSET, cull_k=None)
 # 6.4 x 6.4 x 3.2 m around the robot at 0.1 m, floor at z = 0: high enough to fly over the 2 m walls; each network
 # run replaces the last one's predicted voxels.
-MAP = local_map.MapConfig(shape=(64, 64, 32), resolution=0.1, z_min=0.0, max_range=5.0, replace_predictions=True)
+MAP = local_map.MapConfig(shape=(64, 64, 32), resolution=0.1, z_min=0.0, max_range=5.0, prediction_life=1)
 # Inflated by the hull sphere (0.25 m) plus 0.1 m of tracking error; the back end starts from the kinodynamic
 # search's path; only the nearer 2/3 of a plan must be clear (the loop replans before the rest); no ground
 # curvature limit in effect (the robot yaws on the spot); the search ignores the movers, the back end and the
@@ -71,6 +71,9 @@ class SensingConfig:
     ``loop.sensing.sensor:lidar`` (the default) or ``loop.sensing.sensor:camera``."""
 
     sensor: Sensor = LIDAR  # :data:`LIDAR` (360 degrees, 16 beams, 10 m) or :data:`CAMERA` (forward, 87 x 58 degrees)
+    # the sensor's range noise and dropouts (default none; a D435i: sigma-quadratic 0.0036, grazing-deg 75, dropout
+    # 0.01 (``geometry.sensor_noise.D435I_NOISE``); a 16-beam LiDAR: sigma-constant 0.03, grazing-deg 85)
+    noise: sensor_noise.NoiseConfig = sensor_noise.NoiseConfig()
     sensor_steps: int = 20  # physics steps per tick, the sensor period (20 x 5 ms = 0.1 s, the LiDAR's 10 Hz)
     ground_cut: float = 0.05  # m; returns below this height are the floor: they only clear free space
 

@@ -6,6 +6,8 @@ Every leaf of :class:`WorldState` has a leading world axis W in the loop (shapes
 
 from __future__ import annotations
 
+import functools
+
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -18,7 +20,7 @@ from omega_jax.planning import planner
 from omega_jax.sim import control, simulator, worlds
 
 __all__ = ["OUTCOMES", "RUNNING", "SUCCESS", "COLLISION", "TIMEOUT", "NUMERICAL", "STATUS_COUNT", "PlanProblem",
-           "Pending", "Stats", "WorldState", "Trace", "init_world"]
+           "Pending", "Stats", "WorldState", "Trace", "layout_key", "init_world"]
 
 OUTCOMES = ("running", "success", "collision", "timeout", "numerical")
 RUNNING, SUCCESS, COLLISION, TIMEOUT, NUMERICAL = range(len(OUTCOMES))
@@ -100,7 +102,8 @@ class WorldState:
     time of a success); failure_streak () int32: failed plans since the last success (the next local target skips
     that many candidates); stats: :class:`Stats`; problem: the last planner call's inputs; tracks: the mover
     tracker's memory (``loop.tracking.Tracks`` of the oracle, or ``mapping.tracker.TrackState``); pending: the
-    planner's answer not yet in effect (:class:`Pending`; None without planner latency).
+    planner's answer not yet in effect (:class:`Pending`; None without planner latency); key: the sensor noise's
+    PRNG key (None without noise).
     """
 
     sim: simulator.SimState
@@ -114,6 +117,7 @@ class WorldState:
     problem: PlanProblem
     tracks: Tracks | tracker.TrackState
     pending: Pending | None = None
+    key: jax.Array | None = None
 
 
 @flax.struct.dataclass
@@ -139,6 +143,13 @@ def _no_pending(cfg: LoopConfig, start: jax.Array) -> Pending | None:
     return Pending(hold_spline(cfg, start, jnp.asarray(True)), jnp.asarray(jnp.inf, jnp.float32))
 
 
+def layout_key(layout: worlds.Layout) -> jax.Array:
+    """A PRNG key that depends only on the layout's start and goal: every method run on the same layout draws the
+    same sensor noise (common random numbers for paired comparisons), wherever the layout sits in a batch."""
+    bits = jax.lax.bitcast_convert_type(jnp.concatenate([layout.start, layout.goal]).astype(jnp.float32), jnp.uint32)
+    return jax.random.key_data(functools.reduce(jax.random.fold_in, bits, jax.random.key(0)))
+
+
 def init_world(cfg: LoopConfig, s: simulator.Sim, layout: worlds.Layout) -> WorldState:
     """A world at rest at its start with an empty map and a hold trajectory (the first tick plans)."""
     state = simulator.reset(s, layout)
@@ -151,4 +162,5 @@ def init_world(cfg: LoopConfig, s: simulator.Sim, layout: worlds.Layout) -> Worl
     i = jnp.asarray(0, jnp.int32)
     return WorldState(sim=state, map=m, spline=hold_spline(cfg, start, jnp.asarray(True)), plan_t0=zero, outcome=i,
                       t_end=zero, failure_streak=i, stats=Stats.zeros(), problem=problem,
-                      tracks=_no_tracks(cfg), pending=_no_pending(cfg, start))
+                      tracks=_no_tracks(cfg), pending=_no_pending(cfg, start),
+                      key=layout_key(layout) if cfg.sensing.noise.active else None)

@@ -3,7 +3,8 @@
 Per scan, voxels holding a return become more occupied and voxels the rays crossed become more free (one update
 per voxel and scan, hits winning, as OctoMap does). :func:`mark_predicted` is AGRNav's query-based update:
 voxels the network predicts occupied that no sensor has observed are marked occupied, until a real observation
-replaces them. Only fixed-shape arrays, so everything jits and vmaps.
+replaces them or, with ``prediction_life`` runs, until they fade: each run takes 1 / life of ``predicted`` off
+every unobserved voxel before adding its own predictions. Only fixed-shape arrays, so everything jits and vmaps.
 """
 
 from __future__ import annotations
@@ -35,7 +36,12 @@ class MapConfig:
     free_step: float = 0.5  # free-space samples every free_step voxels along a ray
     max_range: float = 8.0  # longest ray traced (m)
     fill_columns: bool = False  # mark the whole column of a predicted voxel, as AGRNav's ROS node does
-    replace_predictions: bool = False  # each network run replaces the last one's marks (else they pile up until observed)
+    prediction_life: int = 0  # network runs a predicted voxel lasts, counting its own (1: each run replaces the
+    # last one's; 0: it lasts until observed)
+
+    def __post_init__(self):
+        if self.prediction_life < 0:
+            raise ValueError(f"MapConfig.prediction_life must be >= 0, got {self.prediction_life}")
 
     @property
     def extent(self) -> np.ndarray:
@@ -96,11 +102,13 @@ def voxel_index(cfg: MapConfig, m: LocalMap, points: jax.Array) -> tuple[jax.Arr
 
 
 def integrate(cfg: MapConfig, m: LocalMap, origin: jax.Array, dirs: jax.Array, dist: jax.Array,
-              mark: jax.Array | None = None) -> LocalMap:
+              mark: jax.Array | None = None, valid: jax.Array | None = None) -> LocalMap:
     """Update the map with one scan: rays from ``origin`` (3,) along unit ``dirs`` (R, 3) (world frame) that
     returned at ``dist`` (R,) m (``inf`` = no return: free up to ``max_range``). ``mark`` (R,) bool: the
     returns that mark their voxel occupied (default all); the others only clear the ray up to them (returns
-    on tracked movers, which the planner sees through their predicted paths instead)."""
+    on tracked movers, which the planner sees through their predicted paths instead). ``valid`` (R,) bool: the
+    rays that measured anything (default all); the others (lost returns, ``geometry.sensor_noise``) change
+    nothing."""
     hit = jnp.isfinite(dist)
     reach = jnp.where(hit, jnp.minimum(dist, cfg.max_range), cfg.max_range)
     n = int(np.ceil(cfg.max_range / (cfg.free_step * cfg.resolution)))
@@ -116,6 +124,8 @@ def integrate(cfg: MapConfig, m: LocalMap, origin: jax.Array, dirs: jax.Array, d
         # combiner is slower.
         return jnp.zeros(size, bool).at[jnp.where(keep, idx, size).ravel()].set(True, mode="drop")
 
+    if valid is not None:
+        along, hit = along & valid[:, None], hit & valid
     free = voxels(free_idx, along & free_in)
     marks = hit & hit_in & (dist <= cfg.max_range)
     occ = voxels(hit_idx, marks if mark is None else marks & mark)
@@ -129,20 +139,28 @@ def integrate(cfg: MapConfig, m: LocalMap, origin: jax.Array, dirs: jax.Array, d
 
 
 def integrate_cloud(cfg: MapConfig, m: LocalMap, pos: jax.Array, rot: jax.Array, sensor_offset, dirs_body, dist,
-                    mark: jax.Array | None = None):
+                    mark: jax.Array | None = None, valid: jax.Array | None = None):
     """:func:`integrate` for a sensor on the robot at ``pos`` (3,) / ``rot`` (3, 3) with body-frame ``dirs_body``
     (R, 3) mounted at ``sensor_offset`` (3,) m, e.g. the fields of a :class:`omega_jax.geometry.raycast.PointCloud`."""
-    return integrate(cfg, m, pos + rot @ jnp.asarray(sensor_offset), jnp.asarray(dirs_body) @ rot.T, dist, mark)
+    return integrate(cfg, m, pos + rot @ jnp.asarray(sensor_offset), jnp.asarray(dirs_body) @ rot.T, dist, mark,
+                     valid)
 
 
 def mark_predicted(cfg: MapConfig, m: LocalMap, predicted: jax.Array, covered: jax.Array | None = None) -> LocalMap:
     """Query-based update: voxels ``predicted`` occupied (X, Y, Z) bool that were never observed get log-odds
-    ``cfg.predicted`` (whole columns if ``cfg.fill_columns``); observed voxels keep their evidence. ``covered``
-    (X, Y, Z) bool, the voxels inside the network's grid, are added to ``completed``."""
+    ``cfg.predicted`` (whole columns if ``cfg.fill_columns``); observed voxels keep their evidence; earlier
+    predictions fade by ``cfg.predicted / cfg.prediction_life`` (a voxel last predicted ``prediction_life`` runs ago
+    is unknown again). ``covered`` (X, Y, Z) bool, the voxels inside the network's grid, are added to
+    ``completed``."""
     if cfg.fill_columns:
         predicted = jnp.broadcast_to(jnp.any(predicted, axis=2, keepdims=True), cfg.shape)
     mark = predicted & ~m.observed
-    logodds = jnp.where(m.observed, m.logodds, 0.0) if cfg.replace_predictions else m.logodds
+    logodds = m.logodds
+    if cfg.prediction_life > 0:
+        step = cfg.predicted / cfg.prediction_life
+        # Half a step of slack: life steps of predicted / life take predicted to 0 up to rounding.
+        faded = jnp.where(logodds - step > 0.5 * step, logodds - step, 0.0)
+        logodds = jnp.where(m.observed, logodds, faded)
     completed = m.completed if covered is None else m.completed | covered
     return m.replace(logodds=jnp.where(mark, jnp.maximum(logodds, cfg.predicted), logodds), completed=completed)
 

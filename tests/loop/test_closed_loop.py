@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from agreement import LOOP_HORIZON_TICKS
+from omega_jax import geometry
 from omega_jax.geometry import primitives
 from omega_jax.loop import closed_loop, config, perception, state
 from omega_jax.mapping import local_map, tracker
@@ -270,3 +271,26 @@ def test_the_depth_camera_sees_only_ahead():
     lp = closed_loop.ClosedLoop(cfg)
     ws, trace = lp.chunk(lp.init(layouts), 0)
     assert np.all(np.isfinite(trace.pos)) and np.all(np.asarray(ws.stats.replans) >= 1)
+
+
+def test_sensor_noise_is_drawn_per_layout_and_tick():
+    """``sensing.noise``: a layout draws the same noise wherever it sits in a batch (so methods compared on it see
+    the same scans), successive ticks draw afresh, lost returns clear nothing; without noise there is no key."""
+    cfg = dataclasses.replace(CFG, sensing=config.SensingConfig(sensor=config.CAMERA, noise=geometry.D435I_NOISE))
+    s = simulator.make_sim(cfg.sim)
+    layouts = simulator.sample_layouts(s, jax.random.key(0), 2)
+    swapped = jax.tree.map(lambda a: a[::-1], layouts)
+    sense = jax.jit(jax.vmap(lambda w: closed_loop._sense(cfg, s, w)))
+    init = jax.jit(jax.vmap(lambda lay: state.init_world(cfg, s, lay)))
+    ws, (pts, hit, _) = sense(init(layouts))
+    ws_swapped, (pts_swapped, _, _) = sense(init(swapped))
+    np.testing.assert_array_equal(np.asarray(pts), np.asarray(pts_swapped)[::-1])
+    _, (pts_next, hit_next, _) = sense(ws)
+    both = np.asarray(hit) & np.asarray(hit_next)
+    assert both.sum() > 100 and not np.array_equal(np.asarray(pts)[both], np.asarray(pts_next)[both])
+    clean = dataclasses.replace(cfg, sensing=config.SensingConfig(sensor=config.CAMERA))
+    ws_clean = jax.vmap(lambda lay: state.init_world(clean, s, lay))(layouts)
+    assert ws_clean.key is None
+    ws_clean, (_, hit_clean, _) = jax.jit(jax.vmap(lambda w: closed_loop._sense(clean, s, w)))(ws_clean)
+    assert np.asarray(hit).sum() < np.asarray(hit_clean).sum()  # grazing floor returns and dropouts are lost
+    assert np.asarray(ws.map.observed).sum() < np.asarray(ws_clean.map.observed).sum()

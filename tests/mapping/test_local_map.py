@@ -108,7 +108,7 @@ def test_completed_voxels_accumulate_move_with_the_map_and_count_as_known(integr
     assert not np.asarray(m.completed).any()
     first = jnp.zeros(CFG.shape, bool).at[:10].set(True)
     second = jnp.zeros(CFG.shape, bool).at[30:40].set(True)
-    cfg = dataclasses.replace(CFG, replace_predictions=True)
+    cfg = dataclasses.replace(CFG, prediction_life=1)
     both = lm.mark_predicted(cfg, lm.mark_predicted(cfg, m, first, first), jnp.zeros(CFG.shape, bool), second)
     np.testing.assert_array_equal(np.asarray(both.completed), np.asarray(first | second))
     np.testing.assert_array_equal(np.asarray(lm.known(both)), np.asarray(first | second | m.observed))
@@ -138,21 +138,44 @@ def test_predicted_voxels_fill_only_unobserved_space_until_observed(integrate):
     assert float(again.logodds.ravel()[flat]) == pytest.approx(CFG.miss)
 
 
-def test_replaced_predictions_forget_the_last_run_but_not_observations(integrate):
+@pytest.mark.parametrize("life", [0, 1, 2, 3, 7])
+def test_predictions_last_their_life_in_runs_but_observations_stay(integrate, life):
+    """Reference: a voxel is occupied after run k iff it is unobserved and some run j <= k with k - j < life (any
+    j for life 0) predicted it; observed voxels keep their evidence throughout."""
     dirs, dist = _scan()
     m = integrate(lm.empty_map(CFG, CENTRE), CENTRE, dirs, dist)
     observed = np.asarray(m.observed)
-    first = jnp.zeros(CFG.shape, bool).at[:, :, :2].set(True)
-    second = jnp.zeros(CFG.shape, bool).at[:, :, 2:4].set(True)
-    expected_first, expected_second = (np.asarray(p) & ~observed for p in (first, second))
-    assert expected_first.any() and expected_second.any()
-    for replace in (False, True):
-        cfg = dataclasses.replace(CFG, replace_predictions=replace)
-        both = lm.mark_predicted(cfg, lm.mark_predicted(cfg, m, first), second)
-        occ = np.asarray(lm.occupied(both))
-        np.testing.assert_array_equal(np.asarray(both.logodds)[observed], np.asarray(m.logodds)[observed])
-        unobserved_marks = occ & ~observed
-        np.testing.assert_array_equal(unobserved_marks, expected_second | (expected_first if not replace else False))
+    rng = np.random.default_rng(life)
+    runs = [rng.random(CFG.shape) < 0.3 for _ in range(9)]
+    cfg = dataclasses.replace(CFG, prediction_life=life)
+    mark = jax.jit(lambda m, p: lm.mark_predicted(cfg, m, p))
+    for k, pred in enumerate(runs):
+        m = mark(m, jnp.asarray(pred))
+        recent = runs[:k + 1] if life == 0 else runs[max(0, k + 1 - life):k + 1]
+        want = np.any(recent, axis=0) & ~observed
+        occ = np.asarray(lm.occupied(m))
+        np.testing.assert_array_equal(occ & ~observed, want)
+        np.testing.assert_array_equal(np.asarray(m.logodds)[observed], np.asarray(integrate(
+            lm.empty_map(CFG, CENTRE), CENTRE, dirs, dist).logodds)[observed])
+    assert np.all(np.asarray(m.logodds)[~observed] >= 0) and np.all(np.asarray(m.logodds) <= CFG.clamp[1])
+
+
+def test_invalid_rays_change_nothing(integrate):
+    """Rays marked not valid (lost returns) leave the map as if they had not been cast."""
+    dirs, dist = _scan()
+    valid = np.arange(dirs.shape[0]) % 3 != 0
+    m0 = lm.empty_map(CFG, CENTRE)
+    some = jax.jit(lambda m, o, d, r, v: lm.integrate(CFG, m, o, d, r, None, v))(m0, CENTRE, dirs, dist,
+                                                                                   jnp.asarray(valid))
+    only = integrate(m0, CENTRE, dirs[valid], dist[valid])
+    np.testing.assert_array_equal(np.asarray(some.logodds), np.asarray(only.logodds))
+    np.testing.assert_array_equal(np.asarray(some.observed), np.asarray(only.observed))
+    assert int(some.observed.sum()) < int(integrate(m0, CENTRE, dirs, dist).observed.sum())
+
+
+def test_bad_prediction_life_is_named():
+    with pytest.raises(ValueError, match="MapConfig.prediction_life"):
+        lm.MapConfig(prediction_life=-1)
 
 
 def test_prediction_columns_and_vmap():
