@@ -7,7 +7,9 @@ per world, leading axis W). Each tick (``sensing.sensor_steps`` physics steps, 0
    ``sensing.ground_cut`` are the floor (height-based ground removal) and only clear free space; the robot-centred
    local map is re-centred and integrated;
 2. perceive, every ``fusion.perception_every`` ticks when enabled: the whole cloud in the network's grid
-   (:mod:`omega_jax.loop.perception`), predicted obstacles fused by ``local_map.mark_predicted``;
+   (:mod:`omega_jax.loop.perception`), predicted obstacles fused by ``local_map.mark_predicted`` at once or, with
+   ``latency.perception``, at the first tick after the network's latency (the map moved on meanwhile, and what
+   the sensor observed meanwhile wins);
 3. track the movers the scan saw (:mod:`omega_jax.loop.tracking`);
 4. replan (:mod:`omega_jax.loop.replan`), every ``replan_every`` ticks and whenever the current trajectory is
    unsafe (:func:`omega_jax.loop.policy.trajectory_unsafe`): AGR-Planner or the ESDF baseline from the robot's state
@@ -36,7 +38,8 @@ from jax.sharding import PartitionSpec
 from omega_jax.geometry import raycast, sensor_noise
 from omega_jax.loop import perception, replan, tracking
 from omega_jax.loop.config import LoopConfig
-from omega_jax.loop.state import COLLISION, NUMERICAL, RUNNING, SUCCESS, TIMEOUT, Trace, WorldState, init_world
+from omega_jax.loop.state import (COLLISION, NUMERICAL, RUNNING, SUCCESS, TIMEOUT, PendingPrediction, Trace,
+                                  WorldState, init_world)
 from omega_jax.mapping import local_map, tracker
 from omega_jax.runtime import parallel
 from omega_jax.sim import control, simulator, worlds
@@ -108,16 +111,47 @@ def _perceive(cfg: LoopConfig, s: simulator.Sim, net: perception.Perception | No
                                                         movers=not cfg.tracks_movers)
     pred, covered = jax.vmap(lambda m, o, x, y: perception.to_local_map(grid, cfg.map, m, o, x, y, wheel))(
         ws.map, obstacle, pos, yaw)
-    centres = jax.vmap(functools.partial(local_map.voxel_centres, cfg.map))(ws.map)
-    pred = pred & (jnp.linalg.norm(centres - pos[:, None, None, None], axis=-1) > cfg.fusion.self_clear)
-    maps = jax.vmap(functools.partial(local_map.mark_predicted, cfg.map))(ws.map, pred, covered)
+    pred = _away_from_robot(cfg, ws.map, pred, pos)
     fuse = jnp.full(pos.shape[0], cfg.fusion.perceive_airborne) | (pos[:, 2] <= airborne_height(cfg))
-    maps = jax.tree.map(lambda new, old: jnp.where(fuse.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
-                        maps, ws.map)
     i32 = lambda x: x.astype(jnp.int32)  # noqa: E731
+    if cfg.latency.perception > 0:  # the run enters the map later (_fuse_due); one run at a time per world
+        busy = ws.pending_prediction.active
+        fuse = fuse & ~busy
+        run = PendingPrediction(pred, covered, ws.map.origin, fuse,
+                                jnp.where(fuse, ws.sim.t + cfg.latency.perception, jnp.inf))
+        pending = jax.tree.map(lambda old, new: jnp.where(busy.reshape((-1,) + (1,) * (new.ndim - 1)), old, new),
+                               ws.pending_prediction, run)
+        ws = ws.replace(pending_prediction=pending)
+    else:
+        ws = ws.replace(map=_fuse(cfg, ws.map, pred, covered, fuse))
     stats = ws.stats.replace(perceptions=ws.stats.perceptions + i32(fuse),
                              nan_perceptions=ws.stats.nan_perceptions + i32(fuse & ~finite))
-    return ws.replace(map=maps, stats=stats)
+    return ws.replace(stats=stats)
+
+
+def _away_from_robot(cfg: LoopConfig, maps: local_map.LocalMap, pred: jax.Array, pos: jax.Array) -> jax.Array:
+    """Predicted obstacles (W, X, Y, Z) of the maps without those within ``fusion.self_clear`` of the robots at
+    ``pos`` (W, 3) m (it stands there)."""
+    centres = jax.vmap(functools.partial(local_map.voxel_centres, cfg.map))(maps)
+    return pred & (jnp.linalg.norm(centres - pos[:, None, None, None], axis=-1) > cfg.fusion.self_clear)
+
+
+def _fuse(cfg: LoopConfig, maps: local_map.LocalMap, pred: jax.Array, covered: jax.Array,
+          fuse: jax.Array) -> local_map.LocalMap:
+    """The maps (leading axis W) with a completion's obstacles and coverage (W, X, Y, Z) fused where ``fuse`` (W,)."""
+    new = jax.vmap(functools.partial(local_map.mark_predicted, cfg.map))(maps, pred, covered)
+    return jax.tree.map(lambda a, b: jnp.where(fuse.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, maps)
+
+
+def _fuse_due(cfg: LoopConfig, ws: WorldState) -> WorldState:
+    """Fuse the pending completion runs (``latency.perception``) whose time has come into the worlds' maps, moved
+    to where the maps are now (the clock is float32, hence 0.1 ms of slack)."""
+    p = ws.pending_prediction
+    due = p.active & (p.due <= ws.sim.t + 1e-4)
+    move = jax.vmap(lambda g, o, new: local_map.shift(cfg.map, g, o, new, False))
+    pred = _away_from_robot(cfg, ws.map, move(p.obstacle, p.origin, ws.map.origin), ws.sim.data.qpos[:, :3])
+    maps = _fuse(cfg, ws.map, pred, move(p.covered, p.origin, ws.map.origin), due & p.fuse)
+    return ws.replace(map=maps, pending_prediction=p.replace(due=jnp.where(due, jnp.inf, p.due)))
 
 
 def _physics(cfg: LoopConfig, s: simulator.Sim, ws: WorldState) -> WorldState:
@@ -168,6 +202,9 @@ def _tick(cfg: LoopConfig, s: simulator.Sim, net, net_state, use_net, ws: WorldS
     before = ws
     ws, cloud = jax.vmap(lambda w: _sense(cfg, s, w))(ws)
     if net is not None or cfg.fusion.completion == "oracle":
+        if ws.pending_prediction is not None:
+            ws = jax.lax.cond(jnp.any(ws.pending_prediction.active), functools.partial(_fuse_due, cfg),
+                              lambda w: w, ws)
         run = use_net & (k % cfg.fusion.perception_every == 0)
         ws = jax.lax.cond(run, lambda w: _perceive(cfg, s, net, net_state, w, cloud), lambda w: w, ws)
     periodic = k % cfg.replan_every == 0

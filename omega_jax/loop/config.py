@@ -158,9 +158,12 @@ class LatencyConfig:
     """Compute latencies in simulated time: while the planner computes, the world and the robot move on."""
 
     planner: float = 0.0  # s from a planner call to its answer taking effect (0: at once; the world waits)
+    # s from a network run's scan to its predictions entering the map, taking effect at the first tick at or after
+    # it (0: at once; OccMamba at the paper's 22.1 FPS: 0.045, so the next tick)
+    perception: float = 0.0
 
     def __post_init__(self):
-        _check(self, non_negative=("planner",))
+        _check(self, non_negative=("planner", "perception"))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -20,7 +20,7 @@ from omega_jax.planning import planner
 from omega_jax.sim import control, simulator, worlds
 
 __all__ = ["OUTCOMES", "RUNNING", "SUCCESS", "COLLISION", "TIMEOUT", "NUMERICAL", "STATUS_COUNT", "PlanProblem",
-           "Pending", "Stats", "WorldState", "Trace", "layout_key", "init_world"]
+           "Pending", "PendingPrediction", "Stats", "WorldState", "Trace", "layout_key", "init_world"]
 
 OUTCOMES = ("running", "success", "collision", "timeout", "numerical")
 RUNNING, SUCCESS, COLLISION, TIMEOUT, NUMERICAL = range(len(OUTCOMES))
@@ -94,6 +94,24 @@ class Pending:
 
 
 @flax.struct.dataclass
+class PendingPrediction:
+    """A completion run not yet in the map (``LatencyConfig.perception`` > 0): obstacle (X, Y, Z) bool and
+    covered (X, Y, Z) bool in the local map of corner origin (3,) m at the run, fuse () bool (the run's scan may
+    enter the map), due () s (inf: none pending)."""
+
+    obstacle: jax.Array
+    covered: jax.Array
+    origin: jax.Array
+    fuse: jax.Array
+    due: jax.Array
+
+    @property
+    def active(self) -> jax.Array:
+        """() bool: a run is pending."""
+        return jnp.isfinite(self.due)
+
+
+@flax.struct.dataclass
 class WorldState:
     """One world of the loop.
 
@@ -103,7 +121,8 @@ class WorldState:
     that many candidates); stats: :class:`Stats`; problem: the last planner call's inputs; tracks: the mover
     tracker's memory (``loop.tracking.Tracks`` of the oracle, or ``mapping.tracker.TrackState``); pending: the
     planner's answer not yet in effect (:class:`Pending`; None without planner latency); key: the sensor noise's
-    PRNG key (None without noise).
+    PRNG key (None without noise); pending_prediction: the completion run not yet in the map
+    (:class:`PendingPrediction`; None without perception latency).
     """
 
     sim: simulator.SimState
@@ -118,6 +137,7 @@ class WorldState:
     tracks: Tracks | tracker.TrackState
     pending: Pending | None = None
     key: jax.Array | None = None
+    pending_prediction: PendingPrediction | None = None
 
 
 @flax.struct.dataclass
@@ -143,6 +163,13 @@ def _no_pending(cfg: LoopConfig, start: jax.Array) -> Pending | None:
     return Pending(hold_spline(cfg, start, jnp.asarray(True)), jnp.asarray(jnp.inf, jnp.float32))
 
 
+def _no_pending_prediction(cfg: LoopConfig, origin: jax.Array) -> PendingPrediction | None:
+    if cfg.latency.perception == 0:
+        return None
+    never = jnp.zeros(cfg.map.shape, bool)
+    return PendingPrediction(never, never, origin, jnp.asarray(False), jnp.asarray(jnp.inf, jnp.float32))
+
+
 def layout_key(layout: worlds.Layout) -> jax.Array:
     """A PRNG key that depends only on the layout's start and goal: every method run on the same layout draws the
     same sensor noise (common random numbers for paired comparisons), wherever the layout sits in a batch."""
@@ -163,4 +190,5 @@ def init_world(cfg: LoopConfig, s: simulator.Sim, layout: worlds.Layout) -> Worl
     return WorldState(sim=state, map=m, spline=hold_spline(cfg, start, jnp.asarray(True)), plan_t0=zero, outcome=i,
                       t_end=zero, failure_streak=i, stats=Stats.zeros(), problem=problem,
                       tracks=_no_tracks(cfg), pending=_no_pending(cfg, start),
-                      key=layout_key(layout) if cfg.sensing.noise.active else None)
+                      key=layout_key(layout) if cfg.sensing.noise.active else None,
+                      pending_prediction=_no_pending_prediction(cfg, m.origin))

@@ -13,6 +13,7 @@ from omega_jax.mapping.local_map import (
     occupied,
     query,
     recenter,
+    shift,
     voxel_centres,
     voxel_index,
 )
@@ -60,6 +61,7 @@ __all__ = [
     "predicted",
     "query",
     "recenter",
+    "shift",
     "track_scan",
     "tracker",
     "update",

@@ -18,7 +18,7 @@ import numpy as np
 
 from omega_jax.geometry import voxels
 
-__all__ = ["MapConfig", "LocalMap", "empty_at", "empty_map", "recenter", "voxel_index", "integrate",
+__all__ = ["MapConfig", "LocalMap", "empty_at", "empty_map", "shift", "recenter", "voxel_index", "integrate",
            "integrate_cloud", "mark_predicted", "known", "occupied", "query", "voxel_centres"]
 
 
@@ -77,21 +77,24 @@ def empty_map(cfg: MapConfig, centre: jax.Array) -> LocalMap:
     return empty_at(cfg, _snap_origin(cfg, centre))
 
 
+def shift(cfg: MapConfig, grid: jax.Array, origin: jax.Array, new_origin: jax.Array, fill) -> jax.Array:
+    """A grid (X, Y, Z) of the map with corner ``origin`` (3,) m as seen from a map with corner ``new_origin``
+    (both on the voxel lattice): cells outside the old grid get ``fill``."""
+    step = jnp.round((new_origin - origin) / cfg.resolution).astype(jnp.int32)
+    for axis in range(3):
+        idx = jnp.arange(grid.shape[axis]) + step[axis]
+        keep = (idx >= 0) & (idx < grid.shape[axis])  # explicit: take() would wrap negative indices
+        shape = [1, 1, 1]
+        shape[axis] = -1
+        grid = jnp.where(keep.reshape(shape), jnp.take(grid, jnp.clip(idx, 0, grid.shape[axis] - 1), axis=axis), fill)
+    return grid
+
+
 def recenter(cfg: MapConfig, m: LocalMap, centre: jax.Array) -> LocalMap:
     """The map moved to be centred on ``centre`` (3,) m; cells that enter are unknown, cells that leave are lost."""
     origin = _snap_origin(cfg, centre)
-    shift = jnp.round((origin - m.origin) / cfg.resolution).astype(jnp.int32)
-
-    def move(a, fill):
-        for axis in range(3):
-            idx = jnp.arange(a.shape[axis]) + shift[axis]
-            keep = (idx >= 0) & (idx < a.shape[axis])  # explicit: take() would wrap negative indices
-            shape = [1, 1, 1]
-            shape[axis] = -1
-            a = jnp.where(keep.reshape(shape), jnp.take(a, jnp.clip(idx, 0, a.shape[axis] - 1), axis=axis), fill)
-        return a
-
-    return LocalMap(move(m.logodds, 0.0), move(m.observed, False), origin, move(m.completed, False))
+    return LocalMap(shift(cfg, m.logodds, m.origin, origin, 0.0), shift(cfg, m.observed, m.origin, origin, False),
+                    origin, shift(cfg, m.completed, m.origin, origin, False))
 
 
 def voxel_index(cfg: MapConfig, m: LocalMap, points: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -283,7 +283,7 @@ def test_sensor_noise_is_drawn_per_layout_and_tick():
     sense = jax.jit(jax.vmap(lambda w: closed_loop._sense(cfg, s, w)))
     init = jax.jit(jax.vmap(lambda lay: state.init_world(cfg, s, lay)))
     ws, (pts, hit, _) = sense(init(layouts))
-    ws_swapped, (pts_swapped, _, _) = sense(init(swapped))
+    _, (pts_swapped, _, _) = sense(init(swapped))
     np.testing.assert_array_equal(np.asarray(pts), np.asarray(pts_swapped)[::-1])
     _, (pts_next, hit_next, _) = sense(ws)
     both = np.asarray(hit) & np.asarray(hit_next)
@@ -294,3 +294,38 @@ def test_sensor_noise_is_drawn_per_layout_and_tick():
     ws_clean, (_, hit_clean, _) = jax.jit(jax.vmap(lambda w: closed_loop._sense(clean, s, w)))(ws_clean)
     assert np.asarray(hit).sum() < np.asarray(hit_clean).sum()  # grazing floor returns and dropouts are lost
     assert np.asarray(ws.map.observed).sum() < np.asarray(ws_clean.map.observed).sum()
+
+
+def test_perception_latency_fuses_a_run_later_where_the_map_has_moved():
+    """``latency.perception``: a completion run leaves the map as it was until its time, then enters it as the
+    same run fused at once would have, in the map as it has moved since (reference: the run without latency, and
+    that map re-centred); the loop with it runs."""
+    oracle = config.FusionConfig(completion="oracle")
+    now = dataclasses.replace(CFG, fusion=oracle)
+    later = dataclasses.replace(now, latency=config.LatencyConfig(perception=0.05))
+    s = simulator.make_sim(now.sim)
+    layouts = simulator.sample_layouts(s, jax.random.key(0), 2)
+    ws = jax.vmap(lambda lay: state.init_world(later, s, lay))(layouts)
+    ws, cloud = jax.vmap(lambda w: closed_loop._sense(later, s, w))(ws)
+    assert not np.asarray(ws.pending_prediction.active).any()
+    at_once = closed_loop._perceive(now, s, None, None, ws.replace(pending_prediction=None), cloud)
+    pending = closed_loop._perceive(later, s, None, None, ws, cloud)
+    assert np.asarray(at_once.map.completed).any() and np.asarray(pending.pending_prediction.active).all()
+    np.testing.assert_array_equal(np.asarray(pending.map.logodds), np.asarray(ws.map.logodds))
+    np.testing.assert_array_equal(np.asarray(pending.stats.perceptions), np.asarray(at_once.stats.perceptions))
+    early = closed_loop._fuse_due(later, pending)
+    np.testing.assert_array_equal(np.asarray(early.map.logodds), np.asarray(ws.map.logodds))
+    assert np.asarray(early.pending_prediction.active).all()
+    # Due, after the map moved by (0.3, -0.2) m: the delayed run equals the immediate one's map moved alike.
+    t = pending.sim.t + 0.05
+    centre = ws.sim.data.qpos[:, :3].at[:, 2].set(0.0) + jnp.array([0.3, -0.2, 0.0])
+    moved = jax.vmap(lambda m, c: local_map.recenter(later.map, m, c))(pending.map, centre)
+    fused = closed_loop._fuse_due(later, pending.replace(map=moved, sim=pending.sim.replace(t=t)))
+    want = jax.vmap(lambda m, c: local_map.recenter(later.map, m, c))(at_once.map, centre)
+    assert not np.asarray(fused.pending_prediction.active).any()
+    for name in ("logodds", "observed", "completed"):
+        np.testing.assert_array_equal(np.asarray(getattr(fused.map, name)), np.asarray(getattr(want, name)))
+    assert (np.asarray(fused.map.logodds) != np.asarray(moved.logodds)).any()
+    lp = closed_loop.ClosedLoop(later)
+    ws, trace = lp.chunk(lp.init(layouts), 0, use_perception=True)
+    assert np.all(np.isfinite(trace.pos)) and np.all(np.asarray(ws.stats.perceptions) >= 1)
