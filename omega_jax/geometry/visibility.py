@@ -13,6 +13,10 @@ occupied voxels included). Every voxel in front of a measured surface is seen, h
 ray march along the beams (as the local map integrates scans) would leave the voxels between beams unseen at range
 (the HDL-64E's beams are 0.3 m apart at 40 m, the voxels 0.2 m). So: ``.invalid`` = not ``seen through | hit`` by
 any scan of the window, ``.occluded`` = not seen through by the frame's own scan, or hit by it.
+
+A cloud whose points do not lie on the beam lattice (a real scan, the centres of a voxelized scan) is first cast
+into a range image on a chosen lattice (:func:`range_image`: each beam cell keeps its nearest point), and the same
+rule runs on that image (:func:`observe_points`).
 """
 
 from __future__ import annotations
@@ -26,7 +30,32 @@ import numpy as np
 from omega_jax.geometry.raycast import Lidar
 from omega_jax.geometry.voxels import voxel_index
 
-__all__ = ["observe"]
+__all__ = ["observe", "observe_points", "range_image"]
+
+
+def _beam_cell(lidar: Lidar, x: jax.Array, y: jax.Array, z: jax.Array):
+    """The beam of ``lidar``'s lattice nearest to the line of sight to sensor-frame offsets (x, y, z) m (arrays of
+    one shape): its row and column (int32; the row may lie outside 0..n_elevation - 1), the distance m, and
+    in_fov (bool): whether that row exists."""
+    lo, hi = lidar.elevation_deg
+    n_el, n_az = lidar.n_elevation, lidar.n_azimuth
+    horizontal = jnp.sqrt(x * x + y * y)
+    distance = jnp.sqrt(horizontal * horizontal + z * z)
+    step_el = (hi - lo) / max(n_el - 1, 1)
+    row = jnp.round((jnp.degrees(jnp.arctan2(z, horizontal)) - lo) / step_el).astype(jnp.int32)
+    az0 = float(lidar.azimuths()[0])
+    col = jnp.round((jnp.arctan2(y, x) - az0) % (2 * np.pi) / (2 * np.pi) * n_az).astype(jnp.int32) % n_az
+    return row, col, distance, (row >= 0) & (row < n_el)
+
+
+def _hit_voxels(points: jax.Array, valid: jax.Array, grid_origin: jax.Array, shape: tuple[int, int, int],
+                voxel_size: float) -> jax.Array:
+    """bool ``shape``: the voxels holding at least one of the valid points (N, 3) m."""
+    ijk, inside = voxel_index(points, grid_origin, voxel_size, shape)
+    flat = jnp.ravel_multi_index(tuple(ijk.T), shape, mode="clip")
+    size = int(np.prod(shape))
+    hit = jnp.zeros(size, bool).at[jnp.where(valid & inside, flat, size)].set(True, mode="drop")
+    return hit.reshape(shape)
 
 
 @functools.partial(jax.jit, static_argnames=("lidar", "shape", "voxel_size"))
@@ -40,25 +69,45 @@ def observe(lidar: Lidar, dist: jax.Array, origin: jax.Array, rot: jax.Array, gr
     ``grid_origin + [i, i + 1) * voxel_size`` (and so on), grid_origin (3,) m, cubic voxels of ``voxel_size`` m.
     The beams must lie on the regular elevation x azimuth lattice ``lidar.directions()`` makes.
     """
-    lo, hi = lidar.elevation_deg
     n_el, n_az = lidar.n_elevation, lidar.n_azimuth
     centres = [grid_origin[a] + (jnp.arange(shape[a]) + 0.5) * voxel_size - origin[a] for a in range(3)]
     rel = [centres[a].reshape([-1 if b == a else 1 for b in range(3)]) for a in range(3)]
     x, y, z = (rel[0] * rot[0, c] + rel[1] * rot[1, c] + rel[2] * rot[2, c] for c in range(3))  # sensor frame
-    horizontal = jnp.sqrt(x * x + y * y)
-    distance = jnp.sqrt(horizontal * horizontal + z * z)
-    step_el = (hi - lo) / max(n_el - 1, 1)
-    row = jnp.round((jnp.degrees(jnp.arctan2(z, horizontal)) - lo) / step_el).astype(jnp.int32)
-    az0 = float(lidar.azimuths()[0])
-    col = jnp.round((jnp.arctan2(y, x) - az0) % (2 * np.pi) / (2 * np.pi) * n_az).astype(jnp.int32) % n_az
-    in_fov = (row >= 0) & (row < n_el)
+    row, col, distance, in_fov = _beam_cell(lidar, x, y, z)
     image = jnp.where(jnp.isfinite(dist), dist, 0.0).reshape(n_el, n_az)
     free = in_fov & (distance + 0.5 * voxel_size < image[jnp.clip(row, 0, n_el - 1), col])
     returned = jnp.isfinite(dist)
     dirs = jnp.asarray(lidar.directions(), jnp.float32) @ rot.T
     points = origin + jnp.where(returned, dist, 0.0)[:, None] * dirs
-    ijk, inside = voxel_index(points, grid_origin, voxel_size, shape)
-    flat = jnp.ravel_multi_index(tuple(ijk.T), shape, mode="clip")
-    size = int(np.prod(shape))
-    hit = jnp.zeros(size, bool).at[jnp.where(returned & inside, flat, size)].set(True, mode="drop")
-    return free, hit.reshape(shape)
+    return free, _hit_voxels(points, returned, grid_origin, shape, voxel_size)
+
+
+@functools.partial(jax.jit, static_argnames="lidar")
+def range_image(lidar: Lidar, points: jax.Array, valid: jax.Array, origin: jax.Array, rot: jax.Array) -> jax.Array:
+    """The range image of a point cloud on ``lidar``'s beam lattice: (R,) float32 m, ``inf`` where no point falls.
+
+    points (N, 3) m with valid (N,) bool, origin (3,) m and rot (3, 3) (the sensor's axes as columns), all in one
+    frame. Each point goes to the beam nearest to its line of sight (as :func:`observe` assigns voxels to beams)
+    and each beam keeps its nearest point, so a scan whose points lie on the lattice gives back its ranges, and
+    a cloud off the lattice (a real sensor, voxel centres) gives the z-buffer that sees nothing through any of
+    its points. Points outside the lattice's elevation rows are dropped.
+    """
+    rel = (jnp.asarray(points, jnp.float32) - origin) @ rot  # sensor frame
+    row, col, distance, in_fov = _beam_cell(lidar, rel[:, 0], rel[:, 1], rel[:, 2])
+    size = lidar.n_elevation * lidar.n_azimuth
+    cell = jnp.where(valid & in_fov, row * lidar.n_azimuth + col, size)
+    return jnp.full(size, jnp.inf, jnp.float32).at[cell].min(distance, mode="drop")
+
+
+@functools.partial(jax.jit, static_argnames=("lidar", "shape", "voxel_size"))
+def observe_points(lidar: Lidar, points: jax.Array, valid: jax.Array, origin: jax.Array, rot: jax.Array,
+                   grid_origin: jax.Array, shape: tuple[int, int, int], voxel_size: float) -> tuple[jax.Array, jax.Array]:
+    """:func:`observe` for a point cloud off the beam lattice: (free, hit), both bool ``shape``.
+
+    free: the voxels seen through by the rule of :func:`observe` on the cloud's :func:`range_image` (so the
+    lattice ``lidar`` sets the z-buffer's resolution: a beam cell without a point sees nothing through). hit:
+    the voxels holding a valid point (the exact points, not their beams' lattice directions). points (N, 3) m,
+    valid (N,) bool, the sensor and the grid as in :func:`observe`.
+    """
+    free, _ = observe(lidar, range_image(lidar, points, valid, origin, rot), origin, rot, grid_origin, shape, voxel_size)
+    return free, _hit_voxels(jnp.asarray(points, jnp.float32), valid, grid_origin, shape, voxel_size)

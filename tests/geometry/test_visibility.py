@@ -126,3 +126,48 @@ def test_free_space_stops_at_a_wall_and_no_return_sees_nothing():
     assert not free[x_centre > 9.95].any()
     assert not free[x_centre < -0.5].any()  # no return behind: no free-space information
     assert hit.any() and (np.abs(x_centre[np.nonzero(hit)[0]] - 10.0) <= 0.1 + 1e-6).all()
+
+
+def test_range_image_gives_back_a_lattice_scan_and_observe_points_matches_observe():
+    rng = np.random.default_rng(3)
+    origin, rot = np.array([0.13, -0.21, 0.07]), _rot(0.4, 0.1)
+    dist = rng.uniform(0.5, 9.0, LIDAR.n_elevation * LIDAR.n_azimuth).astype(np.float32)
+    dist[rng.random(dist.shape) < 0.1] = np.inf
+    returned = np.isfinite(dist)
+    points = origin + np.where(returned, dist, 0.0)[:, None] * (LIDAR.directions() @ rot.T)
+    args = (jnp.asarray(origin, jnp.float32), jnp.asarray(rot, jnp.float32))
+    image = np.asarray(visibility.range_image(LIDAR, jnp.asarray(points, jnp.float32), jnp.asarray(returned), *args))
+    np.testing.assert_array_equal(np.isfinite(image), returned)
+    np.testing.assert_allclose(image[returned], dist[returned], rtol=1e-5)
+    free, hit = visibility.observe_points(LIDAR, jnp.asarray(points, jnp.float32), jnp.asarray(returned), *args,
+                                          jnp.asarray(GRID_ORIGIN, jnp.float32), SHAPE, VS)  # fmt: skip
+    ref_free, ref_hit = _observe(dist, origin, rot)
+    assert ref_free.sum() > 5000
+    assert (np.asarray(free) != ref_free).mean() < 1e-4  # ranges given back to float32 rounding
+    assert (np.asarray(hit) != ref_hit).sum() <= 2  # the same points, up to rounding at voxel faces
+
+
+def test_range_image_keeps_the_nearest_point_of_each_beam_cell():
+    """Random points off the lattice, each given to the beam nearest in elevation and azimuth by searching every
+    beam (float64), each beam keeping its smallest range."""
+    rng = np.random.default_rng(4)
+    origin, rot = np.array([0.3, 0.1, -0.2]), _rot(-0.8, 0.05)
+    n = 20000
+    points = origin + rng.uniform(-8.0, 8.0, (n, 3)) * [1.0, 1.0, 0.3]
+    valid = rng.random(n) < 0.9
+    image = np.asarray(visibility.range_image(LIDAR, jnp.asarray(points, jnp.float32), jnp.asarray(valid),
+                                              jnp.asarray(origin, jnp.float32), jnp.asarray(rot, jnp.float32)))  # fmt: skip
+    v = (points - origin) @ rot
+    el = np.degrees(np.arctan2(v[:, 2], np.hypot(v[:, 0], v[:, 1])))
+    az = np.arctan2(v[:, 1], v[:, 0])
+    beam_el = np.linspace(*LIDAR.elevation_deg, LIDAR.n_elevation)
+    step = abs(beam_el[1] - beam_el[0])
+    row = np.argmin(np.abs(el[:, None] - beam_el), -1)
+    col = np.argmin(np.abs(np.angle(np.exp(1j * (az[:, None] - LIDAR.azimuths())))), -1)
+    keep = valid & (el <= beam_el.max() + step / 2) & (el >= beam_el.min() - step / 2)
+    ref = np.full(LIDAR.n_elevation * LIDAR.n_azimuth, np.inf)
+    np.minimum.at(ref, row[keep] * LIDAR.n_azimuth + col[keep], np.linalg.norm(v[keep], axis=1))
+    assert np.isfinite(ref).mean() > 0.5 and (~keep & valid).any()
+    both = np.isfinite(ref) & np.isfinite(image)
+    assert (np.isfinite(ref) != np.isfinite(image)).sum() <= 3  # points at a cell boundary in float32
+    assert (np.abs(image[both] - ref[both]) > 1e-4).mean() < 1e-3
