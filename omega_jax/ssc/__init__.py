@@ -30,7 +30,14 @@ from omega_jax.ssc.data import (
     voxel_indices,
     voxelize_points,
 )
-from omega_jax.ssc.evaluate import evaluate_predictions, format_report, ground_truth_files, main, scores_txt
+from omega_jax.ssc.evaluate import (
+    evaluate_predictions,
+    format_report,
+    frame_observation,
+    ground_truth_files,
+    main,
+    scores_txt,
+)
 from omega_jax.ssc.kitti import (
     GRID_SHAPE,
     IGNORE,
@@ -84,7 +91,7 @@ from omega_jax.ssc.losses import (
     semantic_target,
     weighted_cross_entropy,
 )
-from omega_jax.ssc.metrics import EPSILON, ssc_confusion, ssc_scores
+from omega_jax.ssc.metrics import EPSILON, INPUT_LIDAR, hidden_confusion, input_observation, ssc_confusion, ssc_scores
 from omega_jax.ssc.occmamba import (
     OccMamba,
     OccMambaConfig,
@@ -98,6 +105,7 @@ from omega_jax.ssc.occmamba import (
     upsample_bilinear_align_corners,
     voxel_majority_label,
 )
+from omega_jax.ssc.reference_completion import geometric_completion, ground_level, height_classes, observed_only
 from omega_jax.ssc.registry import (
     MODELS,
     ModelSpec,
@@ -186,10 +194,12 @@ from omega_jax.ssc.trainer import (
 )
 
 __all__ = [
-    "checkpoint", "data", "evaluate", "kitti", "lmscnet", "losses", "metrics", "occmamba", "registry", "sconet",
+    "checkpoint", "data", "evaluate", "kitti", "lmscnet", "losses", "metrics", "occmamba", "reference_completion",
+    "registry", "sconet",
     "sparse", "ssm", "ssm_pallas", "synth", "torch_init", "train_step", "trainer", "BatchNorm", "CLASS_FREQ",
     "COARSE_SCALES", "CheckpointSet", "CrissCrossAttention", "DEVICE_KEYS", "DataConfig", "Decoder", "EPSILON",
-    "Encoder", "Frame", "GRID_SHAPE", "IGNORE", "IMPLS", "KITTI_ORIGIN", "KernelConfig", "LABELLED_SEQUENCES",
+    "Encoder", "Frame", "GRID_SHAPE", "INPUT_LIDAR", "IGNORE", "IMPLS", "KITTI_ORIGIN", "KernelConfig",
+    "LABELLED_SEQUENCES",
     "LMSCNet", "LMSCNetConfig", "LMSCNetOutput", "LabelConfig", "LidarConfig", "MASK_BYTES", "MODELS", "Mamba",
     "MambaLayer", "MobileViTv2Attention", "Model", "ModelSpec", "NUM_CLASSES", "NUM_VOXELS", "NonFiniteLoss",
     "OccMamba", "OccMambaConfig", "OccMambaOutput", "OccupancyNetwork", "OptimConfig", "PRETRAINED_DIR",
@@ -199,7 +209,9 @@ __all__ = [
     "TrainState", "VOXEL_LABEL_BYTES", "VOXEL_SIZE", "VoxelList", "augment", "bev_max", "build_model",
     "ce_lovasz", "checkpoint_config", "choose_impl", "class_major_logits", "class_weights", "completion_target",
     "conv", "crop_mask", "downsample_labels", "evaluate_predictions", "export_predict", "fit", "flip_sample",
-    "format_report", "from_json", "gather_rows", "generate_sequence", "get_spec", "ground_truth_files", "group_mean",
+    "format_report", "frame_observation", "from_json", "gather_rows", "generate_sequence", "geometric_completion",
+    "get_spec", "ground_level", "ground_truth_files", "group_mean", "height_classes", "hidden_confusion",
+    "input_observation", "observed_only",
     "index_split", "init_model", "init_state", "instance_norm", "label_pyramid", "latest_step_dir", "linear_key",
     "load_exported", "load_inference", "load_label_config", "load_meta", "load_sample", "logits_to_ids",
     "lovasz_softmax", "main", "make_config", "make_dataset", "make_eval_step", "make_optimizer", "make_predict",

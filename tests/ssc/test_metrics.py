@@ -1,6 +1,8 @@
 """Official SSC metrics (hand-computed and numpy references) and the evaluation CLI on a synthetic split."""
 
 import dataclasses
+import os
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -151,3 +153,84 @@ def test_cli_reports_missing_and_ignore_predictions(split_dataset, tmp_path):
         evaluate.evaluate_predictions(split_dataset, tmp_path, "valid", config)
     with pytest.raises(FileNotFoundError, match="no voxels/\\*.label ground truth in the test split|sequences/11"):
         evaluate.evaluate_predictions(split_dataset, tmp_path, "test", config)
+
+
+def test_hidden_confusion_matches_a_brute_force_loop():
+    rng = np.random.default_rng(5)
+    shape = (6, 5, 4)
+    target = rng.integers(0, 20, shape)
+    target[rng.random(shape) < 0.1] = 255
+    pred = rng.integers(0, 20, shape)
+    invalid, observed = rng.random(shape) < 0.2, rng.random(shape) < 0.5
+    expected = np.zeros((20, 20), np.int64)
+    for idx in np.ndindex(*shape):
+        if target[idx] != 255 and not invalid[idx] and not observed[idx]:
+            expected[pred[idx], target[idx]] += 1
+    assert 20 < expected.sum() < np.prod(shape) // 2
+    np.testing.assert_array_equal(metrics.hidden_confusion(pred, target, observed, invalid), expected)
+    unmasked = expected.copy()
+    for idx in np.ndindex(*shape):
+        if target[idx] != 255 and invalid[idx] and not observed[idx]:
+            unmasked[pred[idx], target[idx]] += 1
+    np.testing.assert_array_equal(metrics.hidden_confusion(pred, target, observed), unmasked)
+
+
+def test_hidden_scores_of_the_ground_truth_are_one():
+    rng = np.random.default_rng(6)
+    target = rng.integers(0, 20, (16, 16, 8))
+    target[rng.random(target.shape) < 0.05] = 255
+    observed = rng.random(target.shape) < 0.5
+    target[~observed & (np.arange(target.size).reshape(target.shape) % 97 < 20)] = 7  # some class everywhere
+    target.reshape(-1)[np.flatnonzero(~observed)[:20]] = np.arange(20)  # every class hidden somewhere
+    scores = metrics.ssc_scores(metrics.hidden_confusion(np.where(target == 255, 0, target), target, observed))
+    assert scores["iou"] == 1.0 and scores["miou"] == pytest.approx(1.0)
+
+
+def test_cli_prints_hidden_scores(split_dataset, tmp_path, capsys):
+    """The ground truth itself scores hidden IoU and mIoU 1; a corrupted copy scores what a numpy reference over
+    the valid unobserved voxels gives."""
+    config = kitti.load_label_config()
+    write_predictions(split_dataset, tmp_path, config, lambda c: c)
+    scores = evaluate.main(evaluate.Args(dataset=split_dataset, predictions=tmp_path, split="valid", output=tmp_path))
+    assert scores["hidden"]["iou"] == 1.0
+    # Classes absent from the valid split's hidden voxels score 0, as in the official mIoU.
+    present = np.asarray(evaluate.evaluate_predictions(split_dataset, tmp_path, "valid", config, hidden=True)[1]).sum(0)
+    assert scores["hidden"]["class_iou"][present > 0] == pytest.approx(1.0)
+    out = capsys.readouterr().out
+    assert "Hidden (voxels the input did not observe):\nIoU Cmpltn hidden =\t100.0\nmIoU SSC hidden =\t" in out
+    assert "iou_completion_hidden: 1.0" in (tmp_path / "scores.txt").read_text()
+
+    rng = np.random.default_rng(7)
+    write_predictions(split_dataset, tmp_path, config, lambda c: np.where(rng.random(c.shape) < 0.05, 13, c))
+    full, hidden = evaluate.evaluate_predictions(split_dataset, tmp_path, "valid", config, hidden=True)
+    expected = np.zeros((20, 20), np.int64)
+    for seq, gt in evaluate.ground_truth_files(split_dataset, "valid", config):
+        target = config.to_completion(kitti.read_voxel_labels(gt))
+        invalid = kitti.read_voxel_mask(gt.with_suffix(".invalid"))
+        pred = config.to_learning(kitti.read_voxel_labels(kitti.prediction_path(tmp_path, seq, gt.stem)))
+        _, observed = evaluate.frame_observation(gt)
+        assert observed[kitti.read_voxel_mask(gt.with_suffix(".bin"))].all()
+        assert 0.5 < observed[~invalid].mean() < 0.9
+        expected += reference_confusion(pred, target, invalid | observed)
+    np.testing.assert_array_equal(hidden, expected)
+    assert 0 < hidden[1:, 1:].sum() < full[1:, 1:].sum()
+    assert metrics.ssc_scores(hidden)["iou"] < 1.0
+
+
+MINI = Path(os.environ.get("OMEGA_KITTI_MINI", Path(__file__).resolve().parents[3] / "shared/data/semantickitti_mini"))
+MINI = MINI / "sequences" / "08"
+
+
+@pytest.mark.skipif(not (MINI / "voxels" / "000000.bin").is_file(), reason="real SemanticKITTI sample absent")
+def test_input_observation_places_the_real_scan_in_the_grid():
+    """The real scan at the v1.0 grid origin (z = -2.2 m) sees through few of its own voxelized occupied voxels;
+    placed one voxel off (z = -2.0 m), through most of them. The voxelized input alone hides more."""
+    gt = MINI / "voxels" / "000000.label"
+    occupancy = kitti.read_voxel_mask(gt.with_suffix(".bin"))
+    invalid = kitti.read_voxel_mask(gt.with_suffix(".invalid"))
+    free, observed = evaluate.frame_observation(gt, (0.0, -25.6, -2.2))
+    assert (free & occupancy).sum() < 0.3 * occupancy.sum() and observed[occupancy].all()
+    shifted, _ = evaluate.frame_observation(gt, (0.0, -25.6, -2.0))
+    assert (shifted & occupancy).sum() > 0.5 * occupancy.sum()
+    _, from_voxels = metrics.input_observation(None, occupancy, origin=(0.0, -25.6, -2.2))
+    assert 0.5 < (~observed)[~invalid].mean() < (~from_voxels)[~invalid].mean() < 0.95
