@@ -5,6 +5,7 @@ from omega_jax.evaluation.paired import (
     BOOTSTRAP_SEED,
     DEFINITIONS,
     PAIRED_COLUMNS,
+    bootstrap_interval,
     bootstrap_mean_interval,
     match_trials,
     mcnemar_exact,
@@ -12,6 +13,7 @@ from omega_jax.evaluation.paired import (
     paired_markdown_table,
     paired_row,
     paired_rows,
+    paired_speedup,
     succeeded,
 )
 from omega_jax.evaluation.protocol import (
@@ -51,7 +53,7 @@ from omega_jax.evaluation.video import FLIGHT_RGBA, GROUND_RGBA, VideoConfig, ch
 __all__ = [
     "paired", "protocol", "report", "video", "BOOTSTRAP_RESAMPLES", "BOOTSTRAP_SEED", "COLUMNS", "DEFINITIONS",
     "FLIGHT_RGBA", "GROUND_RGBA", "KIND_SEED", "LEGEND", "METHODS", "PAIRED_COLUMNS", "PAIRED_LEGEND", "PLAN_STATUSES",
-    "PROTOCOLS", "ProtocolConfig", "VideoConfig", "bootstrap_mean_interval", "check_args", "check_renderer",
+    "PROTOCOLS", "ProtocolConfig", "VideoConfig", "bootstrap_interval", "bootstrap_mean_interval", "paired_speedup", "check_args", "check_renderer",
     "draw_layout", "draw_trajectory", "loop_config", "markdown_table", "match_trials", "mcnemar_exact",
     "method_label", "newcombe_paired_interval", "paired_markdown_table", "paired_row", "paired_rows",
     "plot_local_map", "plot_moving_time", "plot_summary", "plot_trajectories", "provenance_line", "run", "run_kind",

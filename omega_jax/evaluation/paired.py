@@ -28,8 +28,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["BOOTSTRAP_RESAMPLES", "BOOTSTRAP_SEED", "DEFINITIONS", "PAIRED_COLUMNS", "bootstrap_mean_interval",
-           "match_trials", "mcnemar_exact", "newcombe_paired_interval", "paired_markdown_table", "paired_row",
+__all__ = ["BOOTSTRAP_RESAMPLES", "BOOTSTRAP_SEED", "DEFINITIONS", "PAIRED_COLUMNS", "bootstrap_interval",
+           "bootstrap_mean_interval", "match_trials", "paired_speedup", "mcnemar_exact", "newcombe_paired_interval", "paired_markdown_table", "paired_row",
            "paired_rows", "succeeded", "wilson_interval"]
 
 DEFINITIONS = ("success", "collision_free")
@@ -106,18 +106,48 @@ def newcombe_paired_interval(both: int, only_a: int, only_b: int, neither: int,
     return max(-1.0, lower), min(1.0, upper)
 
 
+def bootstrap_interval(values, statistic, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED,
+                       level: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap interval of ``statistic`` (a function of an (n, ...) array along axis 0 that takes
+    ``axis=1`` over a stack of resamples, e.g. ``np.mean``) of ``values`` (n, ...): rows (one per layout or
+    problem, so paired columns stay together) resampled with replacement ``resamples`` times from a generator
+    seeded ``seed``, so equal inputs give equal intervals; (nan, nan) for fewer than 2 rows."""
+    x = np.asarray(values, float)
+    if x.shape[0] < 2:
+        return math.nan, math.nan
+    idx = np.random.default_rng(seed).integers(0, x.shape[0], (resamples, x.shape[0]))
+    stats = statistic(x[idx], axis=1)
+    lo, hi = np.quantile(stats, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
 def bootstrap_mean_interval(values: Sequence[float], resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED,
                             level: float = 0.95) -> tuple[float, float]:
-    """Percentile bootstrap interval of the mean of ``values`` (paired differences, one per layout): ``resamples``
-    resamplings with replacement from a generator seeded ``seed``, so equal inputs give equal intervals; (nan, nan)
-    for fewer than 2 values."""
-    x = np.asarray(values, float)
-    if x.size < 2:
-        return math.nan, math.nan
-    idx = np.random.default_rng(seed).integers(0, x.size, (resamples, x.size))
-    means = x[idx].mean(axis=1)
-    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
-    return float(lo), float(hi)
+    """Percentile bootstrap interval of the mean of ``values`` (paired differences, one per layout)
+    (:func:`bootstrap_interval`)."""
+    return bootstrap_interval(np.asarray(values, float).ravel(), np.mean, resamples, seed, level)
+
+
+def _speedup(times: np.ndarray, axis: int = 0) -> np.ndarray:
+    """1 - median(A) / median(B) of paired times (..., 2) along ``axis``."""
+    med = np.median(times, axis=axis)
+    return 1.0 - med[..., 0] / med[..., 1]
+
+
+def paired_speedup(a_ms: Sequence[float], b_ms: Sequence[float]) -> dict:
+    """How much faster A is than B on the same problems (times in ms, one pair per problem): medians, the speed-up
+    1 - median(A) / median(B) with its paired bootstrap 95% interval (problems resampled), and the median of the
+    per-problem ratios A / B."""
+    a, b = np.asarray(a_ms, float), np.asarray(b_ms, float)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"paired_speedup needs two equal-length 1-D time lists, got shapes {a.shape} and {b.shape}")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b)) and np.all(b > 0)):
+        raise ValueError("paired_speedup: times must be finite and B's positive")
+    pairs = np.stack([a, b], -1)
+    lo, hi = bootstrap_interval(pairs, _speedup)
+    return {"problems": int(a.size), "median_a_ms": float(np.median(a)), "median_b_ms": float(np.median(b)),
+            "speedup": float(_speedup(pairs)) if a.size else math.nan, "speedup_lo": lo, "speedup_hi": hi,
+            "median_ratio": float(np.median(a / b)) if a.size else math.nan}
 
 
 def _by_seed(trials: list[dict], method: str, world: str) -> dict[int, dict]:

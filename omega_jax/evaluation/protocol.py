@@ -6,8 +6,9 @@ its ablation: OMEGA (OccMamba + AGR-Planner), AGR-Planner without perception, th
 without; and the oracle bound AGR-Planner + oracle completion (the true scene in the network's grid, fused by the
 same rule), labelled as such. :func:`run` writes (``ProtocolConfig.out``) results.md / .csv / .json, trials.json, trajectories.npz,
 the PNG figures and, with ``videos``, GIF videos of chosen trials. Planning time is the planner's own latency,
-measured after the rollouts by separate timed calls on the recorded planning problems, batched as in the loop.
-``rollout.py`` is its command line.
+measured after the rollouts by separate timed calls on the recorded planning problems, batched as in the loop;
+when both planners ran, AGR-Planner and the ESDF planner are also timed paired, one call each on the same
+problems recorded from every method's runs (:func:`paired_planning_time`). ``rollout.py`` is its command line.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from typing import Literal
 import jax
 import numpy as np
 
-from omega_jax.evaluation import report, video
+from omega_jax.evaluation import paired, report, video
 from omega_jax.loop import closed_loop, perception, replan, state
 from omega_jax.loop.config import LoopConfig
 from omega_jax.runtime import compile_cache, machine, parallel
@@ -29,7 +30,7 @@ from omega_jax.sim import simulator, worlds
 from omega_jax.ssc import registry
 
 __all__ = ["METHODS", "PROTOCOLS", "KIND_SEED", "ProtocolConfig", "check_args", "method_label", "loop_config",
-           "run_kind", "write_figures", "write_videos", "save_traces", "run"]
+           "paired_planning_time", "run_kind", "write_figures", "write_videos", "save_traces", "run"]
 
 METHODS = {  # name -> (planner, completion: "network", "oracle" (the true scene in the network's grid) or None)
     "omega": ("agr", "network"),
@@ -60,6 +61,9 @@ class ProtocolConfig:
     seed: int = 0
     loop: LoopConfig = LoopConfig()
     latency_problems: int = 8  # recorded planning problems timed per method (0: skip the timing)
+    # problems recorded from every method's runs on which AGR-Planner and the ESDF planner are both timed, one call
+    # each, when both planners are among the methods (0: skip)
+    paired_problems: int = 32
     devices: int | None = None  # split the worlds over this many devices (default: all visible)
     out: Path = Path("runs/rollout")
     plots: bool = True
@@ -93,8 +97,9 @@ def check_args(args: ProtocolConfig) -> tuple[tuple[str, ...], str | None]:
         if args.methods and needing:
             raise SystemExit(f"--perception none: methods {needing} need a network")
         names = tuple(m for m in names if METHODS[m][1] != "network")
-    if args.latency_problems < 0:
-        raise SystemExit(f"--latency-problems must be >= 0, got {args.latency_problems}")
+    for flag, value in (("--latency-problems", args.latency_problems), ("--paired-problems", args.paired_problems)):
+        if value < 0:
+            raise SystemExit(f"{flag} must be >= 0, got {value}")
     if args.trials is not None and args.trials < 1:
         raise SystemExit(f"--trials must be >= 1, got {args.trials}")
     default = LoopConfig()
@@ -161,11 +166,52 @@ def _progress(args: ProtocolConfig, total: float, label: str):
     return update, chunks, bar
 
 
+class _ProblemRecorder:
+    """The planning problems of a run's worlds: after each chunk, the last planner call of every world that planned
+    in it while running (occupancy bit-packed on the host)."""
+
+    def __init__(self):
+        self.problems: list[dict] = []
+
+    def __call__(self, before: state.WorldState, after: state.WorldState) -> None:
+        planned = (np.asarray(before.outcome) == state.RUNNING) & (
+            np.asarray(after.stats.replans) > np.asarray(before.stats.replans))
+        problem = jax.tree.map(np.asarray, after.problem)
+        for w in np.flatnonzero(planned):
+            one = jax.tree.map(lambda a, w=w: a[w], problem)
+            self.problems.append({"occupancy": np.packbits(one.occupancy), "problem": one.replace(occupancy=None)})
+
+    @staticmethod
+    def stack(chosen: list[dict], shape: tuple[int, ...]) -> state.PlanProblem:
+        """The chosen problems as one PlanProblem (leading axis W) with their occupancy (W, X, Y, Z) unpacked."""
+        occ = np.stack([np.unpackbits(c["occupancy"], count=int(np.prod(shape))).reshape(shape).astype(bool)
+                        for c in chosen])
+        stacked = jax.tree.map(lambda *xs: np.stack(xs), *(c["problem"] for c in chosen))
+        return jax.tree.map(jax.numpy.asarray, stacked.replace(occupancy=occ))
+
+
+def paired_planning_time(args: ProtocolConfig, kind: str, recorded: list[dict]) -> dict | None:
+    """AGR-Planner and the ESDF planner timed on the same ``args.paired_problems`` problems, drawn (seeded by
+    ``args.seed``) from those recorded in one world kind's runs: per-problem times (``replan.planning_times``, one
+    call each, as one robot plans) and :func:`omega_jax.evaluation.paired.paired_speedup` of AGR over ESDF."""
+    if not recorded or not args.paired_problems:
+        return None
+    rng = np.random.default_rng(args.seed)
+    pick = sorted(rng.choice(len(recorded), min(args.paired_problems, len(recorded)), replace=False))
+    problems = _ProblemRecorder.stack([recorded[i] for i in pick], args.loop.map.shape)
+    times = {p: replan.planning_times(loop_config(args, kind, p), problems) for p in ("agr", "esdf")}
+    row = paired.paired_speedup(times["agr"], times["esdf"])
+    return {"world": kind, **row, "times_ms": {p: t.tolist() for p, t in times.items()}}
+
+
 def run_kind(args: ProtocolConfig, kind: str, methods: tuple[str, ...], net, mesh) -> tuple[list[dict], dict, dict]:
-    """Every method on the same layouts of one world kind (split over ``mesh``): trial records, traces and timing."""
+    """Every method on the same layouts of one world kind (split over ``mesh``): trial records, traces and timing
+    (with ``planning_paired``: :func:`paired_planning_time` when both planners ran)."""
     trials = args.trials or PROTOCOLS[args.protocol][0]
     seeds = [args.seed * 1_000_000 + KIND_SEED[kind] + i for i in range(trials)]
     records, traces, timing = [], {}, {"wall_s": 0.0, "world_sim_s": 0.0, "steady_wall_s": 0.0, "steady_world_sim_s": 0.0}
+    both_planners = {METHODS[m][0] for m in methods} == {"agr", "esdf"}
+    recorder = _ProblemRecorder() if both_planners and args.paired_problems else None
     # Methods that share a planner and a completion kind share one compiled loop.
     groups = dict.fromkeys((METHODS[m][0], METHODS[m][1] == "oracle") for m in methods)
     for planner_kind, oracle in groups:
@@ -177,7 +223,8 @@ def run_kind(args: ProtocolConfig, kind: str, methods: tuple[str, ...], net, mes
         for method in mine:
             label = method_label(method, net.name if net else None)
             update, chunks, bar = _progress(args, cfg.num_ticks * cfg.tick_dt, f"{label} / {kind}")
-            ws, trace = loop.run(layouts, use_perception=METHODS[method][1] is not None, progress=update)
+            ws, trace = loop.run(layouts, use_perception=METHODS[method][1] is not None, progress=update,
+                                 on_chunk=recorder)
             if bar is not None:
                 bar.close()
             latency = float("nan")
@@ -191,6 +238,7 @@ def run_kind(args: ProtocolConfig, kind: str, methods: tuple[str, ...], net, mes
             timing["world_sim_s"] += trials * sum(s for s, _ in chunks)
             timing["steady_wall_s"] += sum(w for _, w in chunks[1:])
             timing["steady_world_sim_s"] += trials * sum(s for s, _ in chunks[1:])
+    timing["planning_paired"] = paired_planning_time(args, kind, recorder.problems) if recorder else None
     return records, traces, timing
 
 
@@ -273,10 +321,13 @@ def run(args: ProtocolConfig) -> dict:
     start = time.perf_counter()
     records, traces = [], {}
     timing = {"wall_s": 0.0, "world_sim_s": 0.0, "steady_wall_s": 0.0, "steady_world_sim_s": 0.0}
+    planning_paired = []
     for kind in args.worlds:
         recs, trs, tim = run_kind(args, kind, methods, net, mesh)
         records += recs
         traces.update(trs)
+        if tim["planning_paired"] is not None:
+            planning_paired.append(tim["planning_paired"])
         timing = {k: timing[k] + tim[k] for k in timing}
     total = time.perf_counter() - start
     rows = report.summarize(records)
@@ -285,7 +336,7 @@ def run(args: ProtocolConfig) -> dict:
             "total_wall_s": total, **timing,
             "world_sim_s_per_wall_s": timing["world_sim_s"] / max(timing["wall_s"], 1e-9),
             "steady_world_sim_s_per_wall_s": timing["steady_world_sim_s"] / max(timing["steady_wall_s"], 1e-9)}
-    paths = report.write_results(rows, records, args.out, meta)
+    paths = report.write_results(rows, records, args.out, meta, planning_paired)
     paths["trajectories.npz"] = save_traces(args.out / "trajectories.npz", traces)
     # The table first: a plot or a render that fails afterwards leaves it printed and its files written.
     print(report.markdown_table(rows))

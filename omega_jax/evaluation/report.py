@@ -25,7 +25,7 @@ from omega_jax.evaluation.paired import wilson_interval
 from omega_jax.loop import state
 from omega_jax.sim import worlds
 
-__all__ = ["COLUMNS", "PLAN_STATUSES", "LEGEND", "PAIRED_LEGEND", "wilson_interval", "trial_records", "summarize",
+__all__ = ["COLUMNS", "PLAN_STATUSES", "LEGEND", "PAIRED_LEGEND", "PLANNING_LEGEND", "planning_time_table", "wilson_interval", "trial_records", "summarize",
            "markdown_table", "provenance_line", "write_results", "plot_summary", "plot_moving_time", "draw_layout", "draw_trajectory",
            "plot_trajectories", "plot_local_map"]
 
@@ -148,10 +148,29 @@ PAIRED_LEGEND = ("Paired comparisons on the same layouts (matched by world and s
                  f"95% interval ({paired.BOOTSTRAP_RESAMPLES} resamples, seed {paired.BOOTSTRAP_SEED}).")
 
 
-def write_results(rows: list[dict], trials: list[dict], out: Path, meta: dict) -> dict[str, Path]:
+def planning_time_table(planning_paired: list[dict]) -> str:
+    """The paired planning-time comparison (rows of ``protocol.paired_planning_time``) as GitHub Markdown."""
+    lines = [("| world | problems | AGR-Planner median (ms) | ESDF median (ms) | AGR faster by (95% CI) | "
+              "median per-problem ratio AGR / ESDF |"), "| --- | --- | --- | --- | --- | --- |"]
+    for r in planning_paired:
+        lines.append(f"| {r['world']} | {r['problems']} | {r['median_a_ms']:.2f} | {r['median_b_ms']:.2f} | "
+                     f"{100 * r['speedup']:.1f}% [{100 * r['speedup_lo']:.1f}, {100 * r['speedup_hi']:.1f}] | "
+                     f"{r['median_ratio']:.3f} |")
+    return "\n".join(lines)
+
+
+PLANNING_LEGEND = ("Planning time paired: AGR-Planner and the ESDF planner (its ESDF built inside each call) "
+                   "timed one call each on the same planning problems, drawn from those every method's runs "
+                   "recorded; medians over problems, speed-up = 1 - median(AGR) / median(ESDF) with a paired "
+                   "bootstrap 95% interval over problems.")
+
+
+def write_results(rows: list[dict], trials: list[dict], out: Path, meta: dict,
+                  planning_paired: list[dict] | None = None) -> dict[str, Path]:
     """results.md (the table, then the paired table of :func:`paired.paired_rows` when there are two methods or
-    more), results.csv (rows), results.json (``rows``, ``paired`` and ``meta``: command, machine, timings) and
-    trials.json. A ValueError (methods' seeds differ) comes after trials.json is written."""
+    more, then the paired planning times when given), results.csv (rows), results.json (``rows``, ``paired``,
+    ``planning_time_paired`` and ``meta``: command, machine, timings) and trials.json. A ValueError (methods'
+    seeds differ) comes after trials.json is written."""
     out.mkdir(parents=True, exist_ok=True)
     paths = {name: out / name for name in ("results.md", "results.csv", "results.json", "trials.json")}
     paths["trials.json"].write_text(json.dumps(trials, indent=1))
@@ -159,6 +178,8 @@ def write_results(rows: list[dict], trials: list[dict], out: Path, meta: dict) -
     text = markdown_table(rows) + "\n\n" + LEGEND + "\n"
     if pairs:
         text += "\n" + paired.paired_markdown_table(pairs) + "\n\n" + PAIRED_LEGEND + "\n"
+    if planning_paired:
+        text += "\n" + planning_time_table(planning_paired) + "\n\n" + PLANNING_LEGEND + "\n"
     paths["results.md"].write_text(text + "\n" + provenance_line(meta) + "\n")
     with paths["results.csv"].open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
@@ -166,7 +187,10 @@ def write_results(rows: list[dict], trials: list[dict], out: Path, meta: dict) -
         writer.writerows(rows)
     tables = {key: [{k: _clean(v) for k, v in r.items()} for r in table] for key, table in (("rows", rows),
                                                                                                ("paired", pairs))}
-    paths["results.json"].write_text(json.dumps({"meta": meta, **tables}, indent=1))
+    paths["results.json"].write_text(json.dumps({"meta": meta, **tables,
+                                                 "planning_time_paired": [{k: _clean(v) for k, v in r.items()}
+                                                                          for r in planning_paired or []]},
+                                                indent=1))
     return paths
 
 

@@ -273,12 +273,15 @@ class ClosedLoop:
         sim_arrays, net_state = self._shared
         return self._chunk(sim_arrays, ws, jnp.asarray(k0, jnp.int32), net_state, jnp.asarray(use_perception))
 
-    def run(self, layouts: worlds.Layout, use_perception: bool = False, progress=None) -> tuple[WorldState, Trace]:
+    def run(self, layouts: worlds.Layout, use_perception: bool = False, progress=None,
+            on_chunk=None) -> tuple[WorldState, Trace]:
         """All worlds until every one has an outcome (at most the time limit), chunk by chunk.
 
         progress: optional callable(sim_seconds, wall_seconds) called after each chunk with the simulated time
-        it advanced every world by and the wall time it took (the first chunk includes compilation). Returns
-        the final states and the trace of every tick (numpy, leading axes ticks, W).
+        it advanced every world by and the wall time it took (the first chunk includes compilation). on_chunk:
+        optional callable(before, after) of the world states (the first W worlds) around each chunk, e.g. to
+        record planning problems. Returns the final states and the trace of every tick (numpy, leading axes
+        ticks, W).
         """
         cfg = self.config
         num_worlds = layouts.start.shape[0]
@@ -288,10 +291,13 @@ class ClosedLoop:
         traces = []
         for k0 in range(0, cfg.num_ticks, cfg.batching.chunk_ticks):
             start = time.perf_counter()
+            before = ws
             ws, trace = self.chunk(ws, k0, use_perception)
             traces.append(jax.tree.map(np.asarray, trace))
             if progress is not None:
                 progress(cfg.batching.chunk_ticks * cfg.tick_dt, time.perf_counter() - start)
+            if on_chunk is not None:
+                on_chunk(*(jax.tree.map(lambda a: a[:num_worlds], w) for w in (before, ws)))
             if not np.any(np.asarray(ws.outcome) == RUNNING):
                 break
         ws = jax.tree.map(lambda a: a[:num_worlds], ws)

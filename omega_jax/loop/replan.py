@@ -19,14 +19,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from omega_jax.loop import policy
-from omega_jax.loop.config import BATCH_PLANNERS, PLANNERS, LoopConfig
+from omega_jax.loop.config import BATCH_PLANNERS, PLANNERS, BatchingConfig, LoopConfig
 from omega_jax.loop.state import RUNNING, PlanProblem, WorldState
 from omega_jax.loop.tracking import Movers
 from omega_jax.mapping import local_map
 from omega_jax.planning import inflated_map, kinodynamic_astar, planner
 from omega_jax.sim import control
 
-__all__ = ["Motion", "replan_world", "replan_pooled", "replan_worlds", "planning_latency"]
+__all__ = ["Motion", "replan_world", "replan_pooled", "replan_worlds", "planning_latency", "planning_times"]
 
 
 def _plan(cfg: LoopConfig, problem: PlanProblem) -> planner.PlanResult:
@@ -214,3 +214,23 @@ def planning_latency(cfg: LoopConfig, problems: PlanProblem, repeats: int = 3) -
         jax.block_until_ready(run(problems))
         times.append(time.perf_counter() - t0)
     return 1e3 * float(np.median(times)) / problems.start_pos.shape[0]
+
+
+def planning_times(cfg: LoopConfig, problems: PlanProblem, repeats: int = 3) -> np.ndarray:
+    """(W,) wall time (ms) of one call of the loop's planner on each of ``problems`` (leading axis W) alone, the
+    median of ``repeats`` calls after compilation, each ended by ``block_until_ready``: one robot's planning
+    latency, comparable between planners on the same problems."""
+    one = LoopConfig(planner=cfg.planner, planner_kind=cfg.planner_kind, map=cfg.map, targets=cfg.targets,
+                     batching=BatchingConfig(plan_batch=1))
+    run = _planner_runner(one)
+    out = np.empty(problems.start_pos.shape[0])
+    for w in range(out.size):
+        p = jax.tree.map(lambda a, w=w: a[w:w + 1], problems)
+        jax.block_until_ready(run(p))
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(run(p))
+            times.append(time.perf_counter() - t0)
+        out[w] = 1e3 * float(np.median(times))
+    return out

@@ -192,7 +192,8 @@ def test_write_results_adds_the_paired_table(tmp_path):
     rows = report.summarize(trials)
     report.write_results(rows, trials, tmp_path, {"device": "cpu"})
     data = json.loads((tmp_path / "results.json").read_text())
-    assert set(data) == {"meta", "rows", "paired"} and len(data["rows"]) == len(rows)
+    assert set(data) == {"meta", "rows", "paired", "planning_time_paired"} and len(data["rows"]) == len(rows)
+    assert data["planning_time_paired"] == []
     assert [r["world"] for r in data["paired"]] == ["static", "dynamic", "all"]
     assert data["paired"][0]["moving_time_ci_low_s"] is None  # NaN written as null
     text = (tmp_path / "results.md").read_text()
@@ -202,3 +203,43 @@ def test_write_results_adds_the_paired_table(tmp_path):
     report.write_results(report.summarize(lone), lone, tmp_path, {})
     assert json.loads((tmp_path / "results.json").read_text())["paired"] == []
     assert "| A | B |" not in (tmp_path / "results.md").read_text()
+
+
+# ---------------------------------------------------------------- paired planning times
+
+
+def test_paired_speedup_of_known_times():
+    b = np.linspace(10.0, 30.0, 41)
+    a = 0.1 * b  # A takes a tenth of B's time on every problem
+    row = paired.paired_speedup(a, b)
+    assert row["problems"] == 41 and row["median_b_ms"] == pytest.approx(20.0)
+    assert row["speedup"] == pytest.approx(0.9) and row["median_ratio"] == pytest.approx(0.1)
+    assert row["speedup_lo"] == pytest.approx(0.9) and row["speedup_hi"] == pytest.approx(0.9)
+    noisy = a * np.random.default_rng(0).uniform(0.5, 1.5, a.size)
+    row = paired.paired_speedup(noisy, b)
+    assert row["speedup_lo"] < row["speedup"] < row["speedup_hi"] and row == paired.paired_speedup(noisy, b)
+    with pytest.raises(ValueError, match="equal-length"):
+        paired.paired_speedup(a[:3], b)
+    with pytest.raises(ValueError, match="finite"):
+        paired.paired_speedup(np.full(3, np.nan), np.ones(3))
+
+
+def test_bootstrap_interval_of_a_median_resamples_rows():
+    x = np.random.default_rng(1).normal(0.0, 1.0, (60, 2))
+    lo, hi = paired.bootstrap_interval(x[:, 0] - x[:, 1], np.median)
+    assert lo < np.median(x[:, 0] - x[:, 1]) < hi
+    # Rows stay together: a statistic of paired columns that is the same for every resample has a point interval.
+    same = np.stack([x[:, 0], x[:, 0] + 1.0], -1)
+    lo, hi = paired.bootstrap_interval(same, lambda s, axis: np.mean(s[..., 1] - s[..., 0], axis=axis))
+    assert lo == pytest.approx(1.0) and hi == pytest.approx(1.0)
+
+
+def test_write_results_adds_the_planning_time_table(tmp_path):
+    row = {"world": "static", **paired.paired_speedup([1.0, 2.0, 1.5], [10.0, 30.0, 20.0]),
+           "times_ms": {"agr": [1.0, 2.0, 1.5], "esdf": [10.0, 30.0, 20.0]}}
+    trials = [_trial("A", "static", 0, "success", 10.0, 1.0)]
+    report.write_results(report.summarize(trials), trials, tmp_path, {"command": "test"}, [row])
+    text = (tmp_path / "results.md").read_text()
+    assert "| static | 3 | 1.50 | 20.00 | 92.5% [" in text
+    saved = json.loads((tmp_path / "results.json").read_text())["planning_time_paired"]
+    assert saved[0]["times_ms"]["esdf"] == [10.0, 30.0, 20.0]

@@ -59,6 +59,7 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     (["--loop.sim.world.n-walls", "7"], "--loop.sim.world"),
     (["--loop.fusion.completion", "oracle"], "--loop.fusion.completion: the protocol sets it by method"),
     (["--devices", "0"], "--devices"),
+    (["--paired-problems", "-1"], "--paired-problems must be >= 0"),
     (["--videos", "2"], "--videos: trial indices \\[2\\]"),
     (["--videos", "0", "--video-size", "8", "8"], "16 pixels"),
 ])

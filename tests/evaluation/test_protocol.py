@@ -1,0 +1,60 @@
+"""The protocol's planning problems recorded from runs and the paired timing of both planners on them."""
+
+import types
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from omega_jax.evaluation import protocol
+from omega_jax.loop import LoopConfig, state
+
+SHAPE = LoopConfig().map.shape
+
+
+def _problems(n: int, seed: int = 0) -> state.PlanProblem:
+    """n problems in an empty local map with a random block, start and goal 2 m apart inside it."""
+    rng = np.random.default_rng(seed)
+    occ = np.zeros((n,) + SHAPE, bool)
+    for i in range(n):
+        x = rng.integers(25, 35)
+        occ[i, x:x + 3, 20:44, :20] = True
+    origin = np.zeros((n, 3), np.float32)
+    start = np.tile([1.5, 3.2, 0.3], (n, 1)).astype(np.float32)
+    goal = start + np.array([3.5, rng.uniform(-0.5, 0.5), 0.0], np.float32)
+    zeros = np.zeros((n, 3), np.float32)
+    return state.PlanProblem(jnp.asarray(occ), jnp.asarray(origin), jnp.asarray(start), jnp.asarray(zeros),
+                             jnp.asarray(zeros), jnp.asarray(goal), jnp.asarray(zeros), None)
+
+
+def _world(outcome, replans, problems):
+    return types.SimpleNamespace(outcome=np.asarray(outcome), stats=types.SimpleNamespace(replans=np.asarray(replans)),
+                                 problem=problems)
+
+
+def test_recorder_keeps_the_last_problem_of_each_world_that_planned_while_running():
+    before_problems, after_problems = _problems(4, seed=1), _problems(4, seed=2)
+    rec = protocol._ProblemRecorder()
+    # World 0 planned while running, 1 did not plan, 2 had ended before the chunk, 3 planned.
+    rec(_world([state.RUNNING, state.RUNNING, state.SUCCESS, state.RUNNING], [1, 2, 3, 0], before_problems),
+        _world([state.RUNNING, state.RUNNING, state.SUCCESS, state.COLLISION], [4, 2, 5, 1], after_problems))
+    assert len(rec.problems) == 2
+    stacked = protocol._ProblemRecorder.stack(rec.problems, SHAPE)
+    for got, w in zip(range(2), (0, 3)):
+        np.testing.assert_array_equal(np.asarray(stacked.occupancy[got]), np.asarray(after_problems.occupancy[w]))
+        np.testing.assert_array_equal(np.asarray(stacked.goal[got]), np.asarray(after_problems.goal[w]))
+    assert stacked.movers is None
+
+
+def test_paired_planning_time_times_both_planners_on_the_same_problems():
+    rec = protocol._ProblemRecorder()
+    problems = _problems(3)
+    rec(_world([state.RUNNING] * 3, [0] * 3, problems), _world([state.RUNNING] * 3, [1] * 3, problems))
+    args = protocol.ProtocolConfig(paired_problems=2)
+    row = protocol.paired_planning_time(args, "static", rec.problems)
+    assert row["world"] == "static" and row["problems"] == 2
+    agr, esdf = (np.asarray(row["times_ms"][p]) for p in ("agr", "esdf"))
+    assert agr.shape == esdf.shape == (2,) and np.all(agr > 0) and np.all(esdf > 0)
+    assert row["speedup"] == pytest.approx(1 - np.median(agr) / np.median(esdf))
+    assert protocol.paired_planning_time(protocol.ProtocolConfig(paired_problems=0), "static", rec.problems) is None
+    assert protocol.paired_planning_time(args, "static", []) is None
