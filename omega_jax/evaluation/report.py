@@ -25,7 +25,7 @@ from omega_jax.evaluation.paired import wilson_interval
 from omega_jax.loop import state
 from omega_jax.sim import worlds
 
-__all__ = ["COLUMNS", "PLAN_STATUSES", "LEGEND", "PAIRED_LEGEND", "PLANNING_LEGEND", "planning_time_table", "wilson_interval", "trial_records", "summarize",
+__all__ = ["COLUMNS", "PLAN_STATUSES", "LEGEND", "PAIRED_LEGEND", "PLANNING_LEGEND", "FAILURE_CAUSES", "failure_cause", "failure_table", "planning_time_table", "wilson_interval", "trial_records", "summarize",
            "markdown_table", "provenance_line", "write_results", "plot_summary", "plot_moving_time", "draw_layout", "draw_trajectory",
            "plot_trajectories", "plot_local_map"]
 
@@ -50,6 +50,8 @@ def trial_records(method: str, world: str, seeds: Sequence[int], metrics: dict[s
             rec[key] = value if math.isfinite(value) else None
         rec.update({key: int(metrics[key][i]) for key in _INT_METRICS})
         rec["plan_statuses"] = dict(zip(PLAN_STATUSES, map(int, metrics["statuses"][i])))
+        if "collided_with" in metrics:  # the obstacle class of the first collision ("none" without one)
+            rec["collided_with"] = worlds.CLASS_NAMES[int(metrics["collided_with"][i])]
         rec["planning_ms"] = planning_ms
         records.append(rec)
     return records
@@ -165,9 +167,37 @@ PLANNING_LEGEND = ("Planning time paired: AGR-Planner and the ESDF planner (its 
                    "bootstrap 95% interval over problems.")
 
 
+FAILURE_CAUSES = ("collision: wall", "collision: ring", "collision: mover", "collision: other", "timeout",
+                  "numerical")
+
+
+def failure_cause(trial: dict) -> str | None:
+    """A failed trial record's cause (one of :data:`FAILURE_CAUSES`), None for a success."""
+    if trial["outcome"] == "success":
+        return None
+    if trial["outcome"] != "collision":
+        return trial["outcome"]
+    hit = trial.get("collided_with")
+    return f"collision: {hit}" if hit in ("wall", "ring", "mover") else "collision: other"
+
+
+def failure_table(trials: list[dict]) -> str:
+    """Failures by cause per method and world kind (in order of appearance) as GitHub Markdown."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for t in trials:
+        groups.setdefault((t["method"], t["world"]), []).append(t)
+    lines = ["| method | world | trials | " + " | ".join(FAILURE_CAUSES) + " |",
+             "| --- | --- | --- | " + " | ".join("---" for _ in FAILURE_CAUSES) + " |"]
+    for (method, world), group in groups.items():
+        causes = [failure_cause(t) for t in group]
+        lines.append(f"| {method} | {world} | {len(group)} | " + " | ".join(str(causes.count(c)) for c in FAILURE_CAUSES)
+                     + " |")
+    return "\n".join(lines)
+
+
 def write_results(rows: list[dict], trials: list[dict], out: Path, meta: dict,
                   planning_paired: list[dict] | None = None) -> dict[str, Path]:
-    """results.md (the table, then the paired table of :func:`paired.paired_rows` when there are two methods or
+    """results.md (the table, failures by cause, then the paired table of :func:`paired.paired_rows` when there are two methods or
     more, then the paired planning times when given), results.csv (rows), results.json (``rows``, ``paired``,
     ``planning_time_paired`` and ``meta``: command, machine, timings) and trials.json. A ValueError (methods'
     seeds differ) comes after trials.json is written."""
@@ -175,7 +205,8 @@ def write_results(rows: list[dict], trials: list[dict], out: Path, meta: dict,
     paths = {name: out / name for name in ("results.md", "results.csv", "results.json", "trials.json")}
     paths["trials.json"].write_text(json.dumps(trials, indent=1))
     pairs = paired.paired_rows(trials)
-    text = markdown_table(rows) + "\n\n" + LEGEND + "\n"
+    text = markdown_table(rows) + "\n\n" + LEGEND + "\n\nFailures by cause (a collision's obstacle: the first one " \
+        "the robot's hull touched):\n\n" + failure_table(trials) + "\n"
     if pairs:
         text += "\n" + paired.paired_markdown_table(pairs) + "\n\n" + PAIRED_LEGEND + "\n"
     if planning_paired:

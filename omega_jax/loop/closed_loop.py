@@ -307,7 +307,8 @@ class ClosedLoop:
 def trial_metrics(ws: WorldState) -> dict[str, np.ndarray]:
     """Per-world results (W,) of final states: outcome (code), success, moving_time (s, NaN unless success),
     path_length (m), energy (J), air_time (s), replans, plan_failures, guide_plans, escapes, nan_plans, unsafe, stops,
-    perceptions, nan_perceptions, min_clearance (m), statuses (W, 6) planner calls per status code."""
+    perceptions, nan_perceptions, min_clearance (m), collided_with (the first collision's obstacle class,
+    ``worlds.CLASS_NAMES``; 0: none), statuses (W, 6) planner calls per status code."""
     outcome = np.asarray(ws.outcome)
     success = outcome == SUCCESS
     out = {
@@ -318,6 +319,7 @@ def trial_metrics(ws: WorldState) -> dict[str, np.ndarray]:
         "energy": np.asarray(ws.sim.energy),
         "air_time": np.asarray(ws.stats.air_time),
         "min_clearance": np.asarray(ws.sim.min_clearance),
+        "collided_with": np.asarray(ws.sim.collided_with),
     }
     for name in ("replans", "plan_failures", "guide_plans", "escapes", "nan_plans", "unsafe", "stops", "perceptions",
                  "nan_perceptions", "statuses"):

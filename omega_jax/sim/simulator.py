@@ -66,7 +66,9 @@ def make_sim(cfg: SimConfig) -> Sim:
 @flax.struct.dataclass
 class SimState:
     """One world: MJX data, its layout, time t (s), energy (J) so far, power (W) and rotor thrusts (4,) N of the last
-    step, current and minimum clearance (m), and the failure flags ``collided`` and ``nan`` (sticky)."""
+    step, current and minimum clearance (m), the failure flags ``collided`` and ``nan`` (sticky), and
+    ``collided_with`` () int32, the semantic class (``worlds.CLASS_NAMES``) of the obstacle of the first collision
+    (0: none)."""
 
     data: mjx.Data
     layout: Layout
@@ -78,6 +80,7 @@ class SimState:
     min_clearance: jax.Array
     collided: jax.Array
     nan: jax.Array
+    collided_with: jax.Array
 
 
 def sample_layouts(sim: Sim, key: jax.Array, n: int) -> Layout:
@@ -120,7 +123,7 @@ def _with_safety(sim: Sim, state: SimState, data: mjx.Data, thrusts: jax.Array) 
     frozen = bad | state.nan  # once flagged, a world stays where it was last finite
     data = jax.tree.map(lambda old, new: jnp.where(frozen, old, new), state.data, data)
     state = state.replace(data=data)
-    clear, _ = primitives.clearance(scene(sim, state), data.qpos[:3], sim.cfg.robot.hull_radius)
+    clear, cls = primitives.clearance(scene(sim, state), data.qpos[:3], sim.cfg.robot.hull_radius)
     p = jnp.where(frozen, 0.0, rotor_power.power(sim.cfg.energy, thrusts))
     return state.replace(
         t=state.t + sim.cfg.dt,
@@ -131,6 +134,7 @@ def _with_safety(sim: Sim, state: SimState, data: mjx.Data, thrusts: jax.Array) 
         min_clearance=jnp.minimum(state.min_clearance, clear),
         collided=state.collided | (clear < 0),
         nan=frozen,
+        collided_with=jnp.where(~state.collided & (clear < 0), cls, state.collided_with).astype(jnp.int32),
     )
 
 
@@ -144,9 +148,10 @@ def reset(sim: Sim, layout: Layout) -> SimState:
     data = mjx.kinematics(world_model(sim, layout), data)
     zero = jnp.asarray(0.0, jnp.float32)
     state = SimState(data, layout, zero, zero, zero, jnp.zeros(4), jnp.asarray(jnp.inf), jnp.asarray(jnp.inf),
-                     jnp.asarray(False), jnp.asarray(False))
-    clear, _ = primitives.clearance(scene(sim, state), layout.start, sim.cfg.robot.hull_radius)
-    return state.replace(clearance=clear, min_clearance=clear, collided=clear < 0)
+                     jnp.asarray(False), jnp.asarray(False), jnp.asarray(0, jnp.int32))
+    clear, cls = primitives.clearance(scene(sim, state), layout.start, sim.cfg.robot.hull_radius)
+    return state.replace(clearance=clear, min_clearance=clear, collided=clear < 0,
+                         collided_with=jnp.where(clear < 0, cls, 0).astype(jnp.int32))
 
 
 def _dynamic_step(sim: Sim, model: mjx.Model, data: mjx.Data, ref: Reference):

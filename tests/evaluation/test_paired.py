@@ -243,3 +243,14 @@ def test_write_results_adds_the_planning_time_table(tmp_path):
     assert "| static | 3 | 1.50 | 20.00 | 92.5% [" in text
     saved = json.loads((tmp_path / "results.json").read_text())["planning_time_paired"]
     assert saved[0]["times_ms"]["esdf"] == [10.0, 30.0, 20.0]
+
+
+def test_failures_by_cause():
+    trials = [_trial("A", "static", i, o) for i, o in enumerate(["success", "collision", "collision", "timeout",
+                                                                   "numerical", "collision"])]
+    for t, hit in zip(trials, ["none", "wall", "mover", "none", "none", None]):
+        t["collided_with"] = hit
+    assert [report.failure_cause(t) for t in trials] == [None, "collision: wall", "collision: mover", "timeout",
+                                                         "numerical", "collision: other"]
+    table = report.failure_table(trials)
+    assert "| A | static | 6 | 1 | 0 | 1 | 1 | 1 | 1 |" in table

@@ -54,6 +54,7 @@ def test_collision_is_a_failure(loop):
     assert m["outcome"][CRASH] == state.COLLISION
     assert not m["success"][CRASH] and np.isnan(m["moving_time"][CRASH])
     assert m["min_clearance"][CRASH] < 0
+    assert m["collided_with"][CRASH] == worlds.CLASS_NAMES.index("wall") and m["collided_with"][REACH] == 0
 
 
 @pytest.mark.cross_program

@@ -212,6 +212,8 @@ def test_collision_ends_in_failure_flag(kinematic):
     assert bool(final.collided[0]) and float(final.min_clearance[0]) < 0
     assert not bool(final.collided[1]) and float(final.min_clearance[1]) > 0
     assert trace.clearance[0].min() < 0 < trace.clearance[0, 0]
+    # The first collision's obstacle class: world 0's wall; none for world 1.
+    assert int(final.collided_with[0]) == worlds.CLASS_NAMES.index("wall") and int(final.collided_with[1]) == 0
 
 
 def test_kinematic_energy_uses_the_same_power_model(kinematic):
