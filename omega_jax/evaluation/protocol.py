@@ -24,26 +24,37 @@ import numpy as np
 
 from omega_jax.evaluation import paired, report, video
 from omega_jax.loop import closed_loop, perception, replan, state
-from omega_jax.loop.config import LoopConfig
+from omega_jax.loop.config import ORACLE_COMPLETIONS, LatencyConfig, LoopConfig
 from omega_jax.runtime import compile_cache, machine, parallel
 from omega_jax.sim import simulator, worlds
 from omega_jax.ssc import registry
 
-__all__ = ["METHODS", "PROTOCOLS", "KIND_SEED", "ProtocolConfig", "check_args", "method_label", "loop_config",
+__all__ = ["METHODS", "PROTOCOLS", "KIND_SEED", "LATENCY_MODELS", "REFERENCE_FPS", "REFERENCE_PLANNER_S",
+           "ProtocolConfig", "check_args", "method_label", "method_latency", "latency_description", "loop_config",
            "paired_planning_time", "run_kind", "write_figures", "write_videos", "save_traces", "run"]
 
-METHODS = {  # name -> (planner, completion: "network", "oracle" (the true scene in the network's grid) or None)
+# name -> (planner, completion: "network", "oracle" (the true scene in the network's grid), "oracle_map" (the true
+# scene in the whole local map) or None)
+METHODS = {
     "omega": ("agr", "network"),
     "agr": ("agr", None),
     "esdf_occmamba": ("esdf", "network"),
     "esdf": ("esdf", None),
     "agr_oracle": ("agr", "oracle"),
+    "agr_oracle_map": ("agr", "oracle_map"),
 }
 PROTOCOLS = {  # name -> (worlds per kind, methods)
     "default": (2, ("omega", "agr")),
     "paper": (100, tuple(METHODS)),
 }
 KIND_SEED = {"static": 0, "dynamic": 100_000, "toy": 200_000}
+# Latency models (``ProtocolConfig.latency_model``): "none", the world waits for every computation; "reference",
+# each completion network takes its published frame time (the OMEGA paper's FPS table; the oracle completion
+# OccMamba's) and each planner its median single-call time measured here on recorded problems
+# (results/planning_time: one core of a 2-core AMD EPYC, jax 0.11.2).
+LATENCY_MODELS = ("none", "reference")
+REFERENCE_FPS = {"occmamba": 22.1, "sconet": 20.0, "lmscnet": 21.3}
+REFERENCE_PLANNER_S = {"agr": None, "esdf": None}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,6 +75,9 @@ class ProtocolConfig:
     # problems recorded from every method's runs on which AGR-Planner and the ESDF planner are both timed, one call
     # each, when both planners are among the methods (0: skip)
     paired_problems: int = 32
+    # "none": perception and planning take no simulated time; "reference": each method's latency from
+    # REFERENCE_FPS and REFERENCE_PLANNER_S (set --loop.latency.* yourself only with "none")
+    latency_model: Literal["none", "reference"] = "none"
     devices: int | None = None  # split the worlds over this many devices (default: all visible)
     out: Path = Path("runs/rollout")
     plots: bool = True
@@ -97,12 +111,19 @@ def check_args(args: ProtocolConfig) -> tuple[tuple[str, ...], str | None]:
         if args.methods and needing:
             raise SystemExit(f"--perception none: methods {needing} need a network")
         names = tuple(m for m in names if METHODS[m][1] != "network")
+    uses_net = any(METHODS[m][1] == "network" for m in names)
     for flag, value in (("--latency-problems", args.latency_problems), ("--paired-problems", args.paired_problems)):
         if value < 0:
             raise SystemExit(f"{flag} must be >= 0, got {value}")
     if args.trials is not None and args.trials < 1:
         raise SystemExit(f"--trials must be >= 1, got {args.trials}")
     default = LoopConfig()
+    if args.latency_model != "none" and args.loop.latency != default.latency:
+        raise SystemExit(f"--loop.latency.*: --latency-model {args.latency_model} sets each method's latencies; "
+                         "use --latency-model none to set them yourself")
+    if args.latency_model == "reference" and uses_net and args.perception not in REFERENCE_FPS:
+        raise SystemExit(f"--latency-model reference: no published frame rate for {args.perception!r} "
+                         f"(known: {sorted(REFERENCE_FPS)})")
     if args.loop.sim.world != default.sim.world:
         raise SystemExit("--loop.sim.world.*: the protocol sets each world kind's config; choose kinds with --worlds")
     if args.loop.planner_kind != default.planner_kind:
@@ -123,7 +144,6 @@ def check_args(args: ProtocolConfig) -> tuple[tuple[str, ...], str | None]:
             video.check_renderer()
         except (ValueError, RuntimeError) as err:
             raise SystemExit(f"--videos: {err}") from err
-    uses_net = any(METHODS[m][1] == "network" for m in names)
     return tuple(names), (args.perception if uses_net else None)
 
 
@@ -134,14 +154,42 @@ def method_label(method: str, net: str | None) -> str:
     completion = METHODS[method][1]
     if completion == "oracle":
         return f"{planner_name} + oracle completion"
+    if completion == "oracle_map":
+        return f"{planner_name} + oracle map"
     return f"{planner_name} + {net}" if completion else f"{planner_name} (no perception)"
 
 
-def loop_config(args: ProtocolConfig, kind: str, planner_kind: str, completion: str = "network") -> LoopConfig:
-    """``args.loop`` in world kind ``kind`` with planner ``planner_kind`` and completion kind ``completion``."""
+def method_latency(args: ProtocolConfig, planner_kind: str, completion: str | None) -> LatencyConfig:
+    """The latencies (s) a method runs with under ``args.latency_model``."""
+    if args.latency_model == "none":
+        return args.loop.latency
+    planner_s = REFERENCE_PLANNER_S[planner_kind]
+    if planner_s is None:
+        raise SystemExit(f"--latency-model reference: no measured latency for planner {planner_kind!r} yet")
+    net = "occmamba" if completion in ORACLE_COMPLETIONS else args.perception
+    perception_s = 0.0 if completion is None else 1.0 / REFERENCE_FPS[net]
+    return LatencyConfig(planner=planner_s, perception=perception_s)
+
+
+def latency_description(args: ProtocolConfig, methods: tuple[str, ...]) -> str:
+    """Which latency model ran, with each method's latencies, for the results' provenance line."""
+    if args.latency_model == "none":
+        lat = args.loop.latency
+        return f"none (perception {lat.perception} s, planner {lat.planner} s for every method)"
+    parts = []
+    for m in methods:
+        lat = method_latency(args, *METHODS[m])
+        parts.append(f"{m}: perception {lat.perception * 1e3:.1f} ms, planner {lat.planner * 1e3:.1f} ms")
+    return "reference (" + "; ".join(parts) + ")"
+
+
+def loop_config(args: ProtocolConfig, kind: str, planner_kind: str, completion: str | None = "network") -> LoopConfig:
+    """``args.loop`` in world kind ``kind`` with planner ``planner_kind``, completion kind ``completion`` (None: no
+    perception) and the latency model's latencies."""
     sim = dataclasses.replace(args.loop.sim, world=worlds.world_config(kind))
-    fusion = dataclasses.replace(args.loop.fusion, completion=completion)
-    return dataclasses.replace(args.loop, sim=sim, planner_kind=planner_kind, fusion=fusion)
+    fusion = dataclasses.replace(args.loop.fusion, completion=completion or "network")
+    return dataclasses.replace(args.loop, sim=sim, planner_kind=planner_kind, fusion=fusion,
+                               latency=method_latency(args, planner_kind, completion))
 
 
 def _layouts(s: simulator.Sim, seeds: list[int]) -> worlds.Layout:
@@ -199,7 +247,7 @@ def paired_planning_time(args: ProtocolConfig, kind: str, recorded: list[dict]) 
     rng = np.random.default_rng(args.seed)
     pick = sorted(rng.choice(len(recorded), min(args.paired_problems, len(recorded)), replace=False))
     problems = _ProblemRecorder.stack([recorded[i] for i in pick], args.loop.map.shape)
-    times = {p: replan.planning_times(loop_config(args, kind, p), problems) for p in ("agr", "esdf")}
+    times = {p: replan.planning_times(loop_config(args, kind, p, None), problems) for p in ("agr", "esdf")}
     row = paired.paired_speedup(times["agr"], times["esdf"])
     return {"world": kind, **row, "times_ms": {p: t.tolist() for p, t in times.items()}}
 
@@ -213,12 +261,15 @@ def run_kind(args: ProtocolConfig, kind: str, methods: tuple[str, ...], net, mes
     both_planners = {METHODS[m][0] for m in methods} == {"agr", "esdf"}
     recorder = _ProblemRecorder() if both_planners and args.paired_problems else None
     # Methods that share a planner and a completion kind share one compiled loop.
-    groups = dict.fromkeys((METHODS[m][0], METHODS[m][1] == "oracle") for m in methods)
-    for planner_kind, oracle in groups:
-        mine = [m for m in methods if (METHODS[m][0], METHODS[m][1] == "oracle") == (planner_kind, oracle)]
-        cfg = loop_config(args, kind, planner_kind, "oracle" if oracle else "network")
-        loop = closed_loop.ClosedLoop(cfg, net if any(METHODS[m][1] == "network" for m in mine) else None,
-                                      mesh if mesh.size > 1 else None)
+    def group(m):  # network and no perception share a program (use_perception tells them apart); oracles do not
+        planner_kind, completion = METHODS[m]
+        return planner_kind, completion if completion in ORACLE_COMPLETIONS else None
+
+    for planner_kind, oracle in dict.fromkeys(map(group, methods)):
+        mine = [m for m in methods if group(m) == (planner_kind, oracle)]
+        with_net = any(METHODS[m][1] == "network" for m in mine)
+        cfg = loop_config(args, kind, planner_kind, oracle or ("network" if with_net else None))
+        loop = closed_loop.ClosedLoop(cfg, net if with_net else None, mesh if mesh.size > 1 else None)
         layouts = _layouts(loop.sim, seeds)
         for method in mine:
             label = method_label(method, net.name if net else None)
@@ -332,6 +383,7 @@ def run(args: ProtocolConfig) -> dict:
     total = time.perf_counter() - start
     rows = report.summarize(records)
     meta = {"command": " ".join(sys.argv), "args": {k: str(v) for k, v in vars(args).items()},
+            "latency_model": latency_description(args, methods),
             **machine.machine_info(), "devices": mesh.size, "perception_weights": net.source if net else None,
             "total_wall_s": total, **timing,
             "world_sim_s_per_wall_s": timing["world_sim_s"] / max(timing["wall_s"], 1e-9),

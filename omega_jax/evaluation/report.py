@@ -128,10 +128,11 @@ def markdown_table(rows: list[dict]) -> str:
 
 
 def provenance_line(meta: dict) -> str:
-    """One line naming what the table depends on: device, instruction set, jax, commit and command (from the
-    keys of ``machine.machine_info`` in ``meta``; absent keys are left out)."""
+    """One line naming what the table depends on: device, instruction set, jax, commit, latency model and command
+    (from the keys of ``machine.machine_info`` and the protocol's in ``meta``; absent keys are left out)."""
     parts = [f"{label} {meta[key]}" for label, key in (("device", "device"), ("instruction set", "isa_used"),
-                                                        ("jax", "jax"), ("commit", "commit"), ("command", "command"))
+                                                        ("jax", "jax"), ("commit", "commit"),
+                                                        ("latency model", "latency_model"), ("command", "command"))
              if meta.get(key)]
     return "Run on: " + "; ".join(parts) if parts else ""
 

@@ -9,6 +9,7 @@ from omega_jax.loop.config import (
     BATCH_PLANNERS,
     CAMERA,
     COMPLETIONS,
+    ORACLE_COMPLETIONS,
     LIDAR,
     MAP,
     MOVER_SOURCES,
@@ -27,6 +28,7 @@ from omega_jax.loop.perception import (
     GRID,
     GROUND_CLASSES,
     MOVER_CLASSES,
+    MAP_ORACLE_GRID,
     ORACLE_GRID,
     PRETRAINED,
     GridConfig,
@@ -72,6 +74,7 @@ from omega_jax.loop.state import (
     Trace,
     WorldState,
     init_world,
+    layout_key,
 )
 from omega_jax.loop.tracking import (
     Movers,
@@ -88,7 +91,7 @@ __all__ = [
     "closed_loop", "config", "perception", "policy", "replan", "sim_dataset", "state", "tracking", "BATCH_PLANNERS",
     "BatchingConfig", "CAMERA", "COLLISION", "COMPLETIONS", "ClosedLoop", "ExportArgs", "FRAME_STRIDE",
     "FusionConfig", "GRID", "GROUND_CLASSES", "GridConfig", "LIDAR", "LatencyConfig", "LoopConfig", "MAP",
-    "MOVER_CLASSES", "MOVER_SOURCES", "Motion", "MoverConfig", "Movers", "NUMERICAL", "ORACLE_GRID", "OUTCOMES",
+    "MOVER_CLASSES", "MOVER_SOURCES", "Motion", "MoverConfig", "Movers", "NUMERICAL", "ORACLE_COMPLETIONS", "ORACLE_GRID", "MAP_ORACLE_GRID", "layout_key", "OUTCOMES",
     "PLANNER", "PLANNERS", "POINT_IDS", "PRETRAINED", "Pending", "PendingPrediction", "Perception", "PlanProblem", "RUNNING",
     "STATUS_COUNT", "SUCCESS", "SafetyConfig", "SensingConfig", "Stats", "TIMEOUT", "TargetConfig", "Trace",
     "Tracks", "VOXEL", "VOXEL_IDS", "WorldState", "airborne_height", "checkpoint_perception", "escape_start",

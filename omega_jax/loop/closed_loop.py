@@ -37,7 +37,7 @@ from jax.sharding import PartitionSpec
 
 from omega_jax.geometry import raycast, sensor_noise
 from omega_jax.loop import perception, replan, tracking
-from omega_jax.loop.config import LoopConfig
+from omega_jax.loop.config import ORACLE_COMPLETIONS, LoopConfig
 from omega_jax.loop.state import (COLLISION, NUMERICAL, RUNNING, SUCCESS, TIMEOUT, PendingPrediction, Trace,
                                   WorldState, init_world)
 from omega_jax.mapping import local_map, tracker
@@ -89,13 +89,13 @@ def airborne_height(cfg: LoopConfig) -> float:
 def _perceive(cfg: LoopConfig, s: simulator.Sim, net: perception.Perception | None, net_state, ws: WorldState,
               cloud) -> WorldState:
     """The network on every world's cloud (one batch), or the oracle's true scene in the same grid
-    (``fusion.completion`` "oracle"), its obstacles fused into the maps of the worlds on the ground (of all of them with
+    (``fusion.completion`` "oracle"), or in the whole map around the robot ("oracle_map"), its obstacles fused into the maps of the worlds on the ground (of all of them with
     ``fusion.perceive_airborne``)."""
     wheel = cfg.sim.robot.wheel_radius
     pos = ws.sim.data.qpos[:, :3]
     yaw = jax.vmap(_yaw)(ws.sim.data)
-    if cfg.fusion.completion == "oracle":
-        grid = perception.ORACLE_GRID
+    if cfg.fusion.completion in ORACLE_COMPLETIONS:
+        grid = perception.ORACLE_GRID if cfg.fusion.completion == "oracle" else perception.MAP_ORACLE_GRID
         # Tracked movers stay out of the map (see _sense); otherwise the oracle's grid shows them where they are.
         mover = worlds.CLASS_NAMES.index("mover") if cfg.tracks_movers else None
         obstacle = jax.vmap(lambda st, x, y: perception.oracle_obstacles(grid, simulator.scene(s, st), x, y, wheel,
@@ -201,7 +201,7 @@ def _tick(cfg: LoopConfig, s: simulator.Sim, net, net_state, use_net, ws: WorldS
     """One sensor tick of all worlds (leading axis W) at tick index k."""
     before = ws
     ws, cloud = jax.vmap(lambda w: _sense(cfg, s, w))(ws)
-    if net is not None or cfg.fusion.completion == "oracle":
+    if net is not None or cfg.fusion.completion in ORACLE_COMPLETIONS:
         if ws.pending_prediction is not None:
             ws = jax.lax.cond(jnp.any(ws.pending_prediction.active), functools.partial(_fuse_due, cfg),
                               lambda w: w, ws)
@@ -268,7 +268,7 @@ class ClosedLoop:
 
     def chunk(self, ws: WorldState, k0: int, use_perception: bool = False) -> tuple[WorldState, Trace]:
         """``batching.chunk_ticks`` ticks from tick ``k0`` (jitted; the same program with and without perception)."""
-        if use_perception and self.net is None and self.config.fusion.completion != "oracle":
+        if use_perception and self.net is None and self.config.fusion.completion not in ORACLE_COMPLETIONS:
             raise ValueError("use_perception=True needs a ClosedLoop built with a network (or the oracle completion)")
         sim_arrays, net_state = self._shared
         return self._chunk(sim_arrays, ws, jnp.asarray(k0, jnp.int32), net_state, jnp.asarray(use_perception))

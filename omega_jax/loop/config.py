@@ -18,12 +18,13 @@ from omega_jax.mapping import local_map, tracker
 from omega_jax.planning import bspline_optimizer, kinodynamic_astar, planner, planner_esdf
 from omega_jax.sim import robot, simulator, worlds
 
-__all__ = ["MOVER_SOURCES", "COMPLETIONS", "PLANNERS", "BATCH_PLANNERS", "LIDAR", "CAMERA", "MAP", "PLANNER",
+__all__ = ["MOVER_SOURCES", "COMPLETIONS", "ORACLE_COMPLETIONS", "PLANNERS", "BATCH_PLANNERS", "LIDAR", "CAMERA", "MAP", "PLANNER",
            "SensingConfig", "FusionConfig", "TargetConfig", "SafetyConfig", "MoverConfig", "LatencyConfig",
            "BatchingConfig", "LoopConfig"]
 
 MOVER_SOURCES = ("oracle", "tracker")
-COMPLETIONS = ("network", "oracle")
+COMPLETIONS = ("network", "oracle", "oracle_map")
+ORACLE_COMPLETIONS = ("oracle", "oracle_map")
 PLANNERS = {"agr": planner.plan, "esdf": planner_esdf.plan_esdf}
 BATCH_PLANNERS = {"agr": planner.plan_batch, "esdf": planner_esdf.plan_esdf_batch}
 
@@ -86,7 +87,9 @@ class FusionConfig:
     """How the completion network's predictions (or, as an oracle bound, the true scene in the network's grid)
     enter the local map (``mapping.local_map.mark_predicted``)."""
 
-    completion: str = "network"  # "network": the completion network's; "oracle": the true scene in its grid
+    # "network": the completion network's; "oracle": the true scene in the network's grid; "oracle_map": the true
+    # scene in the whole local map around the robot (a map of everything)
+    completion: str = "network"
     perception_every: int = 5  # ticks between network runs
     self_clear: float = 0.9  # m; predicted voxels this close to the robot are dropped (it stands there)
     perceive_airborne: bool = False  # fuse scans taken in the air too (off: the map keeps the last ground run's)

@@ -30,7 +30,7 @@ from omega_jax.mapping import local_map
 from omega_jax.sim import robot, worlds
 from omega_jax.ssc import checkpoint, kitti, registry
 
-__all__ = ["GRID", "GROUND_CLASSES", "MOVER_CLASSES", "PRETRAINED", "GridConfig", "ORACLE_GRID", "Perception",
+__all__ = ["GRID", "GROUND_CLASSES", "MOVER_CLASSES", "PRETRAINED", "GridConfig", "ORACLE_GRID", "MAP_ORACLE_GRID", "Perception",
            "random_perception", "checkpoint_perception", "load_perception", "obstacle_classes", "network_inputs",
            "to_local_map", "predict_obstacles", "oracle_obstacles"]
 
@@ -53,6 +53,9 @@ class GridConfig:
 
 
 ORACLE_GRID = GridConfig(**GRID)  # the oracle completion's grid: the loop network's
+# The map oracle's grid: 9.6 x 9.6 m around the robot, so that it covers the 6.4 x 6.4 m local map at any yaw, and
+# from the network grid's floor up past the map's top.
+MAP_ORACLE_GRID = GridConfig(grid_shape=(48, 48, 17), origin=(-4.8, -4.8, -0.4), voxel_size=0.2)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

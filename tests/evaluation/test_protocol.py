@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from omega_jax.evaluation import protocol
-from omega_jax.loop import LoopConfig, state
+from omega_jax.loop import LoopConfig, config, state
 
 SHAPE = LoopConfig().map.shape
 
@@ -58,3 +58,23 @@ def test_paired_planning_time_times_both_planners_on_the_same_problems():
     assert row["speedup"] == pytest.approx(1 - np.median(agr) / np.median(esdf))
     assert protocol.paired_planning_time(protocol.ProtocolConfig(paired_problems=0), "static", rec.problems) is None
     assert protocol.paired_planning_time(args, "static", []) is None
+
+
+def test_reference_latency_model_gives_each_method_its_latencies(monkeypatch):
+    monkeypatch.setitem(protocol.REFERENCE_PLANNER_S, "agr", 0.004)
+    monkeypatch.setitem(protocol.REFERENCE_PLANNER_S, "esdf", 0.04)
+    args = protocol.ProtocolConfig(latency_model="reference")
+    lat = {m: protocol.method_latency(args, *protocol.METHODS[m]) for m in protocol.METHODS}
+    assert lat["omega"].perception == pytest.approx(1 / 22.1) and lat["omega"].planner == 0.004
+    assert lat["agr"].perception == 0.0 and lat["esdf"].planner == 0.04
+    assert lat["agr_oracle"].perception == lat["omega"].perception  # the oracle as fast as OccMamba
+    cfg = protocol.loop_config(args, "static", "esdf", "network")
+    assert cfg.latency.planner == 0.04 and cfg.latency.perception == pytest.approx(1 / 22.1)
+    assert "omega: perception 45.2 ms, planner 4.0 ms" in protocol.latency_description(args, ("omega", "agr"))
+    none = protocol.ProtocolConfig()
+    assert protocol.loop_config(none, "static", "agr", "network").latency == LoopConfig().latency
+    with pytest.raises(SystemExit, match="--loop.latency"):
+        protocol.check_args(protocol.ProtocolConfig(
+            latency_model="reference", loop=LoopConfig(latency=config.LatencyConfig(planner=0.1))))
+    with pytest.raises(SystemExit, match="no published frame rate"):
+        protocol.check_args(protocol.ProtocolConfig(latency_model="reference", perception="ssc_rs"))

@@ -221,15 +221,17 @@ def test_with_planner_latency_the_robot_still_reaches_the_goal():
     assert m["replans"][0] >= 2 and m["nan_plans"][0] == 0
 
 
-def test_oracle_completion_fuses_the_true_scene_without_a_network():
+@pytest.mark.parametrize("completion, covered", [("oracle", 0.2), ("oracle_map", 0.8)])
+def test_oracle_completion_fuses_the_true_scene_without_a_network(completion, covered):
     """``fusion.completion`` "oracle" needs no network: the loop fuses the true scene in the network's grid by the
     same rule as the network's predictions (perceptions counted, voxels completed), and every voxel it adds to the
-    map as an obstacle without observing it lies on a true obstacle (within a grid voxel's half diagonal)."""
-    cfg = dataclasses.replace(CFG, fusion=config.FusionConfig(completion="oracle"))
+    map as an obstacle without observing it lies on a true obstacle (within a grid voxel's half diagonal);
+    "oracle_map" does so in the whole local map."""
+    cfg = dataclasses.replace(CFG, fusion=config.FusionConfig(completion=completion))
     lp = closed_loop.ClosedLoop(cfg)
     layouts = simulator.sample_layouts(lp.sim, jax.random.key(0), 2)
     ws, _ = lp.chunk(lp.init(layouts), 0, use_perception=True)
-    assert np.all(np.asarray(ws.stats.perceptions) >= 1) and np.asarray(ws.map.completed).mean() > 0.2
+    assert np.all(np.asarray(ws.stats.perceptions) >= 1) and np.asarray(ws.map.completed).mean() > covered
     half_diagonal = np.sqrt(3) * 0.1
     added = 0
     for w in range(2):
