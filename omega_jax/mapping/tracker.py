@@ -16,23 +16,27 @@ One scan goes through four fixed-shape stages, each a pure function that jits an
    from every track (and from every larger detection) start tentative tracks in free slots, a tentative track is
    confirmed at ``confirm_hits`` hits, and tracks die after ``tentative_coast`` (tentative) or ``max_coast``
    (confirmed) s without a detection; of two tracks closer than ``merge_distance`` the weaker one dies.
-4. :func:`predicted`: the confirmed tracks extrapolated to any time, for the planner
+4. :func:`predicted`: the moving confirmed tracks extrapolated to any time, for the planner
    (``Movers(*predicted(cfg, state, t))`` in the closed loop's terms).
 
-The map rule of :func:`explained_by_map`: a return is a candidate only if its voxel has been observed and is
-believed free (log-odds below 0: rays have crossed it more than returns have landed in it) and neither it nor
-any voxel of the 3 x 3 x 3 block around it holds occupied belief (log-odds above 0). Returns in occupied voxels or next to one
-(static surfaces, with a voxel of slack for grazing rays), in never-observed voxels and outside the map are
-explained. The map must not learn the movers being tracked, or their next returns land next to their own marks:
-integrate each scan with ``mark=~on_tracks(...)`` (:func:`track_scan` does all of it in the right order).
+The map rule (:func:`explained_by_map` with ``slack`` and ``explain_logodds``): a return is a candidate only if
+its voxel has been observed and neither it nor any voxel within ``slack`` voxels of it holds log-odds above
+``explain_logodds`` (occupied belief). Returns in occupied voxels (static surfaces), in never-observed voxels and
+outside the map are explained. Returns that a live track claims (:func:`on_tracks`, the tracks predicted to the
+scan's time) are explained only by voxels above ``claim_logodds`` (repeatedly hit: static surfaces), never by
+never-observed ones, so a tracked mover stays visible next to the weak marks it left before it was tracked. The
+map must not learn the movers being tracked, or their next returns land on their own marks: integrate each scan
+with ``mark=~on_tracks(...)`` (:func:`track_scan` does all of it in the right order). Confirmed tracks slower than
+``min_speed`` are static: they claim no returns (so the map learns what they stand on) and are not reported.
 
-Failure modes of that rule: a mover first seen in never-observed space (at start-up, emerging from behind a wall,
-entering the map's edge) is marked into the map like a wall and is detected only once part of it moves into
+Failure modes of that rule: a mover first seen in never-observed space (at start-up, emerging from behind an
+obstacle, entering the map's edge) is marked into the map like a wall and is detected once part of it moves into
 space observed free (its leading edge when it moves across the view, at once when it approaches); a mover that
-only recedes from the sensor moves into its own shadow, never observed, and is not detected; a mover that stops
-is slowly learnt by the map's free-space updates only if untracked, and a tracked one that stops is kept as a
-track at zero velocity. A static surface that the map has only seen as free (a thin object missed by earlier
-beams) makes a spurious detection until its returns mark it.
+only recedes from the sensor moves into its own shadow, never observed, and is detected late; a mover that stops
+becomes a static track and then part of the map. With no slack, returns of a static surface in voxels that rays
+have grazed free (thin ring tubes) make spurious detections until their returns mark them; such a track stays
+near zero speed and is not reported when ``min_speed`` is set, though a young track's velocity estimate can
+exceed it.
 
 Centroid bias: the returns of a cylinder lie on its near side. For rays evenly spread in bearing (LiDAR azimuths,
 camera columns) their mean lies ``centroid_bias(r, d)`` nearer the sensor than the axis: pi r / 4 for a distant
@@ -76,7 +80,8 @@ __all__ = [
 
 @dataclasses.dataclass(frozen=True)
 class TrackerConfig:
-    """Static tracker settings (hashable). Defaults suit 0.3 m movers at up to 1 m/s scanned at 10 Hz."""
+    """Static tracker settings (hashable). Defaults suit 0.3 m movers at 0.2 to 1 m/s scanned at 10 Hz in a local
+    map of 0.1 m voxels."""
 
     max_tracks: int = 16  # K: track slots (count)
     max_detections: int = 16  # D: detections kept per scan, those with most returns (count)
@@ -97,6 +102,11 @@ class TrackerConfig:
     object_radius: float = 0.3  # radius of the tracked cylinders, for the centroid bias (m; 0: no correction)
     merge_distance: float = 0.4  # no birth this close to a track; of two tracks this close the weaker dies (m)
     claim_margin: float = 0.2  # on_tracks claims returns within object_radius + this of a live track (m)
+    claimed_candidates: bool = False  # returns on_tracks claims before the update are explained only by claim_logodds
+    claim_logodds: float = 2.0  # log-odds above which a voxel explains claimed returns in and next to it
+    min_speed: float = 0.0  # confirmed tracks slower than this (m/s) are static: not reported, claim no returns
+    explain_logodds: float = 0.0  # map log-odds above which a voxel explains the other returns in and next to it
+    slack: int = 1  # voxels around a return's own voxel whose belief may explain it (count per axis and side)
 
     def __post_init__(self):
         def need(name, ok, what):
@@ -113,7 +123,11 @@ class TrackerConfig:
             v = getattr(self, name)
             need(name, isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0,
                  "a finite number > 0")
-        for name in ("object_radius", "merge_distance", "claim_margin", "min_spread"):
+        need("claimed_candidates", isinstance(self.claimed_candidates, bool), "a bool")
+        need("slack", isinstance(self.slack, (int, np.integer)) and not isinstance(self.slack, bool) and self.slack >= 0,
+             "an integer >= 0")
+        for name in ("object_radius", "merge_distance", "claim_margin", "min_spread", "explain_logodds", "min_speed",
+                     "claim_logodds"):
             v = getattr(self, name)
             need(name, isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0,
                  "a finite number >= 0")
@@ -167,11 +181,12 @@ def candidates(cfg: TrackerConfig, points: jax.Array, hit: jax.Array, explained:
 
 
 def explained_by_map(map_cfg: local_map.MapConfig, m: local_map.LocalMap, points: jax.Array,
-                     slack: tuple[int, int, int] = (1, 1, 1)) -> jax.Array:
-    """(R,) bool: world points (R, 3) m that the map ``m`` explains; False only for points whose voxel was observed
-    with log-odds below 0 and where no voxel within ``slack`` (x, y, z) voxels of it (a block of (2 s + 1) voxels
-    per axis) has log-odds above 0. Unobserved voxels and points outside the map are explained (see the module
-    docstring for the failure modes). Use the map as it was before this scan was integrated.
+                     slack: tuple[int, int, int] = (1, 1, 1), occupied_above: float = 0.0,
+                     unobserved: bool = True) -> jax.Array:
+    """(R,) bool: world points (R, 3) m that the map ``m`` explains: points outside the map, points in a voxel
+    never observed (when ``unobserved``), and points where some voxel within ``slack`` (x, y, z) voxels (a block
+    of (2 s + 1) voxels per axis, its own voxel included) has log-odds above ``occupied_above``. Use the map as it
+    was before this scan was integrated (see the module docstring for the failure modes).
 
     One voxel of slack absorbs the rounding of returns on static surfaces; more also hides movers near their own
     start-up marks (see the module docstring) for longer."""
@@ -183,10 +198,10 @@ def explained_by_map(map_cfg: local_map.MapConfig, m: local_map.LocalMap, points
     nb_in = jnp.all((nb >= 0) & (nb < shape), axis=-1)
     logodds, observed = m.logodds.ravel(), m.observed.ravel()
     nb_flat = jnp.ravel_multi_index(tuple(jnp.moveaxis(nb, -1, 0)), map_cfg.shape, mode="clip")
-    near_occupied = jnp.any(nb_in & (logodds[nb_flat] > 0), axis=1)
+    near_occupied = jnp.any(nb_in & (logodds[nb_flat] > occupied_above), axis=1)
     own = nb_flat[:, 0]
-    free = nb_in[:, 0] & observed[own] & (logodds[own] < 0)
-    return ~(free & ~near_occupied)
+    known = nb_in[:, 0] & (observed[own] | (not unobserved))
+    return ~known | near_occupied
 
 
 # ------------------------------------------------------------------------------------------------------- detection
@@ -394,24 +409,31 @@ def update(cfg: TrackerConfig, state: TrackState, det: Detections, t) -> TrackSt
         ids=jnp.where(alive, ids, -1), next_id=state.next_id + jnp.sum(new).astype(jnp.int32), t=t)
 
 
+def _moving(cfg: TrackerConfig, state: TrackState) -> jax.Array:
+    """(K,) bool: tracks at least ``min_speed`` fast."""
+    return jnp.sum(state.x[:, 2:] ** 2, -1) >= cfg.min_speed ** 2
+
+
 def predicted(cfg: TrackerConfig, state: TrackState, t) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The confirmed tracks at time t () s (constant velocity from ``state.t``, either direction): xy (K, 2) m,
+    """The confirmed tracks at least ``min_speed`` fast at time t () s (constant velocity from ``state.t``, either
+    direction): xy (K, 2) m,
     vel (K, 2) m/s, valid (K,) bool; zeros where not valid. The closed loop's ``Movers(xy, vel, seen)``."""
-    del cfg
-    valid = state.alive & state.confirmed
+    valid = state.alive & state.confirmed & _moving(cfg, state)
     xy = state.x[:, :2] + state.x[:, 2:] * (_f32(t) - state.t)
     return jnp.where(valid[:, None], xy, 0.0), jnp.where(valid[:, None], state.x[:, 2:], 0.0), valid
 
 
 def on_tracks(cfg: TrackerConfig, state: TrackState, points: jax.Array, hit: jax.Array, t) -> jax.Array:
     """(R,) bool: returns (world points (R, 3) m, ``hit`` (R,)) in the height band within ``object_radius +
-    claim_margin`` m (horizontally) of a live track (tentative ones included) predicted to time t () s. Integrate
+    claim_margin`` m (horizontally) of a live track (tentative ones, and confirmed ones at least ``min_speed`` fast)
+    predicted to time t () s. Integrate
     the map with ``mark=~on_tracks(...)``, so that it does not learn the movers the tracker follows."""
     xy = state.x[:, :2] + state.x[:, 2:] * (_f32(t) - state.t)
     d = jnp.linalg.norm(points[:, None, :2] - xy[None], axis=-1)  # (R, K)
     z = points[:, 2]
     band = (z >= cfg.z_band[0]) & (z <= cfg.z_band[1])
-    return hit & band & jnp.any(state.alive[None] & (d <= cfg.object_radius + cfg.claim_margin), axis=1)
+    claims = state.alive & (~state.confirmed | _moving(cfg, state))
+    return hit & band & jnp.any(claims[None] & (d <= cfg.object_radius + cfg.claim_margin), axis=1)
 
 
 def track_scan(cfg: TrackerConfig, map_cfg: local_map.MapConfig, state: TrackState, m: local_map.LocalMap,
@@ -421,7 +443,11 @@ def track_scan(cfg: TrackerConfig, map_cfg: local_map.MapConfig, state: TrackSta
     (R, 3) m, ``hit`` (R,) bool, taken from ``sensor_origin`` (3,) m at time t () s. Returns the new tracks, the
     scan's detections and ``mark`` (R,) bool, the returns that may mark the map (pass it to
     :func:`~omega_jax.mapping.local_map.integrate` / ``integrate_cloud`` for this scan)."""
-    cand = candidates(cfg, points, hit, explained_by_map(map_cfg, m, points))
+    explained = explained_by_map(map_cfg, m, points, (cfg.slack,) * 3, cfg.explain_logodds)
+    if cfg.claimed_candidates:
+        strong = explained_by_map(map_cfg, m, points, (cfg.slack,) * 3, cfg.claim_logodds, unobserved=False)
+        explained = jnp.where(on_tracks(cfg, state, points, hit, t), strong, explained)
+    cand = candidates(cfg, points, hit, explained)
     det = detect(cfg, points, cand, sensor_origin)
     state = update(cfg, state, det, t)
     return state, det, ~on_tracks(cfg, state, points, hit, t)

@@ -103,22 +103,22 @@ def _step_fn(sensor, cfg=CFG):
 STEPS = {}
 
 
-def _jit_step(sensor):
-    if sensor not in STEPS:
-        STEPS[sensor] = jax.jit(_step_fn(sensor))
-    return STEPS[sensor]
+def _jit_step(sensor, cfg=CFG):
+    if (sensor, cfg) not in STEPS:
+        STEPS[sensor, cfg] = jax.jit(_step_fn(sensor, cfg))
+    return STEPS[sensor, cfg]
 
 
-def _run(sensor, movers, robot, duration, statics=None):
+def _run(sensor, movers, robot, duration, statics=None, cfg=CFG):
     """Run a scenario. movers(t) -> (xy (3, 2), vel (3, 2), valid (3,)); robot(t) -> (pos (3,), yaw). Returns a
     dict of per-tick numpy histories."""
-    step = _jit_step(sensor)
+    step = _jit_step(sensor, cfg)
     statics = _statics() if statics is None else statics
-    state = tr.init_tracks(CFG)
+    state = tr.init_tracks(cfg)
     pos0, _ = robot(0.0)
     m = lm.empty_map(MAP, jnp.asarray([pos0[0], pos0[1], 0.0]))
     hist = {k: [] for k in ("t", "x", "confirmed", "alive", "ids", "true_xy", "true_vel", "valid", "seen", "ndet",
-                            "pos", "yaw", "t_update")}
+                            "pos", "yaw", "t_update", "reported")}
     for i in range(round(duration / DT) + 1):
         t = i * DT
         xy, vel, valid = movers(t)
@@ -127,15 +127,15 @@ def _run(sensor, movers, robot, duration, statics=None):
         for k, v in (("t", t), ("x", state.x), ("confirmed", state.confirmed), ("alive", state.alive),
                      ("ids", state.ids), ("true_xy", xy), ("true_vel", vel), ("valid", valid), ("seen", seen),
                      ("ndet", det.valid.sum()), ("pos", pos), ("yaw", yaw),
-                     ("t_update", state.t_update)):
+                     ("t_update", state.t_update), ("reported", tr.predicted(cfg, state, _f(t))[2])):
             hist[k].append(np.asarray(v))
     return {k: np.stack(v) for k, v in hist.items()}
 
 
 def _errors(h, settle=1.0):
-    """Per tick and true mover: the position / velocity error (m, m/s) of the nearest confirmed track (nan: none
-    within 1 m), the age (s) of that track since its birth, whether the mover was seen this tick, and per tick the
-    number of confirmed tracks farther than 1 m from every true mover (false tracks)."""
+    """Per tick and true mover: the position / velocity error (m, m/s) of the nearest reported track (confirmed
+    and moving, :func:`tracker.predicted`; nan: none within 1 m), the age (s) of that track since its birth, and
+    per tick the number of reported tracks farther than 1 m from every true mover (false tracks)."""
     birth = {}
     n_t, n_m = h["valid"].shape
     pos_err, vel_err, age = (np.full((n_t, n_m), np.nan) for _ in range(3))
@@ -143,7 +143,7 @@ def _errors(h, settle=1.0):
     for i in range(n_t):
         for k in np.flatnonzero(h["alive"][i]):
             birth.setdefault(int(h["ids"][i, k]), h["t"][i])
-        conf = np.flatnonzero(h["confirmed"][i])
+        conf = np.flatnonzero(h["reported"][i])
         tracks = h["x"][i, conf]
         truth = np.where(h["valid"][i][:, None], h["true_xy"][i], 1e6)
         if len(conf):
@@ -448,13 +448,12 @@ def test_movers_appearing_in_observed_free_space_are_tracked_at_once():
 
 @pytest.mark.parametrize("sensor", [LIDAR, CAMERA], ids=["lidar", "camera"])
 def test_static_clutter_makes_few_false_tracks(sensor):
-    """Four walls and two rings, no mover, 5 s from an empty map, robot at rest and driving: at most one confirmed
-    (so false) track per run, confirmed for at most 25 of its 51 ticks (measured: none for the LiDAR; the camera
-    driving: one, for 18 ticks, on a wall it grazes; none at rest)."""
+    """Four walls and two rings, no mover, 5 s from an empty map, robot at rest and driving: at most one reported
+    (confirmed and moving, so false) track per run, reported for at most 25 of its 51 ticks."""
     for robot in (CAMERA_ROBOTS if isinstance(sensor, raycast.DepthCamera) else LIDAR_ROBOTS).values():
         h = _run(sensor, NO_MOVERS, robot, 5.0, statics=CLUTTER)
-        ids = np.unique(h["ids"][h["confirmed"]])
-        assert len(ids) <= 1 and h["confirmed"].sum() <= 25
+        ids = np.unique(h["ids"][h["reported"]])
+        assert len(ids) <= 1 and h["reported"].sum() <= 25
 
 
 def test_mover_leaving_the_view_coasts_dies_and_is_reborn():
@@ -483,6 +482,35 @@ def test_mover_leaving_the_view_coasts_dies_and_is_reborn():
     later = [set(h["ids"][i][h["confirmed"][i]]) for i in range(back, min(back + 6, len(t)))]
     assert any(ids and first not in ids for ids in later)
     assert all(first not in ids for ids in later)
+
+
+# The rule that keeps slow movers first seen in never-observed space visible (no slack, claimed candidates, finer
+# cells, static tracks unreported).
+UNHIDDEN = dataclasses.replace(CFG, slack=0, claimed_candidates=True, cell=0.15, min_speed=0.1)
+
+
+def test_slow_movers_seen_from_start_up_are_tracked_despite_their_own_marks():
+    """Regression: two slow movers (0.2 m/s and 0.42 m/s) in view from the first scan, LiDAR at rest, 6 s from an
+    empty map. Their first returns land in never-observed voxels and mark the map; the default rule (``slack`` 1,
+    ``claimed_candidates`` off) then explains every later return by those marks or their neighbours and leaves
+    them untracked (measured: 83 of 102 mover-ticks from 1 s on without a track). With UNHIDDEN, from 1.5 s on, at least
+    90 % of their in-view ticks have a confirmed track (measured: all), within 0.1 m (measured 0.06 m) and
+    0.25 m/s (measured 0.16 m/s) once the track is 1 s old."""
+    movers = _movers(_straight([2.0, -1.0], [0.0, 0.2]), _straight([-1.5, 0.5], [-0.3, 0.3]), None)
+    for cfg, ok in ((UNHIDDEN, True), (CFG, False)):
+        h = _run(LIDAR, movers, _at_rest(), 6.0, cfg=cfg)
+        pe, ve, age, false = _errors(h)
+        late = _in_view(h, LIDAR) & (h["t"][:, None] >= 1.5)
+        assert late.sum() >= 80
+        tracked = np.sum(late & ~np.isnan(pe)) / late.sum()
+        if not ok:  # the scenario exercises the failure it guards against
+            assert tracked < 0.5
+            continue
+        assert tracked >= 0.9
+        view = _in_view(h, LIDAR)
+        assert np.nanmax(np.where(view & (age >= 1.0), pe, np.nan)) <= 0.1
+        assert np.nanmax(np.where(view & (age >= 1.0), ve, np.nan)) <= 0.25
+        assert false.sum() == 0
 
 
 def test_jit_vmap_over_worlds_equals_single_calls():
