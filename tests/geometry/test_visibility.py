@@ -171,3 +171,52 @@ def test_range_image_keeps_the_nearest_point_of_each_beam_cell():
     both = np.isfinite(ref) & np.isfinite(image)
     assert (np.isfinite(ref) != np.isfinite(image)).sum() <= 3  # points at a cell boundary in float32
     assert (np.abs(image[both] - ref[both]) > 1e-4).mean() < 1e-3
+
+
+CAMERA = raycast.DepthCamera(width=40, height=24, hfov_deg=87.0, vfov_deg=58.0, max_range=8.0, offset=(0.0, 0.0, 0.0),
+                             cull_k=None)
+
+
+def test_camera_observes_only_its_frustum_by_its_nearest_pixel():
+    """A depth camera's range image as the z-buffer: a voxel is seen through only when its centre projects into the
+    image and lies before the range of the pixel it projects into (brute force: the nearest pixel centre on the
+    image plane x = 1, searched over every pixel of ``directions()``)."""
+    rng = np.random.default_rng(1)
+    origin, rot = np.array([0.07, 0.11, -0.05]), _rot(-0.3, 0.15)
+    dist = rng.uniform(0.5, 7.5, CAMERA.height * CAMERA.width)
+    dist[rng.random(dist.shape) < 0.1] = np.inf
+    free, hit = _observe(dist, origin, rot, CAMERA)
+
+    v = (_centres() - origin) @ rot  # camera frame, x forward
+    tan_h, tan_v = np.tan(np.radians(CAMERA.hfov_deg) / 2), np.tan(np.radians(CAMERA.vfov_deg) / 2)
+    ahead = v[..., 0] > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        in_fov = ahead & (np.abs(v[..., 1] / v[..., 0]) < tan_h) & (np.abs(v[..., 2] / v[..., 0]) < tan_v)
+    dirs = CAMERA.directions()
+    plane = v[in_fov][:, 1:] / v[in_fov][:, :1]
+    nearest = np.argmin(np.sum((plane[:, None] - dirs[None, :, 1:] / dirs[None, :, :1]) ** 2, -1), -1)
+    depth = np.where(np.isfinite(dist), dist, 0.0)[nearest]
+    ref_free = np.zeros(SHAPE, bool)
+    ref_free[in_fov] = np.linalg.norm(v[in_fov], axis=-1) + VS / 2 < depth
+
+    assert ref_free.sum() > 2000 and (~in_fov).sum() > 10000
+    assert not free[~in_fov].any()  # nothing outside the frustum is seen
+    assert (free != ref_free).mean() < 1e-4  # float32 against float64 at pixel and range boundaries only
+    finite = np.isfinite(dist)
+    points = origin + dist[finite, None] * (CAMERA.directions()[finite] @ rot.T)
+    idx = np.floor((points - GRID_ORIGIN) / VS).astype(int)
+    idx = idx[((idx >= 0) & (idx < SHAPE)).all(1)]
+    ref_hit = np.zeros(SHAPE, bool)
+    ref_hit[tuple(idx.T)] = True
+    np.testing.assert_array_equal(hit, ref_hit)
+
+
+def test_camera_range_image_gives_back_its_scan():
+    """range_image on a camera's own returns gives back its ranges (the pixel of each ray is the ray's pixel)."""
+    rng = np.random.default_rng(2)
+    origin, rot = np.array([0.0, 0.2, 0.1]), _rot(0.5, -0.1)
+    dist = rng.uniform(0.5, 7.5, CAMERA.height * CAMERA.width).astype(np.float32)
+    points = origin + dist[:, None] * (CAMERA.directions() @ rot.T)
+    image = visibility.range_image(CAMERA, jnp.asarray(points, jnp.float32), jnp.ones(len(dist), bool),
+                                   jnp.asarray(origin, jnp.float32), jnp.asarray(rot, jnp.float32))
+    np.testing.assert_allclose(np.asarray(image), dist, rtol=1e-5)
