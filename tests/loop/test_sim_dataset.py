@@ -1,9 +1,13 @@
 """The simulator's SemanticKITTI export, read back with the data layer's readers and pipeline."""
 
+import json
+
 import numpy as np
 import pytest
+from scipy.ndimage import binary_dilation
 
-from omega_jax.loop import sim_dataset
+from omega_jax.geometry import sensor_noise
+from omega_jax.loop import config, sim_dataset
 from omega_jax.sim import worlds
 from omega_jax.ssc import data, kitti
 
@@ -11,7 +15,7 @@ from omega_jax.ssc import data, kitti
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     out = tmp_path_factory.mktemp("simkitti")
-    sim_dataset.main(["--out", str(out), "--world", "toy", "--sequences", "1", "--frames", "2", "--azimuths", "128"])
+    sim_dataset.main(["--out", str(out), "--world", "toy", "--splits", "1", "0", "0", "--frames", "2", "--azimuths", "128"])
     return out
 
 
@@ -61,3 +65,135 @@ def test_poses_are_kitti_3x4_rows(exported):
     rot = poses[:, [0, 1, 2, 4, 5, 6, 8, 9, 10]].reshape(-1, 3, 3)
     np.testing.assert_allclose(rot @ rot.transpose(0, 2, 1), np.tile(np.eye(3), (2, 1, 1)), atol=1e-5)
     np.testing.assert_allclose(poses[:, 11], 0.25, atol=1e-5)
+
+
+# The loop's depth camera from ground and air poses, one world per split.
+AIR = (0.8, 1.6)
+
+
+@pytest.fixture(scope="module")
+def camera_export(tmp_path_factory):
+    out = tmp_path_factory.mktemp("simkitti_camera")
+    sim_dataset.main(["--out", str(out), "--world", "toy", "--splits", "1", "1", "1", "--frames", "2",
+                      "--sensor", "loop-camera", "--poses", "ground+air", "--air-fraction", "0.5",
+                      "--air-height", *map(str, AIR), "--seed", "3"])
+    return out
+
+
+def _poses(path):
+    rows = np.loadtxt(path, ndmin=2)
+    return rows.reshape(-1, 3, 4)[:, :, :3], rows.reshape(-1, 3, 4)[:, :, 3]
+
+
+def _in_frustum(camera, sensor_frame_points, slack=1e-3):
+    """Whether points (..., 3) in the camera's frame lie in its field of view, widened by ``slack`` (the pose
+    files' 7 digits move voxel centres on the frustum's faces to either side)."""
+    x, y, z = sensor_frame_points[..., 0], sensor_frame_points[..., 1], sensor_frame_points[..., 2]
+    tan_h, tan_v = np.tan(np.radians(camera.hfov_deg) / 2), np.tan(np.radians(camera.vfov_deg) / 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return (x > -slack) & (np.abs(y) <= (tan_h + slack) * x) & (np.abs(z) <= (tan_v + slack) * x)
+
+
+def test_camera_frames_see_only_the_frustum(camera_export):
+    camera = config.CAMERA
+    cfg = kitti.load_label_config()
+    centres = sim_dataset._grid_centres_lidar().reshape(*kitti.GRID_SHAPE, 3)
+    for seq in (0, 8, 11):
+        root = kitti.sequence_dir(camera_export, seq)
+        grid_rot, grid_pos = _poses(root / "poses.txt")
+        sensor_rot, sensor_pos = _poses(root / "sensor_poses.txt")
+        in_view = []  # per frame, which voxels of each frame's grid lie in its frustum
+        for k in range(len(grid_pos)):
+            world = centres @ grid_rot[k].T + grid_pos[k]
+            in_view.append([_in_frustum(camera, (world - sensor_pos[j]) @ sensor_rot[j]) for j in range(len(grid_pos))])
+        for k in range(len(grid_pos)):
+            name = f"{sim_dataset.FRAME_STRIDE * k:06d}"
+            points = kitti.read_scan(root / "velodyne" / f"{name}.bin")[:, :3]
+            assert len(points) > 100
+            world = points @ grid_rot[k].T + grid_pos[k]
+            local = (world - sensor_pos[k]) @ sensor_rot[k]
+            assert _in_frustum(camera, local).all()  # every return inside the camera's field of view ...
+            assert np.linalg.norm(local, axis=1).max() <= camera.max_range + 1e-3  # ... and its range
+            occluded = kitti.read_voxel_mask(root / "voxels" / f"{name}.occluded")
+            invalid = kitti.read_voxel_mask(root / "voxels" / f"{name}.invalid")
+            assert occluded[~in_view[k][k]].all()  # out of view: not seen through from the frame's own position
+            # Out of every window frame's view and holding none of their returns: invalid.
+            hits = np.zeros(kitti.GRID_SHAPE, bool)
+            for j in range(len(grid_pos)):
+                pts = kitti.read_scan(root / "velodyne" / f"{sim_dataset.FRAME_STRIDE * j:06d}.bin")[:, :3]
+                pts = (pts @ grid_rot[j].T + grid_pos[j] - grid_pos[k]) @ grid_rot[k]
+                hits |= data.voxelize_points(pts, data.KITTI_ORIGIN, sim_dataset.VOXEL, kitti.GRID_SHAPE)
+            unseen = ~in_view[k][0] & ~in_view[k][1] & ~binary_dilation(hits)  # rounding of the poses' digits
+            assert unseen.sum() > 100000 and invalid[unseen].all()
+            assert (~invalid).any() and (~occluded).any()  # something in view (a wall may be near)
+            labels = kitti.read_voxel_labels(root / "voxels" / f"{name}.label")
+            raw = kitti.read_point_labels(root / "labels" / f"{name}.label", len(points)) & 0xFFFF
+            # The grid is the loop's: anchored to the floor (0.25 m below its origin) whatever the robot's height.
+            np.testing.assert_allclose(points[raw == sim_dataset.POINT_IDS[worlds.FLOOR], 2], -0.25, atol=2e-3)
+            assert {40} <= set(np.unique(labels).tolist()) and cfg.to_learning(labels).max() < 20
+
+
+def test_air_poses_at_the_requested_heights(camera_export):
+    wheel, lift = 0.1, config.CAMERA.offset[2]
+    heights = []
+    for seq in (0, 8, 11):
+        root = kitti.sequence_dir(camera_export, seq)
+        _, grid_pos = _poses(root / "poses.txt")
+        _, sensor_pos = _poses(root / "sensor_poses.txt")
+        np.testing.assert_allclose(grid_pos[:, 2], wheel + lift, atol=1e-5)  # the network's grid: on the floor
+        heights += list(sensor_pos[:, 2] - lift)  # the robot's centre
+    heights = np.array(heights)
+    ground = np.isclose(heights, wheel, atol=1e-5)
+    air = (heights >= AIR[0] - 1e-5) & (heights <= AIR[1] + 1e-5)
+    assert (ground | air).all() and air.any() and ground.any()
+
+
+def test_splits_have_disjoint_layout_seeds_and_load(camera_export):
+    doc = json.loads((camera_export / "splits.json").read_text())
+    seeds = {split: set(doc["splits"][split]["layout_seeds"]) for split in sim_dataset.SPLITS}
+    assert seeds == {"train": {3}, "valid": {4}, "test": {5}}
+    assert [doc["splits"][s]["sequences"] for s in sim_dataset.SPLITS] == [[0], [8], [11]]
+    cfg = kitti.load_label_config()
+    for split, seq in (("train", 0), ("valid", 8), ("test", 11)):
+        frames = data.index_split(camera_export, split, cfg)
+        assert [(f.sequence, f.frame) for f in frames] == [(seq, 0), (seq, 5)]
+        if split != "test":
+            sample = data.load_sample(frames[0], cfg)
+            assert sample["label"].shape == kitti.GRID_SHAPE and int(sample["point_mask"].sum()) > 0
+
+
+def test_export_resumes_and_refuses_other_arguments(camera_export, capsys):
+    before = {p: p.stat().st_mtime_ns for p in camera_export.rglob("*") if p.is_file()}
+    args = ["--out", str(camera_export), "--world", "toy", "--splits", "1", "1", "1", "--frames", "2",
+            "--sensor", "loop-camera", "--poses", "ground+air", "--air-fraction", "0.5",
+            "--air-height", *map(str, AIR), "--seed", "3"]
+    sim_dataset.main(args)  # everything written: nothing to do
+    assert {p: p.stat().st_mtime_ns for p in camera_export.rglob("*") if p.is_file()} == before
+    with pytest.raises(ValueError, match="--out"):
+        sim_dataset.main([*args[:-1], "4"])
+    assert not list(camera_export.rglob("*.tmp"))
+
+
+def test_bad_arguments_name_the_argument(tmp_path):
+    with pytest.raises(ValueError, match="--air-fraction"):
+        sim_dataset.ExportArgs(out=tmp_path, air_fraction=1.5)
+    with pytest.raises(ValueError, match="--splits"):
+        sim_dataset.ExportArgs(out=tmp_path, splits=(0, 0, 0))
+    with pytest.raises(ValueError, match="--noise"):
+        sim_dataset.ExportArgs(out=tmp_path, noise=sensor_noise.LIDAR_NOISE)
+
+
+def test_noise_is_deterministic_and_changes_the_scan(tmp_path):
+    """The loop's LiDAR with its noise: the same seed gives the same files, noise off gives other points."""
+    def scan(out, *extra):
+        sim_dataset.main(["--out", str(out), "--world", "toy", "--splits", "1", "0", "0", "--frames", "1",
+                          "--sensor", "loop-lidar", "--window", "0", *extra])
+        return kitti.read_scan(kitti.sequence_dir(out, 0) / "velodyne" / "000000.bin")
+
+    noisy = ["--noise.sigma-constant", "0.03", "--noise.grazing-deg", "85", "--noise.dropout", "0.05"]
+    a, b = scan(tmp_path / "a", *noisy), scan(tmp_path / "b", *noisy)
+    clean = scan(tmp_path / "clean")
+    np.testing.assert_array_equal(a, b)
+    assert len(a) < len(clean)  # dropouts
+    other = scan(tmp_path / "c", *noisy, "--noise-seed", "1")
+    assert len(other) != len(a) or not np.array_equal(other, a)
