@@ -19,7 +19,7 @@ from omega_jax.planning import bspline_optimizer, kinodynamic_astar, planner, pl
 from omega_jax.sim import robot, simulator, worlds
 
 __all__ = ["MOVER_SOURCES", "COMPLETIONS", "ORACLE_COMPLETIONS", "PLANNERS", "BATCH_PLANNERS", "LIDAR", "CAMERA", "MAP", "PLANNER",
-           "SensingConfig", "FusionConfig", "TargetConfig", "SafetyConfig", "MoverConfig", "LatencyConfig",
+           "UNKNOWN_RULES", "SensingConfig", "FusionConfig", "UnknownConfig", "TargetConfig", "SafetyConfig", "MoverConfig", "LatencyConfig",
            "BatchingConfig", "LoopConfig"]
 
 MOVER_SOURCES = ("oracle", "tracker")
@@ -102,6 +102,23 @@ class FusionConfig:
         if self.obstacle_threshold is not None and not 0.0 < self.obstacle_threshold <= 1.0:
             raise ValueError(f"FusionConfig.obstacle_threshold must be in (0, 1] or None, "
                              f"got {self.obstacle_threshold}")
+
+
+UNKNOWN_RULES = ("free", "occupied")
+
+
+@dataclasses.dataclass(frozen=True)
+class UnknownConfig:
+    """What the planner and the safety check make of voxels that no scan observed and no completion covered
+    (``local_map.known`` False)."""
+
+    rule: str = "free"  # "free": the planner may go anywhere not seen occupied; "occupied": only where known
+    near: float = 1.0  # m; with "occupied", unknown voxels this near the robot (horizontally) stay free (the sensor's blind near field)
+
+    def __post_init__(self):
+        _check(self, non_negative=("near",))
+        if self.rule not in UNKNOWN_RULES:
+            raise ValueError(f"UnknownConfig.rule must be one of {UNKNOWN_RULES}, got {self.rule!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -191,6 +208,7 @@ class LoopConfig:
     planner: planner.PlannerConfig = PLANNER  # read by both planner kinds
     sensing: SensingConfig = SensingConfig()
     map: local_map.MapConfig = MAP  # the robot-centred local map
+    unknown: UnknownConfig = UnknownConfig()  # the planner's rule for space nobody has seen
     fusion: FusionConfig = FusionConfig()
     targets: TargetConfig = TargetConfig()
     safety: SafetyConfig = SafetyConfig()

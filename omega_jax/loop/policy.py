@@ -206,8 +206,13 @@ def planner_inputs(cfg: LoopConfig, m: local_map.LocalMap, movers: Movers | None
                    pos: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array | None]:
     """What the planner gets of a world with local map ``m``, tracked ``movers`` (None: none tracked) and the
     robot at ``pos`` (3,) m: raw occupancy (X, Y, Z) bool, its origin (3,) m and the predicted movers (K, 5)
-    (:func:`planner_movers`; None without predictions)."""
+    (:func:`planner_movers`; None without predictions). With ``unknown.rule`` "occupied", voxels neither observed
+    nor completed count as occupied beyond ``unknown.near`` m (horizontally) of the robot."""
     occ, origin = planner_grid(cfg, m)
+    if cfg.unknown.rule == "occupied":
+        centres = local_map.voxel_centres(cfg.map, m)
+        far = jnp.linalg.norm(centres[..., :2] - pos[:2], axis=-1) > cfg.unknown.near
+        occ = occ | (~local_map.known(m) & far)
     predicted = None
     if movers is not None:
         predicted = planner_movers(cfg, movers, pos) if cfg.predicts_movers else None

@@ -233,3 +233,29 @@ def test_movers_in_map_only_where_nothing_else_represents_them():
             np.testing.assert_allclose(np.asarray(pred[0, :4]), [1.0, 0.5, 0.5, 0.0])
     occ, _, pred = policy.planner_inputs(base, m, None, pos)
     assert pred is None and not np.asarray(occ).any()
+
+
+def test_unknown_space_is_occupied_to_the_planner_only_with_that_rule():
+    """``unknown.rule`` "occupied": a voxel is occupied to the planner when the map holds it occupied, or when it is
+    neither observed nor completed and more than ``unknown.near`` m from the robot horizontally (brute force over
+    the voxel centres); "free" (the default) leaves the map's occupancy as it is."""
+    base = config.LoopConfig()
+    pos = jnp.array([0.05, -0.02, 0.3])
+    m = local_map.empty_map(base.map, pos)
+    shape = base.map.shape
+    rng = np.random.default_rng(0)
+    observed = rng.random(shape) < 0.3
+    completed = rng.random(shape) < 0.2
+    logodds = np.where(observed & (rng.random(shape) < 0.2), 1.0, np.where(observed, -0.4, 0.0)).astype(np.float32)
+    m = m.replace(logodds=jnp.asarray(logodds), observed=jnp.asarray(observed), completed=jnp.asarray(completed))
+    free_occ, _, _ = policy.planner_inputs(base, m, None, pos)
+    np.testing.assert_array_equal(np.asarray(free_occ), logodds > 0)
+    cfg = dataclasses.replace(base, unknown=config.UnknownConfig(rule="occupied", near=1.0))
+    occ, _, _ = policy.planner_inputs(cfg, m, None, pos)
+    centres = np.asarray(local_map.voxel_centres(base.map, m))
+    far = np.hypot(centres[..., 0] - 0.05, centres[..., 1] + 0.02) > 1.0
+    want = (logodds > 0) | (~observed & ~completed & far)
+    np.testing.assert_array_equal(np.asarray(occ), want)
+    assert (want & ~(logodds > 0)).any() and (~observed & ~completed & ~far).any()
+    with pytest.raises(ValueError, match="UnknownConfig.rule"):
+        config.UnknownConfig(rule="maybe")
