@@ -54,7 +54,7 @@ KIND_SEED = {"static": 0, "dynamic": 100_000, "toy": 200_000}
 # (results/planning_time: one core of a 2-core AMD EPYC, jax 0.11.2).
 LATENCY_MODELS = ("none", "reference")
 REFERENCE_FPS = {"occmamba": 22.1, "sconet": 20.0, "lmscnet": 21.3}
-REFERENCE_PLANNER_S = {"agr": None, "esdf": None}
+REFERENCE_PLANNER_S = {"agr": 0.0120, "esdf": 0.1715}  # results/planning_time, medians over both world kinds
 
 
 @dataclasses.dataclass(frozen=True)
