@@ -93,15 +93,16 @@ class PlanParams:
     w_air: jax.Array
 
 
+_DEFAULT_CONFIG = PlannerConfig()
 _CONFIG_FIELDS = ("lambda_smooth", "lambda_collision", "lambda_feasibility", "lambda_terminal", "lambda_curvature",
                   "lambda_fitness", "lambda_dynamic", "v_max", "a_max", "kappa_max", "mover_margin")
 
 
-def plan_params(start_pos, start_vel, start_acc, goal, config: PlannerConfig = PlannerConfig(), dtype=jnp.float32) -> PlanParams:
+def plan_params(start_pos, start_vel, start_acc, goal, config: PlannerConfig = _DEFAULT_CONFIG, dtype=jnp.float32) -> PlanParams:
     """theta at ``config``'s values (the optimiser's, ``config.optimizer``, and the search's w_air) and the given
     start state and goal (3,); every leaf of ``dtype``."""
     opt = config.optimizer
-    f = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    f = lambda v: jnp.asarray(v, dtype)
     return PlanParams(start_pos=f(start_pos), start_vel=f(start_vel), start_acc=f(start_acc), goal=f(goal),
                       w_air=f(config.search.w_air), **{k: f(getattr(opt, k)) for k in _CONFIG_FIELDS})
 
@@ -203,9 +204,10 @@ def _keeping_loop(term, cfg: OptimizerConfig) -> lane_pool.Loop:
 
     def finish(x, s):
         res = loop.finish(x, s)
-        kept = dict(x0=s.x, init=assemble(s.problem.base, s.problem, s.ground), problem=s.problem, ground=s.ground,
-                    data=s.data, collision_scale=s.lambda_collision / cfg.lambda_collision,
-                    refined=s.problem.dt > x.problem.dt)  # re-timing stretches dt by > 1 + feasibility_tolerance
+        kept = {"x0": s.x, "init": assemble(s.problem.base, s.problem, s.ground), "problem": s.problem,
+                "ground": s.ground, "data": s.data, "collision_scale": s.lambda_collision / cfg.lambda_collision,
+                # re-timing stretches dt by more than 1 + feasibility_tolerance
+                "refined": s.problem.dt > x.problem.dt}
         return _Kept(**{f.name: getattr(res, f.name) for f in dataclasses.fields(OptResult)}, kept=kept)
 
     return dataclasses.replace(loop, finish=finish)
@@ -301,7 +303,7 @@ def _line_step(fun, x, d, value, slope, backtracks):
 
 
 def _newton(term, opts: SolveOptions, x, params, fixed):
-    fun = lambda z: objective(term, z, params, fixed)  # noqa: E731
+    fun = lambda z: objective(term, z, params, fixed)
 
     def step(x, _):
         value, g = jax.value_and_grad(fun)(x)
@@ -399,7 +401,7 @@ def solve_unrolled(term, params: PlanParams, fixed: FixedPlan, steps: int, metho
     if method != "lbfgs":
         raise ValueError(f"solve_unrolled: method {method!r} is not 'newton' or 'lbfgs'")
     vm = variable_mask(fixed)
-    fun = lambda z: objective(term, z, params, fixed)  # noqa: E731
+    fun = lambda z: objective(term, z, params, fixed)
     x0 = fixed.init
     size = x0.size
     zeros = jnp.zeros((memory, size), x0.dtype)
@@ -424,7 +426,7 @@ def solve_unrolled(term, params: PlanParams, fixed: FixedPlan, steps: int, metho
         sy, yy = jnp.sum(s * y), jnp.sum(y * y)
         keep = (sy > 1e-12 * jnp.sqrt(jnp.sum(s * s) * yy)) & (jnp.sqrt(jnp.sum(s * s)) > 1e3 * jnp.finfo(x.dtype).eps * jnp.maximum(1.0, jnp.sqrt(jnp.sum(x * x))))
         safe_sy = jnp.where(keep, sy, 1.0)
-        push = lambda mem, new: jnp.where(keep, jnp.concatenate([new[None], mem[:-1]]), mem)  # noqa: E731
+        push = lambda mem, new: jnp.where(keep, jnp.concatenate([new[None], mem[:-1]]), mem)
         carry = (x_new, push(s_mem, s), push(y_mem, y), push(rho, 1.0 / safe_sy),
                  jnp.where(keep, safe_sy / jnp.where(keep, yy, 1.0), gamma))
         return carry, None
@@ -441,14 +443,14 @@ def to_dtype(tree, dtype):
 
 
 def plan_differentiable(occupancy, origin, resolution, start_pos, start_vel, start_acc, goal,
-                        config: PlannerConfig = PlannerConfig(), movers=None, goal_vel=None, params: PlanParams | None = None,
+                        config: PlannerConfig = _DEFAULT_CONFIG, movers=None, goal_vel=None, params: PlanParams | None = None,
                         options: SolveOptions = SolveOptions()) -> DiffPlan:
     """``planner.plan`` whose control points carry the implicit gradient: the discrete forward (``plan_fixed``,
     float32, the {p, v} collision term) at the given start state and goal, then ``solve`` at ``params``
     (default: ``plan_params`` of those and ``config``). Differentiate through ``params``: the discrete forward
     takes the inputs' values only (it is not differentiated)."""
     m = make_map(occupancy, origin, resolution, config.robot_radius, config.max_inflation_voxels)
-    f32 = lambda a: jax.lax.stop_gradient(jnp.asarray(a, jnp.float32))  # noqa: E731
+    f32 = lambda a: jax.lax.stop_gradient(jnp.asarray(a, jnp.float32))
     inputs = [f32(a) for a in (start_pos, start_vel, start_acc, goal)]
     term = pair_term(config)
     fixed = plan_fixed(term, m, *inputs, config, movers, goal_vel)
