@@ -36,6 +36,17 @@ from omega_jax.planning.costs import (
     terminal_cost,
     weighted_cost,
 )
+from omega_jax.planning.differentiable import (
+    DiffPlan,
+    FixedPlan,
+    PlanParams,
+    SolveOptions,
+    plan_differentiable,
+    plan_fixed,
+    plan_params,
+    soft_clearance,
+    solve_unrolled,
+)
 from omega_jax.planning.inflated_map import (
     OccupancyMap,
     floor_height,
@@ -92,18 +103,18 @@ from omega_jax.planning.planner_esdf import (
 )
 
 __all__ = [
-    "anchor_pairs", "bspline_optimizer", "costs", "inflated_map", "kinodynamic_astar", "lane_pool", "linesearch",
-    "movers", "planner", "planner_esdf", "CollisionTerm", "CostTerms", "EsdfCollision", "GOAL_IN_OBSTACLE",
+    "anchor_pairs", "bspline_optimizer", "costs", "differentiable", "inflated_map", "kinodynamic_astar", "lane_pool", "linesearch",
+    "movers", "planner", "planner_esdf", "CollisionTerm", "CostTerms", "DiffPlan", "EsdfCollision", "FixedPlan", "GOAL_IN_OBSTACLE",
     "KinoAstarConfig", "KinoPath", "Loop", "NOT_CONVERGED", "OFF_MAP", "OK", "OccupancyMap", "OptInput",
-    "OptResult", "OptimizerConfig", "PairCollision", "PairData", "PairSet", "PlanResult", "PlannerConfig",
-    "Problem", "REACHED", "RUNNING", "START_IN_OBSTACLE", "SearchInput", "add_pairs", "assemble", "assemble_ground",
+    "OptResult", "OptimizerConfig", "PairCollision", "PairData", "PairSet", "PlanParams", "PlanResult", "PlannerConfig",
+    "Problem", "REACHED", "RUNNING", "START_IN_OBSTACLE", "SearchInput", "SolveOptions", "add_pairs", "assemble", "assemble_ground",
     "batch_maps", "check_trajectory", "clearances", "cost_terms", "curvature_cost", "dynamic_cost", "dynamic_hits",
     "edt_1d", "empty_pairs", "esdf", "feasibility_cost", "feasibility_ratio", "fitness_cost", "flip_segments",
     "floor_height", "ground_curvatures", "ground_height", "height_above_floor", "inflate", "initial_from_guide",
     "initial_min_jerk", "input_set", "is_occupied", "known_collision", "least_gaps", "make_map", "mover_gaps",
-    "obvp_cost", "obvp_heuristic", "optimize", "optimizer_loop", "pair_term", "plan", "plan_batch",
+    "obvp_cost", "obvp_heuristic", "optimize", "optimizer_loop", "pair_term", "plan", "plan_batch", "plan_differentiable", "plan_fixed", "plan_params",
     "plan_batch_with_collision", "plan_esdf", "plan_esdf_batch", "plan_with_collision", "polygon_collision_points",
     "run", "run_pooled", "scale_by_zoom_linesearch", "search_input", "search_loop", "segment_labels",
-    "smoothness_cost", "squared_edt", "terminal_cost", "trial_stepsize", "trilinear", "voxel_index",
+    "smoothness_cost", "soft_clearance", "solve_unrolled", "squared_edt", "terminal_cost", "trial_stepsize", "trilinear", "voxel_index",
     "weighted_cost", "when",
 ]
