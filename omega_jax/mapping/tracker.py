@@ -29,14 +29,22 @@ map must not learn the movers being tracked, or their next returns land on their
 with ``mark=~on_tracks(...)`` (:func:`track_scan` does all of it in the right order). Confirmed tracks slower than
 ``min_speed`` are static: they claim no returns (so the map learns what they stand on) and are not reported.
 
+Static surfaces (the reporting rule): a detection's ``surface`` share is the share of its returns within
+``surface_slack`` voxels of a voxel with log-odds above ``explain_logodds``, and a track's running share (its
+first detection's share, then an exponential average with gain ``surface_gain`` per detection) above
+``max_surface_share`` keeps it from being reported. Clusters on a static surface lie next to its occupied voxels
+(returns in voxels that rays have grazed free, on walls and thin ring tubes, pass the map rule without slack);
+returns of a mover in space observed free do not, since the map does not learn the movers being tracked.
+
 Failure modes of that rule: a mover first seen in never-observed space (at start-up, emerging from behind an
 obstacle, entering the map's edge) is marked into the map like a wall and is detected once part of it moves into
 space observed free (its leading edge when it moves across the view, at once when it approaches); a mover that
 only recedes from the sensor moves into its own shadow, never observed, and is detected late; a mover that stops
 becomes a static track and then part of the map. With no slack, returns of a static surface in voxels that rays
-have grazed free (thin ring tubes) make spurious detections until their returns mark them; such a track stays
-near zero speed and is not reported when ``min_speed`` is set, though a young track's velocity estimate can
-exceed it.
+have grazed free make spurious detections and tracks, which can slide along the surface as the sensor moves; the
+surface share keeps most of them unreported (``min_speed`` alone does not: a young track's velocity estimate
+exceeds it). A mover close to a static surface, or a slow one still next to the marks it left before it was
+tracked, has a high surface share too and is reported late.
 
 Centroid bias: the returns of a cylinder lie on its near side. For rays evenly spread in bearing (LiDAR azimuths,
 camera columns) their mean lies ``centroid_bias(r, d)`` nearer the sensor than the axis: pi r / 4 for a distant
@@ -105,6 +113,9 @@ class TrackerConfig:
     claimed_candidates: bool = False  # returns on_tracks claims before the update are explained only by claim_logodds
     claim_logodds: float = 2.0  # log-odds above which a voxel explains claimed returns in and next to it
     min_speed: float = 0.0  # confirmed tracks slower than this (m/s) are static: not reported, claim no returns
+    surface_slack: int = 1  # voxels around a return within which an occupied voxel puts it on a static surface (count)
+    surface_gain: float = 0.3  # weight of each detection in a track's running on-surface share (fraction in (0, 1])
+    max_surface_share: float = 1.0  # tracks whose running on-surface share exceeds this are not reported (fraction)
     explain_logodds: float = 0.0  # map log-odds above which a voxel explains the other returns in and next to it
     slack: int = 1  # voxels around a return's own voxel whose belief may explain it (count per axis and side)
 
@@ -126,11 +137,18 @@ class TrackerConfig:
         need("claimed_candidates", isinstance(self.claimed_candidates, bool), "a bool")
         need("slack", isinstance(self.slack, (int, np.integer)) and not isinstance(self.slack, bool) and self.slack >= 0,
              "an integer >= 0")
-        for name in ("object_radius", "merge_distance", "claim_margin", "min_spread", "explain_logodds", "min_speed",
-                     "claim_logodds"):
+        for name in ("object_radius", "merge_distance", "claim_margin", "min_spread", "min_speed", "claim_logodds"):
             v = getattr(self, name)
             need(name, isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0,
                  "a finite number >= 0")
+        need("explain_logodds", isinstance(self.explain_logodds, (int, float)) and not isinstance(self.explain_logodds, bool)
+             and math.isfinite(self.explain_logodds), "a finite number")
+        need("surface_slack", isinstance(self.surface_slack, (int, np.integer)) and not isinstance(self.surface_slack, bool)
+             and self.surface_slack >= 0, "an integer >= 0")
+        need("surface_gain", isinstance(self.surface_gain, (int, float)) and not isinstance(self.surface_gain, bool)
+             and 0 < self.surface_gain <= 1, "a number in (0, 1]")
+        need("max_surface_share", isinstance(self.max_surface_share, (int, float))
+             and not isinstance(self.max_surface_share, bool) and 0 <= self.max_surface_share <= 1, "a number in [0, 1]")
         zb = self.z_band
         need("z_band", isinstance(zb, tuple) and len(zb) == 2 and all(isinstance(z, (int, float)) for z in zb)
              and all(math.isfinite(z) for z in zb) and zb[0] < zb[1], "a (low, high) pair of finite heights, low < high")
@@ -139,27 +157,32 @@ class TrackerConfig:
 @flax.struct.dataclass
 class Detections:
     """One scan's detections, D slots: xy (D, 2) world centres (m, bias-corrected; 0 where invalid), valid (D,)
-    bool, count (D,) int32 returns per detection, spread (D,) RMS distance (m) of its returns from their centroid.
-    Valid slots come first, by decreasing count."""
+    bool, count (D,) int32 returns per detection, spread (D,) RMS distance (m) of its returns from their centroid,
+    surface (D,) the share of its returns on a static surface (fraction; 0 where invalid). Valid slots come first,
+    by decreasing count."""
 
     xy: jax.Array
     valid: jax.Array
     count: jax.Array
     spread: jax.Array
+    surface: jax.Array
 
 
 @flax.struct.dataclass
 class TrackState:
     """K track slots, all at time t. x (K, 4) state [x, y, vx, vy] (m, m/s); cov (K, 4, 4) its covariance;
     alive (K,) bool (dead slots hold zeros and an identity covariance); confirmed (K,) bool (implies alive);
-    hits (K,) int32 detections so far (saturating at confirm_hits); t_update (K,) s of the last detection;
-    ids (K,) int32 (-1 when dead; a new track gets the next one); next_id () int32; t () s the states refer to."""
+    hits (K,) int32 detections so far (saturating at confirm_hits); surface (K,) running on-surface share of its
+    detections (fraction: the newborn's detection's share, then s <- s + surface_gain (share - s) per detection);
+    t_update (K,) s of the last detection; ids (K,) int32 (-1 when dead; a new track gets the next one); next_id ()
+    int32; t () s the states refer to."""
 
     x: jax.Array
     cov: jax.Array
     alive: jax.Array
     confirmed: jax.Array
     hits: jax.Array
+    surface: jax.Array
     t_update: jax.Array
     ids: jax.Array
     next_id: jax.Array
@@ -251,9 +274,11 @@ def label_components(occupied: jax.Array, max_iters: int) -> jax.Array:
     return jax.lax.while_loop(cond, body, (jnp.int32(0), init, jnp.bool_(True)))[1]
 
 
-def detect(cfg: TrackerConfig, points: jax.Array, candidate: jax.Array, sensor_origin: jax.Array) -> Detections:
+def detect(cfg: TrackerConfig, points: jax.Array, candidate: jax.Array, sensor_origin: jax.Array,
+           on_surface: jax.Array | None = None) -> Detections:
     """Cluster the ``candidate`` (R,) bool returns among world ``points`` (R, 3) m of one scan taken from
-    ``sensor_origin`` (3,) m into at most ``cfg.max_detections`` :class:`Detections`.
+    ``sensor_origin`` (3,) m into at most ``cfg.max_detections`` :class:`Detections`; ``on_surface`` (R,) bool
+    (default none) flags the returns counted in each detection's ``surface`` share.
 
     The grid of ``grid_cells`` square cells of ``cell`` m is centred on the sensor (snapped to the cell lattice, so
     the clusters do not depend on sub-cell sensor motion); candidates outside it are dropped."""
@@ -272,6 +297,7 @@ def detect(cfg: TrackerConfig, points: jax.Array, candidate: jax.Array, sensor_o
         return jnp.zeros((g * g, *v.shape[1:]), v.dtype).at[seg].add(v, mode="drop")
 
     n = sums(jnp.ones_like(seg))
+    n_surface = sums(jnp.zeros_like(seg) if on_surface is None else on_surface.astype(seg.dtype))
     s = sums(rel)
     ss = sums(jnp.sum(rel * rel, -1))
     nf = jnp.maximum(n, 1).astype(jnp.float32)
@@ -289,7 +315,8 @@ def detect(cfg: TrackerConfig, points: jax.Array, candidate: jax.Array, sensor_o
     bias = centroid_bias(r, d0 + math.pi * r / 4)
     bias = centroid_bias(r, d0 + bias)
     xy = jnp.where(valid[:, None], raw + jnp.where(d0 > 1e-6, bias, 0.0)[:, None] * unit, 0.0)
-    return Detections(xy, valid, jnp.where(valid, top, 0).astype(jnp.int32), jnp.where(valid, spread[idx], 0.0))
+    share = jnp.where(valid, n_surface[idx] / jnp.maximum(top, 1), 0.0).astype(jnp.float32)
+    return Detections(xy, valid, jnp.where(valid, top, 0).astype(jnp.int32), jnp.where(valid, spread[idx], 0.0), share)
 
 
 # ---------------------------------------------------------------------------------------------------- Kalman filter
@@ -329,7 +356,7 @@ def init_tracks(cfg: TrackerConfig, t=0.0) -> TrackState:
     return TrackState(
         x=jnp.zeros((k, 4), jnp.float32), cov=jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), (k, 4, 4)),
         alive=jnp.zeros(k, bool), confirmed=jnp.zeros(k, bool), hits=jnp.zeros(k, jnp.int32),
-        t_update=jnp.full(k, _f32(t)), ids=jnp.full(k, -1, jnp.int32), next_id=jnp.int32(0), t=_f32(t))
+        surface=jnp.zeros(k, jnp.float32), t_update=jnp.full(k, _f32(t)), ids=jnp.full(k, -1, jnp.int32), next_id=jnp.int32(0), t=_f32(t))
 
 
 def _greedy(cost: jax.Array) -> jax.Array:
@@ -365,6 +392,8 @@ def update(cfg: TrackerConfig, state: TrackState, det: Detections, t) -> TrackSt
     x = jnp.where(matched[:, None], xu, x)
     cov = jnp.where(matched[:, None, None], cu, cov)
     hits = jnp.where(matched, jnp.minimum(state.hits + 1, cfg.confirm_hits), state.hits)
+    surface = jnp.where(matched, state.surface + cfg.surface_gain * (det.surface[jnp.maximum(assign, 0)] - state.surface),
+                        state.surface)
     t_update = jnp.where(matched, t, state.t_update)
     confirmed = state.confirmed | (state.alive & (hits >= cfg.confirm_hits))
 
@@ -396,6 +425,7 @@ def update(cfg: TrackerConfig, state: TrackState, det: Detections, t) -> TrackSt
     x = jnp.where(new[:, None], jnp.concatenate([det.xy[src], jnp.zeros((k, 2), jnp.float32)], -1), x)
     cov = jnp.where(new[:, None, None], jnp.diag(var), cov)
     hits = jnp.where(new, 1, hits)
+    surface = jnp.where(new, det.surface[src], surface)
     confirmed = jnp.where(new, cfg.confirm_hits <= 1, confirmed)
     t_update = jnp.where(new, t, t_update)
     ids = jnp.where(new, state.next_id + newborn_rank.astype(jnp.int32), state.ids)
@@ -405,7 +435,7 @@ def update(cfg: TrackerConfig, state: TrackState, det: Detections, t) -> TrackSt
     eye = jnp.eye(4, dtype=jnp.float32)
     return TrackState(
         x=jnp.where(alive[:, None], x, 0.0), cov=jnp.where(alive[:, None, None], cov, eye), alive=alive,
-        confirmed=confirmed & alive, hits=jnp.where(alive, hits, 0), t_update=jnp.where(alive, t_update, t),
+        confirmed=confirmed & alive, hits=jnp.where(alive, hits, 0), surface=jnp.where(alive, surface, 0.0), t_update=jnp.where(alive, t_update, t),
         ids=jnp.where(alive, ids, -1), next_id=state.next_id + jnp.sum(new).astype(jnp.int32), t=t)
 
 
@@ -415,10 +445,10 @@ def _moving(cfg: TrackerConfig, state: TrackState) -> jax.Array:
 
 
 def predicted(cfg: TrackerConfig, state: TrackState, t) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The confirmed tracks at least ``min_speed`` fast at time t () s (constant velocity from ``state.t``, either
-    direction): xy (K, 2) m,
+    """The reported tracks (confirmed, at least ``min_speed`` fast, running on-surface share at most
+    ``max_surface_share``) at time t () s (constant velocity from ``state.t``, either direction): xy (K, 2) m,
     vel (K, 2) m/s, valid (K,) bool; zeros where not valid. The closed loop's ``Movers(xy, vel, seen)``."""
-    valid = state.alive & state.confirmed & _moving(cfg, state)
+    valid = state.alive & state.confirmed & _moving(cfg, state) & (state.surface <= cfg.max_surface_share)
     xy = state.x[:, :2] + state.x[:, 2:] * (_f32(t) - state.t)
     return jnp.where(valid[:, None], xy, 0.0), jnp.where(valid[:, None], state.x[:, 2:], 0.0), valid
 
@@ -448,6 +478,7 @@ def track_scan(cfg: TrackerConfig, map_cfg: local_map.MapConfig, state: TrackSta
         strong = explained_by_map(map_cfg, m, points, (cfg.slack,) * 3, cfg.claim_logodds, unobserved=False)
         explained = jnp.where(on_tracks(cfg, state, points, hit, t), strong, explained)
     cand = candidates(cfg, points, hit, explained)
-    det = detect(cfg, points, cand, sensor_origin)
+    on_surface = explained_by_map(map_cfg, m, points, (cfg.surface_slack,) * 3, cfg.explain_logodds, unobserved=False)
+    det = detect(cfg, points, cand, sensor_origin, on_surface)
     state = update(cfg, state, det, t)
     return state, det, ~on_tracks(cfg, state, points, hit, t)

@@ -297,7 +297,7 @@ def test_label_components_matches_brute_force_and_never_merges_when_capped():
 def test_detect_matches_brute_force_clusters_of_random_points():
     cfg = dataclasses.replace(CFG, grid_cells=16, cell=0.25, max_detections=64, min_points=2, max_spread=10.0,
                               min_spread=0.0, object_radius=0.0)
-    detect = jax.jit(lambda p, c, o: tr.detect(cfg, p, c, o))
+    detect = jax.jit(lambda p, c, o, s: tr.detect(cfg, p, c, o, s))
     rng = np.random.default_rng(2)
     for _ in range(8):
         o = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), 0.3])
@@ -308,7 +308,8 @@ def test_detect_matches_brute_force_clusters_of_random_points():
                              o[:2] + rng.uniform(-2.5, 2.5, size=(n - n // 2, 2))])
         pts = np.concatenate([xy, rng.uniform(0.2, 2.0, size=(n, 1))], -1)
         cand = rng.random(n) < 0.8
-        det = detect(_f(pts), jnp.asarray(cand), _f(o))
+        surf = rng.random(n) < 0.4
+        det = detect(_f(pts), jnp.asarray(cand), _f(o), jnp.asarray(surf))
         # Brute force: the same cells, components by search, sums in float64.
         corner = np.round(o[:2] / 0.25) * 0.25 - 8 * 0.25
         ij = np.floor((pts[:, :2] - corner) / 0.25).astype(int)
@@ -317,10 +318,11 @@ def test_detect_matches_brute_force_clusters_of_random_points():
         occ[ij[keep, 0], ij[keep, 1]] = True
         lab = _components_brute(occ)
         comp = np.where(keep, lab[np.clip(ij[:, 0], 0, 15), np.clip(ij[:, 1], 0, 15)], -1)
-        want = sorted(((int(np.sum(comp == c)), *pts[comp == c, :2].mean(0)) for c in range(lab.max() + 1)
-                       if np.sum(comp == c) >= 2), key=lambda w: (-w[0], w[1]))
+        want = sorted(((int(np.sum(comp == c)), *pts[comp == c, :2].mean(0), surf[comp == c].mean())
+                       for c in range(lab.max() + 1) if np.sum(comp == c) >= 2), key=lambda w: (-w[0], w[1]))
         valid = np.asarray(det.valid)
-        got = sorted(((int(c), *xy_) for c, xy_ in zip(np.asarray(det.count)[valid], np.asarray(det.xy)[valid])),
+        got = sorted(((int(c), *xy_, sh) for c, xy_, sh in zip(np.asarray(det.count)[valid], np.asarray(det.xy)[valid],
+                                                                np.asarray(det.surface)[valid])),
                      key=lambda w: (-w[0], w[1]))
         assert len(got) == len(want) and valid[:len(got)].all()
         np.testing.assert_allclose(np.array(got), np.array(want), atol=1e-4)
@@ -347,11 +349,33 @@ def test_empty_inputs_give_no_detection_no_track_and_finite_values():
     ("min_points", 0), ("max_spread", -1.0), ("z_band", (2.0, 1.0)), ("z_band", (0.0,)), ("gate", 0.0),
     ("accel_noise", float("nan")), ("meas_noise", -0.1), ("init_vel_std", 0.0), ("confirm_hits", True),
     ("tentative_coast", 0.0), ("max_coast", float("inf")), ("object_radius", -0.3), ("merge_distance", -1.0),
-    ("claim_margin", float("nan")),
+    ("claim_margin", float("nan")), ("explain_logodds", float("inf")), ("surface_slack", -1), ("surface_gain", 0.0),
+    ("surface_gain", 1.5), ("max_surface_share", -0.1), ("max_surface_share", 1.1),
 ])
 def test_bad_config_values_raise_naming_the_field(field, value):
     with pytest.raises(ValueError, match=rf"TrackerConfig\.{field} "):
         tr.TrackerConfig(**{field: value})
+
+
+def test_running_surface_share_gates_reporting():
+    """One track fed a detection every 0.1 s moving at 0.5 m/s along x: its running share starts at
+    its first detection's share and moves by surface_gain towards each later one; it is reported exactly while
+    confirmed and the share is at most max_surface_share."""
+    cfg = dataclasses.replace(CFG, confirm_hits=2, min_speed=0.0, surface_gain=0.5, max_surface_share=0.6)
+    step = jax.jit(lambda s, d, t: tr.update(cfg, s, d, t))
+    d = cfg.max_detections
+    state, want = tr.init_tracks(cfg), None
+    for i, share in enumerate((1.0, 1.0, 0.0, 0.0, 1.0, 0.0)):
+        xy = jnp.zeros((d, 2)).at[0].set(_f([0.05 * i, 0.0]))
+        det = tr.Detections(xy, jnp.arange(d) == 0, jnp.where(jnp.arange(d) == 0, 10, 0), jnp.zeros(d),
+                            jnp.zeros(d).at[0].set(share))
+        state = step(state, det, 0.1 * i)
+        want = share if want is None else want + 0.5 * (share - want)
+        assert int(state.alive.sum()) == 1
+        k = int(np.flatnonzero(np.asarray(state.alive))[0])
+        assert float(state.surface[k]) == pytest.approx(want, abs=1e-6)
+        reported = bool(tr.predicted(cfg, state, 0.1 * i)[2][k])
+        assert reported == (i >= 1 and want <= 0.6), (i, want)
 
 
 def test_config_is_hashable():
