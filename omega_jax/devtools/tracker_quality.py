@@ -13,7 +13,8 @@ Per tick and world (until the world's outcome), with the true movers from :func:
   and its centre is within ``--near`` m of the robot;
 - confirmed tracks are matched to true movers greedily by distance (closest pair first, at most 1 m);
 - recall: in-view movers with a matched track / in-view movers; position error (m) and velocity error (m/s) of the
-  matches; false tracks: confirmed tracks matched to no mover;
+  matches; false tracks: reported tracks matched to no mover (and those within 1.5 m of a mover's centre: a second
+  track on a mover, or one on a mover farther than the matching gate);
 - latency: per sighting episode (a mover's first in-view tick after 1 s out of view), s until a matched track, and
   the share of episodes never tracked while in view;
 - close movers: movers whose surface is within ``--close`` m of the robot's hull, and whether they were tracked
@@ -95,7 +96,7 @@ def _shadow_fn(cfg, s, tcfg: tracker.TrackerConfig):
         static_cand = jnp.sum(cand & (cloud.cls != mover_cls) & (near < 3.0))
         xy, vel, valid = tracker.predicted(tcfg, tracks, t)
         return tracks, m, {"pos": pos, "t": t, "mxy": mxy[:, :2], "mvel": mvel[:, :2], "returns": returns, "causes": causes,
-                               "txy": xy, "tvel": vel, "tvalid": valid, "dxy": det.xy, "dvalid": det.valid, "static_cand": static_cand}
+                               "txy": xy, "tvel": vel, "tvalid": valid, "tsurface": tracks.surface, "dxy": det.xy, "dvalid": det.valid, "static_cand": static_cand}
 
     return jax.jit(jax.vmap(one))
 
@@ -118,8 +119,10 @@ def _match(txy, tvalid, mxy, gate=1.0):
 
 def run(worlds_n: int = 4, time_limit: float = 20.0, drive: str = "tracker", tcfg: tracker.TrackerConfig | None = None,
         seed0: int = protocol.KIND_SEED["dynamic"], near: float = 3.0, close: float = 0.5, min_returns: int = 5,
-        verbose: bool = True) -> dict:
-    """The measurements of the module docstring over ``worlds_n`` layouts (seeds ``seed0 + i``)."""
+        verbose: bool = True, surface_shares: tuple[float, ...] = ()) -> dict:
+    """The measurements of the module docstring over ``worlds_n`` layouts (seeds ``seed0 + i``). For each of
+    ``surface_shares`` (fractions) also recall, close movers tracked and false tracks per tick had the reported
+    tracks been limited to those with running surface share at most it (``res["by_surface_share"]``)."""
     tcfg = tracker.TrackerConfig() if tcfg is None else tcfg
     cfg = loop_config(drive, time_limit, tcfg)
     loop = closed_loop.ClosedLoop(cfg)
@@ -130,10 +133,11 @@ def run(worlds_n: int = 4, time_limit: float = 20.0, drive: str = "tracker", tcf
     tracks = jax.tree.map(lambda a: jnp.stack([a] * worlds_n), tracker.init_tracks(tcfg))
     maps = ws.map
     contact = cfg.sim.world.mover_radius + cfg.sim.robot.hull_radius
-    acc = {"view": 0, "hit": 0, "detected": 0, "miss_few_candidates": 0, "miss_crowded": 0, "miss_detected": 0, "miss_other": 0, "pos_err": [], "vel_err": [], "false": 0, "ticks": 0, "causes": np.zeros(5, np.int64), "close": 0,
+    acc = {"view": 0, "hit": 0, "detected": 0, "miss_few_candidates": 0, "miss_crowded": 0, "miss_detected": 0, "miss_other": 0, "pos_err": [], "vel_err": [], "false": 0, "false_near": 0, "ticks": 0, "causes": np.zeros(5, np.int64), "close": 0,
                "close_tracked": 0, "static_cand": 0, "episodes": 0, "never": 0, "latency": [], "collisions_mover": 0}
     history = [[] for _ in range(worlds_n)]  # per world, per tick: (mover clearance (M,), match (M,), txy, tvel)
     acc["collisions"] = []
+    by_share = {v: {"hit": 0, "close_tracked": 0, "false": 0} for v in surface_shares}
     last_seen = np.full((worlds_n, cfg.sim.world.n_movers), -np.inf)
     episode = np.full((worlds_n, cfg.sim.world.n_movers), np.nan)  # start time of an open, untracked episode
     start = time.perf_counter()
@@ -169,11 +173,21 @@ def run(worlds_n: int = 4, time_limit: float = 20.0, drive: str = "tracker", tcf
             acc["pos_err"] += list(np.linalg.norm(o["txy"][w][kk] - o["mxy"][w][ok], axis=-1))
             acc["vel_err"] += list(np.linalg.norm(o["tvel"][w][kk] - o["mvel"][w][ok], axis=-1))
             acc["false"] += int(o["tvalid"][w].sum() - (match >= 0).sum())
+            unmatched = o["tvalid"][w].copy()
+            unmatched[match[match >= 0]] = False
+            to_mover = np.linalg.norm(o["txy"][w][unmatched][:, None] - o["mxy"][w][None], axis=-1).min(1, initial=np.inf)
+            acc["false_near"] += int(np.sum(to_mover <= 1.5))
             acc["causes"] += o["causes"][w][dist <= near].sum(0)
             acc["static_cand"] += int(o["static_cand"][w])
             cl = dist - contact <= close
             acc["close"] += int(cl.sum())
             acc["close_tracked"] += int((cl & (match >= 0)).sum())
+            for v, b in by_share.items():
+                tv = o["tvalid"][w] & (o["tsurface"][w] <= v)
+                mv = _match(o["txy"][w], tv, o["mxy"][w])
+                b["hit"] += int((view & (mv >= 0)).sum())
+                b["close_tracked"] += int((cl & (mv >= 0)).sum())
+                b["false"] += int(tv.sum() - (mv >= 0).sum())
             # Episodes: a mover in view after >= 1 s out of view opens one; it closes when tracked.
             new = view & (t - last_seen[w] > 1.0)
             acc["episodes"] += int(new.sum())
@@ -215,6 +229,7 @@ def run(worlds_n: int = 4, time_limit: float = 20.0, drive: str = "tracker", tcf
         "vel_err_median": float(np.median(ve)) if len(ve) else None,
         "vel_err_p90": float(np.quantile(ve, 0.9)) if len(ve) else None,
         "false_per_tick": acc["false"] / max(acc["ticks"], 1),
+        "false_near_mover_per_tick": acc["false_near"] / max(acc["ticks"], 1),
         "static_candidates_per_tick": acc["static_cand"] / max(acc["ticks"], 1),
         "episodes": acc["episodes"], "never_tracked": acc["never"],
         "latency_median": float(np.median(lat)) if len(lat) else None,
@@ -223,6 +238,9 @@ def run(worlds_n: int = 4, time_limit: float = 20.0, drive: str = "tracker", tcf
         "mover_returns": int(c.sum()),
         "mover_return_causes": dict(zip(("outside_map", "unobserved", "not_free", "near_occupied", "candidate"),
                                         (c / max(c.sum(), 1)).round(4).tolist())),
+        "by_surface_share": {v: {"recall": b["hit"] / max(acc["view"], 1),
+                                 "close_tracked": b["close_tracked"] / max(acc["close"], 1),
+                                 "false_per_tick": b["false"] / max(acc["ticks"], 1)} for v, b in by_share.items()},
         "collisions": acc["collisions"],
         "wall_s": time.perf_counter() - start,
     }
@@ -247,10 +265,13 @@ def main(argv=None):
     p.add_argument("--close", type=float, default=0.5)
     p.add_argument("--min-returns", type=int, default=5)
     p.add_argument("--set", nargs="*", default=[], help="TrackerConfig overrides, field=value")
+    p.add_argument("--surface-shares", type=float, nargs="*", default=[],
+                   help="also score these max_surface_share values (run with max_surface_share=1)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     tcfg = tracker.TrackerConfig(**_parse_set(a.set))
-    res = run(a.worlds, a.time, a.drive, tcfg, a.seed0, a.near, a.close, a.min_returns)
+    res = run(a.worlds, a.time, a.drive, tcfg, a.seed0, a.near, a.close, a.min_returns,
+              surface_shares=tuple(a.surface_shares))
     for key, value in res.items():
         if key != "tracker":
             print(f"{key}: {value}")

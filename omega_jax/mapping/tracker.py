@@ -36,15 +36,16 @@ first detection's share, then an exponential average with gain ``surface_gain`` 
 (returns in voxels that rays have grazed free, on walls and thin ring tubes, pass the map rule without slack);
 returns of a mover in space observed free do not, since the map does not learn the movers being tracked.
 
-Failure modes of that rule: a mover first seen in never-observed space (at start-up, emerging from behind an
+Failure modes of these rules: a mover first seen in never-observed space (at start-up, emerging from behind an
 obstacle, entering the map's edge) is marked into the map like a wall and is detected once part of it moves into
 space observed free (its leading edge when it moves across the view, at once when it approaches); a mover that
 only recedes from the sensor moves into its own shadow, never observed, and is detected late; a mover that stops
 becomes a static track and then part of the map. With no slack, returns of a static surface in voxels that rays
 have grazed free make spurious detections and tracks, which can slide along the surface as the sensor moves; the
 surface share keeps most of them unreported (``min_speed`` alone does not: a young track's velocity estimate
-exceeds it). A mover close to a static surface, or a slow one still next to the marks it left before it was
-tracked, has a high surface share too and is reported late.
+exceeds it). A mover close to a static surface or to marks (its own from before it was tracked, other untracked
+movers'), or one whose lowest returns lie next to floor voxels, has a high surface share too and is reported
+late; returns on tubes thinner than a voxel, whose voxels are hit and grazed free in turn, have a low one.
 
 Centroid bias: the returns of a cylinder lie on its near side. For rays evenly spread in bearing (LiDAR azimuths,
 camera columns) their mean lies ``centroid_bias(r, d)`` nearer the sensor than the axis: pi r / 4 for a distant
@@ -113,7 +114,8 @@ class TrackerConfig:
     claimed_candidates: bool = False  # returns on_tracks claims before the update are explained only by claim_logodds
     claim_logodds: float = 2.0  # log-odds above which a voxel explains claimed returns in and next to it
     min_speed: float = 0.0  # confirmed tracks slower than this (m/s) are static: not reported, claim no returns
-    surface_slack: int = 1  # voxels around a return within which an occupied voxel puts it on a static surface (count)
+    surface_slack: int = 1  # voxels around a return (per axis and side) within which a voxel above explain_logodds
+    # puts the return on a static surface (count)
     surface_gain: float = 0.3  # weight of each detection in a track's running on-surface share (fraction in (0, 1])
     max_surface_share: float = 1.0  # tracks whose running on-surface share exceeds this are not reported (fraction)
     explain_logodds: float = 0.0  # map log-odds above which a voxel explains the other returns in and next to it
@@ -478,7 +480,8 @@ def track_scan(cfg: TrackerConfig, map_cfg: local_map.MapConfig, state: TrackSta
         strong = explained_by_map(map_cfg, m, points, (cfg.slack,) * 3, cfg.claim_logodds, unobserved=False)
         explained = jnp.where(on_tracks(cfg, state, points, hit, t), strong, explained)
     cand = candidates(cfg, points, hit, explained)
-    on_surface = explained_by_map(map_cfg, m, points, (cfg.surface_slack,) * 3, cfg.explain_logodds, unobserved=False)
+    on_surface = explained_by_map(map_cfg, m, points, (cfg.surface_slack,) * 3, cfg.explain_logodds,
+                                  unobserved=False)
     det = detect(cfg, points, cand, sensor_origin, on_surface)
     state = update(cfg, state, det, t)
     return state, det, ~on_tracks(cfg, state, points, hit, t)

@@ -219,6 +219,10 @@ CAMERA_ROBOTS = {"rest": _at_rest(), "driving": lambda t: (np.array([-0.5 + 0.2 
 CLUTTER = _statics(walls=[(2.0, 1.0, 0.3), (-1.5, 2.0, 1.2), (0.5, -2.2, 0.0), (-2.2, -1.0, 2.0)],
                    rings=[(1.8, -1.0, 1.0, 0.5), (-1.0, 1.2, 1.2, 1.0)])
 NO_MOVERS = _movers(None, None, None)
+# The rule that keeps slow movers first seen in never-observed space visible (no slack, claimed candidates, finer
+# cells, static tracks unreported), and the same with tracks on static surfaces unreported.
+UNHIDDEN = dataclasses.replace(CFG, slack=0, claimed_candidates=True, cell=0.15, min_speed=0.1)
+FILTERED = dataclasses.replace(UNHIDDEN, max_surface_share=0.6)
 
 
 # --------------------------------------------------------------------------------------------------- unit checks
@@ -470,14 +474,20 @@ def test_movers_appearing_in_observed_free_space_are_tracked_at_once():
     assert false.sum() == 0
 
 
+@pytest.mark.parametrize("cfg", [CFG, FILTERED], ids=["default", "filtered"])
 @pytest.mark.parametrize("sensor", [LIDAR, CAMERA], ids=["lidar", "camera"])
-def test_static_clutter_makes_few_false_tracks(sensor):
+def test_static_clutter_makes_few_false_tracks(sensor, cfg):
     """Four walls and two rings, no mover, 5 s from an empty map, robot at rest and driving: at most one reported
-    (confirmed and moving, so false) track per run, reported for at most 25 of its 51 ticks."""
-    for robot in (CAMERA_ROBOTS if isinstance(sensor, raycast.DepthCamera) else LIDAR_ROBOTS).values():
-        h = _run(sensor, NO_MOVERS, robot, 5.0, statics=CLUTTER)
+    (confirmed and moving, so false) track per run, reported for at most 25 of its 51 ticks (FILTERED, measured:
+    LiDAR driving 1 track for 7 ticks, camera driving 1 for 7, none at rest). Without the surface share (UNHIDDEN)
+    the LiDAR driving run reports more than one (measured: 10 tracks on 129 ticks, sliding along the walls)."""
+    for name, robot in (CAMERA_ROBOTS if isinstance(sensor, raycast.DepthCamera) else LIDAR_ROBOTS).items():
+        h = _run(sensor, NO_MOVERS, robot, 5.0, statics=CLUTTER, cfg=cfg)
         ids = np.unique(h["ids"][h["reported"]])
         assert len(ids) <= 1 and h["reported"].sum() <= 25
+        if cfg is FILTERED and sensor is LIDAR and name == "driving":
+            h = _run(sensor, NO_MOVERS, robot, 5.0, statics=CLUTTER, cfg=UNHIDDEN)
+            assert len(np.unique(h["ids"][h["reported"]])) > 1
 
 
 def test_mover_leaving_the_view_coasts_dies_and_is_reborn():
@@ -508,20 +518,17 @@ def test_mover_leaving_the_view_coasts_dies_and_is_reborn():
     assert all(first not in ids for ids in later)
 
 
-# The rule that keeps slow movers first seen in never-observed space visible (no slack, claimed candidates, finer
-# cells, static tracks unreported).
-UNHIDDEN = dataclasses.replace(CFG, slack=0, claimed_candidates=True, cell=0.15, min_speed=0.1)
-
 
 def test_slow_movers_seen_from_start_up_are_tracked_despite_their_own_marks():
     """Regression: two slow movers (0.2 m/s and 0.42 m/s) in view from the first scan, LiDAR at rest, 6 s from an
     empty map. Their first returns land in never-observed voxels and mark the map; the default rule (``slack`` 1,
     ``claimed_candidates`` off) then explains every later return by those marks or their neighbours and leaves
     them untracked (measured: 83 of 102 mover-ticks from 1 s on without a track). With UNHIDDEN, from 1.5 s on, at least
-    90 % of their in-view ticks have a confirmed track (measured: all), within 0.1 m (measured 0.06 m) and
-    0.25 m/s (measured 0.16 m/s) once the track is 1 s old."""
+    90 % of their in-view ticks have a reported track (measured: all; FILTERED, reporting later while the movers
+    are next to their own marks: 92 %), within 0.1 m (measured 0.06 m) and 0.25 m/s (measured 0.16 m/s) once the
+    track is 1 s old."""
     movers = _movers(_straight([2.0, -1.0], [0.0, 0.2]), _straight([-1.5, 0.5], [-0.3, 0.3]), None)
-    for cfg, ok in ((UNHIDDEN, True), (CFG, False)):
+    for cfg, ok in ((UNHIDDEN, True), (FILTERED, True), (CFG, False)):
         h = _run(LIDAR, movers, _at_rest(), 6.0, cfg=cfg)
         pe, ve, age, false = _errors(h)
         late = _in_view(h, LIDAR) & (h["t"][:, None] >= 1.5)
