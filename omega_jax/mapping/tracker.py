@@ -43,9 +43,8 @@ only recedes from the sensor moves into its own shadow, never observed, and is d
 becomes a static track and then part of the map. With no slack, returns of a static surface in voxels that rays
 have grazed free make spurious detections and tracks, which can slide along the surface as the sensor moves; the
 surface share keeps most of them unreported (``min_speed`` alone does not: a young track's velocity estimate
-exceeds it). A mover close to a static surface or to marks (its own from before it was tracked, other untracked
-movers'), or one whose lowest returns lie next to floor voxels, has a high surface share too and is reported
-late; returns on tubes thinner than a voxel, whose voxels are hit and grazed free in turn, have a low one.
+exceeds it). A mover within a voxel of occupied ones (a static surface, the marks it left before it was tracked,
+those of untracked movers) has a high surface share too and is reported late.
 
 Centroid bias: the returns of a cylinder lie on its near side. For rays evenly spread in bearing (LiDAR azimuths,
 camera columns) their mean lies ``centroid_bias(r, d)`` nearer the sensor than the axis: pi r / 4 for a distant
