@@ -219,6 +219,10 @@ CAMERA_ROBOTS = {"rest": _at_rest(), "driving": lambda t: (np.array([-0.5 + 0.2 
 CLUTTER = _statics(walls=[(2.0, 1.0, 0.3), (-1.5, 2.0, 1.2), (0.5, -2.2, 0.0), (-2.2, -1.0, 2.0)],
                    rings=[(1.8, -1.0, 1.0, 0.5), (-1.0, 1.2, 1.2, 1.0)])
 NO_MOVERS = _movers(None, None, None)
+# The rule that keeps slow movers first seen in never-observed space visible (no slack, claimed candidates, finer
+# cells, static tracks unreported), and the same with tracks on static surfaces unreported.
+UNHIDDEN = dataclasses.replace(CFG, slack=0, claimed_candidates=True, cell=0.15, min_speed=0.1)
+FILTERED = dataclasses.replace(UNHIDDEN, max_surface_share=0.6)
 
 
 # --------------------------------------------------------------------------------------------------- unit checks
@@ -297,7 +301,7 @@ def test_label_components_matches_brute_force_and_never_merges_when_capped():
 def test_detect_matches_brute_force_clusters_of_random_points():
     cfg = dataclasses.replace(CFG, grid_cells=16, cell=0.25, max_detections=64, min_points=2, max_spread=10.0,
                               min_spread=0.0, object_radius=0.0)
-    detect = jax.jit(lambda p, c, o: tr.detect(cfg, p, c, o))
+    detect = jax.jit(lambda p, c, o, s: tr.detect(cfg, p, c, o, s))
     rng = np.random.default_rng(2)
     for _ in range(8):
         o = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), 0.3])
@@ -308,7 +312,8 @@ def test_detect_matches_brute_force_clusters_of_random_points():
                              o[:2] + rng.uniform(-2.5, 2.5, size=(n - n // 2, 2))])
         pts = np.concatenate([xy, rng.uniform(0.2, 2.0, size=(n, 1))], -1)
         cand = rng.random(n) < 0.8
-        det = detect(_f(pts), jnp.asarray(cand), _f(o))
+        surf = rng.random(n) < 0.4
+        det = detect(_f(pts), jnp.asarray(cand), _f(o), jnp.asarray(surf))
         # Brute force: the same cells, components by search, sums in float64.
         corner = np.round(o[:2] / 0.25) * 0.25 - 8 * 0.25
         ij = np.floor((pts[:, :2] - corner) / 0.25).astype(int)
@@ -317,10 +322,11 @@ def test_detect_matches_brute_force_clusters_of_random_points():
         occ[ij[keep, 0], ij[keep, 1]] = True
         lab = _components_brute(occ)
         comp = np.where(keep, lab[np.clip(ij[:, 0], 0, 15), np.clip(ij[:, 1], 0, 15)], -1)
-        want = sorted(((int(np.sum(comp == c)), *pts[comp == c, :2].mean(0)) for c in range(lab.max() + 1)
-                       if np.sum(comp == c) >= 2), key=lambda w: (-w[0], w[1]))
+        want = sorted(((int(np.sum(comp == c)), *pts[comp == c, :2].mean(0), surf[comp == c].mean())
+                       for c in range(lab.max() + 1) if np.sum(comp == c) >= 2), key=lambda w: (-w[0], w[1]))
         valid = np.asarray(det.valid)
-        got = sorted(((int(c), *xy_) for c, xy_ in zip(np.asarray(det.count)[valid], np.asarray(det.xy)[valid])),
+        got = sorted(((int(c), *xy_, sh) for c, xy_, sh in zip(np.asarray(det.count)[valid], np.asarray(det.xy)[valid],
+                                                                np.asarray(det.surface)[valid])),
                      key=lambda w: (-w[0], w[1]))
         assert len(got) == len(want) and valid[:len(got)].all()
         np.testing.assert_allclose(np.array(got), np.array(want), atol=1e-4)
@@ -347,11 +353,33 @@ def test_empty_inputs_give_no_detection_no_track_and_finite_values():
     ("min_points", 0), ("max_spread", -1.0), ("z_band", (2.0, 1.0)), ("z_band", (0.0,)), ("gate", 0.0),
     ("accel_noise", float("nan")), ("meas_noise", -0.1), ("init_vel_std", 0.0), ("confirm_hits", True),
     ("tentative_coast", 0.0), ("max_coast", float("inf")), ("object_radius", -0.3), ("merge_distance", -1.0),
-    ("claim_margin", float("nan")),
+    ("claim_margin", float("nan")), ("explain_logodds", float("inf")), ("surface_slack", -1), ("surface_gain", 0.0),
+    ("surface_gain", 1.5), ("max_surface_share", -0.1), ("max_surface_share", 1.1),
 ])
 def test_bad_config_values_raise_naming_the_field(field, value):
     with pytest.raises(ValueError, match=rf"TrackerConfig\.{field} "):
         tr.TrackerConfig(**{field: value})
+
+
+def test_running_surface_share_gates_reporting():
+    """One track fed a detection every 0.1 s moving at 0.5 m/s along x: its running share starts at
+    its first detection's share and moves by surface_gain towards each later one; it is reported exactly while
+    confirmed and the share is at most max_surface_share."""
+    cfg = dataclasses.replace(CFG, confirm_hits=2, min_speed=0.0, surface_gain=0.5, max_surface_share=0.6)
+    step = jax.jit(lambda s, d, t: tr.update(cfg, s, d, t))
+    d = cfg.max_detections
+    state, want = tr.init_tracks(cfg), None
+    for i, share in enumerate((1.0, 1.0, 0.0, 0.0, 1.0, 0.0)):
+        xy = jnp.zeros((d, 2)).at[0].set(_f([0.05 * i, 0.0]))
+        det = tr.Detections(xy, jnp.arange(d) == 0, jnp.where(jnp.arange(d) == 0, 10, 0), jnp.zeros(d),
+                            jnp.zeros(d).at[0].set(share))
+        state = step(state, det, 0.1 * i)
+        want = share if want is None else want + 0.5 * (share - want)
+        assert int(state.alive.sum()) == 1
+        k = int(np.flatnonzero(np.asarray(state.alive))[0])
+        assert float(state.surface[k]) == pytest.approx(want, abs=1e-6)
+        reported = bool(tr.predicted(cfg, state, 0.1 * i)[2][k])
+        assert reported == (i >= 1 and want <= 0.6), (i, want)
 
 
 def test_config_is_hashable():
@@ -446,14 +474,20 @@ def test_movers_appearing_in_observed_free_space_are_tracked_at_once():
     assert false.sum() == 0
 
 
+@pytest.mark.parametrize("cfg", [CFG, FILTERED], ids=["default", "filtered"])
 @pytest.mark.parametrize("sensor", [LIDAR, CAMERA], ids=["lidar", "camera"])
-def test_static_clutter_makes_few_false_tracks(sensor):
+def test_static_clutter_makes_few_false_tracks(sensor, cfg):
     """Four walls and two rings, no mover, 5 s from an empty map, robot at rest and driving: at most one reported
-    (confirmed and moving, so false) track per run, reported for at most 25 of its 51 ticks."""
-    for robot in (CAMERA_ROBOTS if isinstance(sensor, raycast.DepthCamera) else LIDAR_ROBOTS).values():
-        h = _run(sensor, NO_MOVERS, robot, 5.0, statics=CLUTTER)
+    (confirmed and moving, so false) track per run, reported for at most 25 of its 51 ticks (FILTERED, measured:
+    LiDAR driving 1 track for 7 ticks, camera driving 1 for 7, none at rest). Without the surface share (UNHIDDEN)
+    the LiDAR driving run reports more than one (measured: 10 tracks on 129 ticks, sliding along the walls)."""
+    for name, robot in (CAMERA_ROBOTS if isinstance(sensor, raycast.DepthCamera) else LIDAR_ROBOTS).items():
+        h = _run(sensor, NO_MOVERS, robot, 5.0, statics=CLUTTER, cfg=cfg)
         ids = np.unique(h["ids"][h["reported"]])
         assert len(ids) <= 1 and h["reported"].sum() <= 25
+        if cfg is FILTERED and sensor is LIDAR and name == "driving":
+            h = _run(sensor, NO_MOVERS, robot, 5.0, statics=CLUTTER, cfg=UNHIDDEN)
+            assert len(np.unique(h["ids"][h["reported"]])) > 1
 
 
 def test_mover_leaving_the_view_coasts_dies_and_is_reborn():
@@ -484,20 +518,17 @@ def test_mover_leaving_the_view_coasts_dies_and_is_reborn():
     assert all(first not in ids for ids in later)
 
 
-# The rule that keeps slow movers first seen in never-observed space visible (no slack, claimed candidates, finer
-# cells, static tracks unreported).
-UNHIDDEN = dataclasses.replace(CFG, slack=0, claimed_candidates=True, cell=0.15, min_speed=0.1)
-
 
 def test_slow_movers_seen_from_start_up_are_tracked_despite_their_own_marks():
     """Regression: two slow movers (0.2 m/s and 0.42 m/s) in view from the first scan, LiDAR at rest, 6 s from an
     empty map. Their first returns land in never-observed voxels and mark the map; the default rule (``slack`` 1,
     ``claimed_candidates`` off) then explains every later return by those marks or their neighbours and leaves
     them untracked (measured: 83 of 102 mover-ticks from 1 s on without a track). With UNHIDDEN, from 1.5 s on, at least
-    90 % of their in-view ticks have a confirmed track (measured: all), within 0.1 m (measured 0.06 m) and
-    0.25 m/s (measured 0.16 m/s) once the track is 1 s old."""
+    90 % of their in-view ticks have a reported track (measured: all; FILTERED, reporting later while the movers
+    are next to their own marks: 92 %), within 0.1 m (measured 0.06 m) and 0.25 m/s (measured 0.16 m/s) once the
+    track is 1 s old."""
     movers = _movers(_straight([2.0, -1.0], [0.0, 0.2]), _straight([-1.5, 0.5], [-0.3, 0.3]), None)
-    for cfg, ok in ((UNHIDDEN, True), (CFG, False)):
+    for cfg, ok in ((UNHIDDEN, True), (FILTERED, True), (CFG, False)):
         h = _run(LIDAR, movers, _at_rest(), 6.0, cfg=cfg)
         pe, ve, age, false = _errors(h)
         late = _in_view(h, LIDAR) & (h["t"][:, None] >= 1.5)
