@@ -221,30 +221,50 @@ def test_with_planner_latency_the_robot_still_reaches_the_goal():
     assert m["replans"][0] >= 2 and m["nan_plans"][0] == 0
 
 
-@pytest.mark.parametrize("completion, covered", [("oracle", 0.2), ("oracle_map", 0.8)])
-def test_oracle_completion_fuses_the_true_scene_without_a_network(completion, covered):
-    """``fusion.completion`` "oracle" needs no network: the loop fuses the true scene in the network's grid by the
-    same rule as the network's predictions (perceptions counted, voxels completed), and every voxel it adds to the
-    map as an obstacle without observing it lies on a true obstacle (within a grid voxel's half diagonal);
-    "oracle_map" does so in the whole local map."""
-    cfg = dataclasses.replace(CFG, fusion=config.FusionConfig(completion=completion))
-    lp = closed_loop.ClosedLoop(cfg)
-    layouts = simulator.sample_layouts(lp.sim, jax.random.key(0), 2)
-    ws, _ = lp.chunk(lp.init(layouts), 0, use_perception=True)
-    assert np.all(np.asarray(ws.stats.perceptions) >= 1) and np.asarray(ws.map.completed).mean() > covered
+def _fused_on_true_obstacles(cfg, s, ws):
+    """How many voxels the worlds' maps hold occupied without observing them; each must lie on a true obstacle
+    (within a grid voxel's half diagonal plus a map voxel)."""
     half_diagonal = np.sqrt(3) * 0.1
     added = 0
-    for w in range(2):
-        m = jax.tree.map(lambda a: a[w], ws.map)
+    for w in range(ws.map.origin.shape[0]):
+        m = jax.tree.map(lambda a, w=w: a[w], ws.map)
         predicted = np.asarray(local_map.occupied(m)) & ~np.asarray(m.observed)
         centres = np.asarray(local_map.voxel_centres(cfg.map, m))[predicted]
-        scene = simulator.scene(lp.sim, jax.tree.map(lambda a: a[w], ws.sim))
-        clear = jax.vmap(lambda p: primitives.clearance(scene, p, 0.0)[0])(jnp.asarray(centres))
+        scene = simulator.scene(s, jax.tree.map(lambda a, w=w: a[w], ws.sim))
+        clear = jax.vmap(lambda p, scene=scene: primitives.clearance(scene, p, 0.0)[0])(jnp.asarray(centres))
         assert np.all(np.asarray(clear) <= half_diagonal + cfg.map.resolution), np.asarray(clear).max()
         added += len(centres)
-    assert added > 0
+    return added
+
+
+def test_oracle_completion_fuses_the_true_scene_without_a_network():
+    """``fusion.completion`` "oracle" needs no network: the loop (here with a perception latency, so its pending
+    runs go through the jitted tick) fuses the true scene in the network's grid by the same rule as the network's
+    predictions (perceptions counted, voxels completed), and every voxel it adds to the map as an obstacle without
+    observing it lies on a true obstacle."""
+    cfg = dataclasses.replace(CFG, fusion=config.FusionConfig(completion="oracle"),
+                              latency=config.LatencyConfig(perception=0.05))
+    lp = closed_loop.ClosedLoop(cfg)
+    layouts = simulator.sample_layouts(lp.sim, jax.random.key(0), 2)
+    ws, trace = lp.chunk(lp.init(layouts), 0, use_perception=True)
+    assert np.all(np.isfinite(trace.pos))
+    assert np.all(np.asarray(ws.stats.perceptions) >= 1) and np.asarray(ws.map.completed).mean() > 0.2
+    assert _fused_on_true_obstacles(cfg, lp.sim, ws) > 0
     with pytest.raises(ValueError, match="oracle completion"):
         closed_loop.ClosedLoop(CFG).chunk(lp.init(layouts), 0, use_perception=True)
+
+
+def test_the_map_oracle_covers_the_whole_map_with_true_obstacles():
+    """``fusion.completion`` "oracle_map": one run completes the whole local map around the robot (but for the
+    voxels within the network grid's floor margin) with the true scene."""
+    cfg = dataclasses.replace(CFG, fusion=config.FusionConfig(completion="oracle_map"))
+    s = simulator.make_sim(cfg.sim)
+    layouts = simulator.sample_layouts(s, jax.random.key(0), 2)
+    ws = jax.vmap(lambda lay: state.init_world(cfg, s, lay))(layouts)
+    ws, cloud = jax.jit(jax.vmap(lambda w: closed_loop._sense(cfg, s, w)))(ws)
+    ws = jax.jit(lambda w, c: closed_loop._perceive(cfg, s, None, None, w, c))(ws, cloud)
+    assert np.asarray(ws.map.completed).mean() > 0.99
+    assert _fused_on_true_obstacles(cfg, s, ws) > 0
 
 
 def test_the_depth_camera_sees_only_ahead():
@@ -302,7 +322,7 @@ def test_sensor_noise_is_drawn_per_layout_and_tick():
 def test_perception_latency_fuses_a_run_later_where_the_map_has_moved():
     """``latency.perception``: a completion run leaves the map as it was until its time, then enters it as the
     same run fused at once would have, in the map as it has moved since (reference: the run without latency, and
-    that map re-centred); the loop with it runs."""
+    that map re-centred); the jitted loop with it runs in the oracle completion's test."""
     oracle = config.FusionConfig(completion="oracle")
     now = dataclasses.replace(CFG, fusion=oracle)
     later = dataclasses.replace(now, latency=config.LatencyConfig(perception=0.05))
@@ -329,6 +349,3 @@ def test_perception_latency_fuses_a_run_later_where_the_map_has_moved():
     for name in ("logodds", "observed", "completed"):
         np.testing.assert_array_equal(np.asarray(getattr(fused.map, name)), np.asarray(getattr(want, name)))
     assert (np.asarray(fused.map.logodds) != np.asarray(moved.logodds)).any()
-    lp = closed_loop.ClosedLoop(later)
-    ws, trace = lp.chunk(lp.init(layouts), 0, use_perception=True)
-    assert np.all(np.isfinite(trace.pos)) and np.all(np.asarray(ws.stats.perceptions) >= 1)
