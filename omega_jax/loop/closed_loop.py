@@ -21,13 +21,16 @@ per world, leading axis W). Each tick (``sensing.sensor_steps`` physics steps, 0
    timeout; a world with an outcome is frozen, so its energy, path length and air time stop there.
 
 The per-world phases are vmapped, except the planner (see :mod:`omega_jax.loop.replan`). Schedules (perception,
-periodic replanning) depend only on the tick counter, so they are real branches.
+periodic replanning) depend only on the batch's tick counter, so they are real branches; the time limit is per world
+(each world's own tick, from the tick it started at), so :meth:`ClosedLoop.run_queue` can start worlds in
+mid-run in the slots of finished ones, at ticks where the schedules' phase is every world's own.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import time
 
 import jax
@@ -44,7 +47,7 @@ from omega_jax.mapping import local_map, tracker
 from omega_jax.runtime import parallel
 from omega_jax.sim import control, simulator, worlds
 
-__all__ = ["airborne_height", "ClosedLoop", "trial_metrics"]
+__all__ = ["airborne_height", "ClosedLoop", "schedule_period", "trial_metrics"]
 
 
 def _sense(cfg: LoopConfig, s: simulator.Sim, ws: WorldState):
@@ -197,8 +200,11 @@ def _score(cfg: LoopConfig, before: WorldState, ws: WorldState, last: jax.Array)
     return jax.tree.map(lambda old, new: jnp.where(decided, old, new), before, ws)
 
 
-def _tick(cfg: LoopConfig, s: simulator.Sim, net, net_state, use_net, ws: WorldState, k: jax.Array):
-    """One sensor tick of all worlds (leading axis W) at tick index k."""
+def _tick(cfg: LoopConfig, s: simulator.Sim, net, net_state, use_net, start: jax.Array, ws: WorldState,
+          k: jax.Array):
+    """One sensor tick of all worlds (leading axis W) at the batch's tick index k () int32; ``start`` (W,) int32:
+    the tick each world started at (its own tick is ``k - start``, which the time limit counts; the schedules read
+    k, the same phase for a world that started at a multiple of :func:`schedule_period`)."""
     before = ws
     ws, cloud = jax.vmap(lambda w: _sense(cfg, s, w))(ws)
     if net is not None or cfg.fusion.completion in ORACLE_COMPLETIONS:
@@ -220,10 +226,16 @@ def _tick(cfg: LoopConfig, s: simulator.Sim, net, net_state, use_net, ws: WorldS
     motion = replan.Motion(ws.sim.data.qpos, ws.sim.data.qvel, ws.sim.t, ws.sim.layout.goal, movers)
     ws = replan.replan_worlds(cfg, ws.replace(sim=None), motion, periodic).replace(sim=ws.sim)
     ws = jax.vmap(lambda w: _physics(cfg, s, w))(ws)
-    last = k + 1 >= cfg.num_ticks  # by the tick counter: the float32 clock drifts over thousands of steps
-    ws = jax.vmap(lambda b, w: _score(cfg, b, w, last))(before, ws)
+    last = k - start + 1 >= cfg.num_ticks  # by the world's own tick: the float32 clock drifts over thousands of steps
+    ws = jax.vmap(lambda b, w, la: _score(cfg, b, w, la))(before, ws, last)
     airborne = ws.sim.data.qpos[:, 2] > airborne_height(cfg)
     return ws, Trace(ws.sim.data.qpos[:, :3], ws.sim.data.qpos[:, 3:7], airborne, ws.outcome)
+
+
+def schedule_period(cfg: LoopConfig) -> int:
+    """Ticks after which the loop's schedules (periodic replanning, perception runs) repeat: a world started at a
+    multiple of it in a running batch meets them at its own ticks, as if it had started with the batch."""
+    return math.lcm(cfg.replan_every, cfg.fusion.perception_every)
 
 
 class ClosedLoop:
@@ -250,28 +262,41 @@ class ClosedLoop:
             self._shared = parallel.replicate(self._shared, mesh)
             worlds_sharding, worlds_axis, whole = parallel.leading(mesh), PartitionSpec(parallel.AXIS), PartitionSpec()
             # Traces have leading axes (ticks, W).
-            chunk = parallel.shard_map(chunk, mesh, in_specs=(whole, worlds_axis, whole, whole, whole),
+            chunk = parallel.shard_map(chunk, mesh, in_specs=(whole, worlds_axis, whole, whole, whole, worlds_axis),
                                        out_specs=(worlds_axis, PartitionSpec(None, parallel.AXIS)))
+        self._worlds_sharding = worlds_sharding
         self._init = jax.jit(jax.vmap(lambda layout: init_world(config, self.sim, layout)),
                              out_shardings=worlds_sharding)
+        # Slots where ``fresh`` (W,) holds take the new worlds' states (run_queue's refill).
+        self._refill = jax.jit(lambda fresh, new, old: jax.tree.map(
+            lambda a, b: jnp.where(fresh.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), new, old),
+            out_shardings=worlds_sharding)
         self._chunk = jax.jit(chunk)
 
-    def _run_chunk(self, sim_arrays, ws: WorldState, k0: jax.Array, net_state, use_net: jax.Array):
+    def _run_chunk(self, sim_arrays, ws: WorldState, k0: jax.Array, net_state, use_net: jax.Array,
+                   start: jax.Array):
         cfg = self.config
         s = dataclasses.replace(self.sim, model=sim_arrays[0], data0=sim_arrays[1])
-        body = functools.partial(_tick, cfg, s, self.net, net_state, use_net)
+        body = functools.partial(_tick, cfg, s, self.net, net_state, use_net, start)
         return jax.lax.scan(body, ws, k0 + jnp.arange(cfg.batching.chunk_ticks, dtype=jnp.int32))
 
     def init(self, layouts: worlds.Layout) -> WorldState:
         """Initial states (leading axis W) of the worlds of ``layouts``."""
         return self._init(layouts)
 
-    def chunk(self, ws: WorldState, k0: int, use_perception: bool = False) -> tuple[WorldState, Trace]:
-        """``batching.chunk_ticks`` ticks from tick ``k0`` (jitted; the same program with and without perception)."""
+    def chunk(self, ws: WorldState, k0: int, use_perception: bool = False,
+              start=None) -> tuple[WorldState, Trace]:
+        """``batching.chunk_ticks`` ticks from the batch's tick ``k0`` (jitted; the same program with and without
+        perception). start: (W,) int the tick each world started at (default 0: all with the batch); a world
+        times out at its own tick ``k - start`` = ``num_ticks - 1``."""
         if use_perception and self.net is None and self.config.fusion.completion not in ORACLE_COMPLETIONS:
             raise ValueError("use_perception=True needs a ClosedLoop built with a network (or the oracle completion)")
+        if start is None:
+            start = np.zeros(ws.outcome.shape[0], np.int32)
+        start = jax.device_put(np.asarray(start, np.int32), self._worlds_sharding)
         sim_arrays, net_state = self._shared
-        return self._chunk(sim_arrays, ws, jnp.asarray(k0, jnp.int32), net_state, jnp.asarray(use_perception))
+        return self._chunk(sim_arrays, ws, jnp.asarray(k0, jnp.int32), net_state, jnp.asarray(use_perception),
+                           start)
 
     def run(self, layouts: worlds.Layout, use_perception: bool = False, progress=None,
             on_chunk=None) -> tuple[WorldState, Trace]:
@@ -302,6 +327,86 @@ class ClosedLoop:
                 break
         ws = jax.tree.map(lambda a: a[:num_worlds], ws)
         return ws, jax.tree.map(lambda *xs: np.concatenate(xs)[:, :num_worlds], *traces)
+
+    def run_queue(self, layouts: worlds.Layout, slots: int, use_perception: bool = False, progress=None,
+                  on_chunk=None) -> tuple[WorldState, Trace]:
+        """The N worlds of ``layouts`` through a batch of ``slots`` worlds: between chunks, the worlds with an
+        outcome leave the batch and the next layouts (in order) start in their slots, so wall time follows the
+        total work rather than the longest trial. Each world runs as in :meth:`run` (its own tick 0 at its start,
+        its own time limit; worlds never read each other), so with as many slots as :meth:`run`'s batch has worlds
+        (the same compiled program) its results are :meth:`run`'s bit for bit.
+
+        A world starts only at a batch tick that is a multiple of :func:`schedule_period` (every chunk boundary
+        when ``batching.chunk_ticks`` is one of its multiples, as by default), so that the schedules read from the
+        batch's tick meet it at its own ticks; a finished slot waits until then. ``slots`` is capped at N and, on
+        a mesh, rounded up to a multiple of its devices (the extra slots idle).
+
+        progress: as :meth:`run`'s, per chunk of the batch (simulated seconds each slot advanced, wall seconds).
+        on_chunk: callable(before, after) of the ``slots`` slots' states around each chunk (before: after the
+        refill, so a new world's state is its initial one); a slot whose world finished and was not replaced
+        holds that world, frozen. Returns the final states (leading axis N, the layouts' order) and the traces
+        (numpy, leading axes ticks, N): world i's row t is its state after its own tick t, as :meth:`run`'s, over
+        the chunks it ran (a multiple of ``batching.chunk_ticks`` ticks), then padded with its last row (a world
+        with an outcome is frozen, so as :meth:`run`'s) to the longest world's.
+        """
+        cfg = self.config
+        num_worlds = layouts.start.shape[0]
+        if slots < 1:
+            raise ValueError(f"slots must be >= 1, got {slots}")
+        slots = min(slots, num_worlds)
+        if self.mesh is not None:
+            slots = -(-slots // self.mesh.size) * self.mesh.size
+        period = schedule_period(cfg)
+        # world[s]: the layout index slot s runs (-1: none, its state is a finished or filler world's).
+        world = np.full(slots, -1)
+        first = np.zeros(num_worlds, int)  # the chunk each world started in
+        chunks_run = np.zeros(num_worlds, int)
+        pick = np.minimum(np.arange(slots), num_worlds - 1)
+        world[: min(slots, num_worlds)] = np.arange(min(slots, num_worlds))
+        slot_of = np.minimum(np.arange(num_worlds), slots - 1)  # the slot each world runs in
+        ws = self.init(jax.tree.map(lambda a: a[pick], layouts))
+        begin = np.zeros(slots, np.int32)
+        queue = min(slots, num_worlds)  # the next layout to start
+        finals: list = [None] * num_worlds
+        traces, c = [], 0
+        while True:
+            start = time.perf_counter()
+            before = ws
+            ws, trace = self.chunk(ws, c * cfg.batching.chunk_ticks, use_perception, begin)
+            traces.append(jax.tree.map(np.asarray, trace))
+            c += 1
+            if progress is not None:
+                progress(cfg.batching.chunk_ticks * cfg.tick_dt, time.perf_counter() - start)
+            if on_chunk is not None:
+                on_chunk(before, ws)
+            done = (np.asarray(ws.outcome) != RUNNING) & (world >= 0)
+            host = jax.tree.map(np.asarray, ws) if done.any() else None
+            for s in np.flatnonzero(done):  # retire: the world's final state and its number of chunks
+                finals[world[s]] = jax.tree.map(lambda a, s=s: a[s], host)
+                chunks_run[world[s]] = c - first[world[s]]
+                world[s] = -1
+            if queue == num_worlds and np.all(world < 0):
+                break
+            k = c * cfg.batching.chunk_ticks
+            free = np.flatnonzero(world < 0)
+            if queue < num_worlds and len(free) and k % period == 0:
+                fresh = np.zeros(slots, bool)
+                pick = np.full(slots, queue)
+                for s in free[: num_worlds - queue]:
+                    world[s], first[queue], slot_of[queue], begin[s], fresh[s], pick[s] = queue, c, s, k, True, queue
+                    queue += 1
+                new = self.init(jax.tree.map(lambda a, p=pick: a[p], layouts))
+                ws = self._refill(jax.device_put(fresh, self._worlds_sharding), new, ws)
+        final = jax.tree.map(lambda *xs: np.stack(xs), *finals)
+        ticks = cfg.batching.chunk_ticks
+        length = ticks * int(chunks_run.max())
+
+        def own(a, i):  # world i's rows (its own ticks) of one trace leaf, padded with its last row
+            rows = np.concatenate([tr[:, slot_of[i]] for tr in a[first[i]: first[i] + chunks_run[i]]])
+            return np.concatenate([rows, np.repeat(rows[-1:], length - len(rows), 0)])
+
+        trace = jax.tree.map(lambda *a: np.stack([own(a, i) for i in range(num_worlds)], 1), *traces)
+        return final, trace
 
 
 def trial_metrics(ws: WorldState) -> dict[str, np.ndarray]:

@@ -72,6 +72,44 @@ def test_worlds_do_not_interact_and_runs_repeat(loop):
         np.testing.assert_array_equal(m3[key], m[key], err_msg=key)
 
 
+def _ticks_to_outcome(outcome: np.ndarray) -> int:
+    """Ticks of a trace's world (outcome (ticks,)) up to and including the one its trial ended in."""
+    running = outcome == state.RUNNING
+    return len(running) if running.all() else int(np.argmin(running)) + 1
+
+
+def test_queue_refills_finished_slots_with_the_same_results(loop):
+    """Three layouts through two slots (the fixture's compiled program): the crashing world ends in the first chunk
+    and the third layout starts in its slot at its own tick 0; each world's trial metrics and its trace over its
+    own ticks equal its run in an all-at-once batch of two, bit for bit, in the layouts' order."""
+    lp, layouts, _, trace, m = loop
+    other = jax.tree.map(lambda a: a[0], simulator.sample_layouts(lp.sim, jax.random.key(1), 1))
+    three = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), layouts, other)
+    ws_p, trace_p = lp.run(jax.tree.map(lambda a, b: jnp.stack([b, a[REACH]]), layouts, other))
+    m_p = closed_loop.trial_metrics(ws_p)
+    seen = []
+    ws_q, trace_q = lp.run_queue(three, slots=2, progress=lambda s, w: seen.append(s),
+                                 on_chunk=lambda b, a: seen.append(a.outcome.shape))
+    m_q = closed_loop.trial_metrics(ws_q)
+    for key in m:
+        np.testing.assert_array_equal(m_q[key][:2], m[key], err_msg=key)
+        np.testing.assert_array_equal(m_q[key][2], m_p[key][0], err_msg=key)
+    alone = [(trace, REACH), (trace, CRASH), (trace_p, 0)]
+    ticks = [_ticks_to_outcome(tr.outcome[:, w]) for tr, w in alone]
+    chunk = CFG.batching.chunk_ticks
+    chunks = [-(-n // chunk) for n in ticks]
+    assert chunks[CRASH] == 1 and m_q["outcome"][2] != state.RUNNING
+    # The third world ran in the crashed world's slot from the second chunk on.
+    assert seen == [CFG.batching.chunk_ticks * CFG.tick_dt, (2,)] * max(chunks[REACH], 1 + chunks[2])
+    assert trace_q.pos.shape[:2] == (chunk * max(chunks), 3)
+    for i, (tr, w) in enumerate(alone):
+        n = chunk * chunks[i]
+        for key in ("pos", "quat", "airborne", "outcome"):
+            mine, ref = getattr(trace_q, key)[:, i], getattr(tr, key)[:, w]
+            np.testing.assert_array_equal(mine[:n], ref[:n], err_msg=f"{key} of world {i}")
+            np.testing.assert_array_equal(mine[n:], np.repeat(ref[n - 1 : n], len(mine) - n, 0), err_msg=key)
+
+
 @pytest.mark.cross_program
 def test_a_world_run_alone_follows_its_batched_run(loop):
     """The reaching world alone (a batch of one, its own compiled program) against its run in the batch of two:
