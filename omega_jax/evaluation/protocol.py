@@ -79,6 +79,9 @@ class ProtocolConfig:
     # REFERENCE_FPS and REFERENCE_PLANNER_S (set --loop.latency.* yourself only with "none")
     latency_model: Literal["none", "reference"] = "none"
     devices: int | None = None  # split the worlds over this many devices (default: all visible)
+    # > 0: each method's trials go through a batch of this many worlds, a finished trial's slot taken by the next
+    # (ClosedLoop.run_queue: the same per-trial results as all at once); 0: all trials in one batch
+    world_slots: int = 0
     out: Path = Path("runs/rollout")
     plots: bool = True
     videos: tuple[int, ...] = ()  # trial indices (per method and world kind) to render as GIF videos
@@ -115,6 +118,8 @@ def check_args(args: ProtocolConfig) -> tuple[tuple[str, ...], str | None]:
     for flag, value in (("--latency-problems", args.latency_problems), ("--paired-problems", args.paired_problems)):
         if value < 0:
             raise SystemExit(f"{flag} must be >= 0, got {value}")
+    if args.world_slots < 0:
+        raise SystemExit(f"--world-slots must be >= 0, got {args.world_slots}")
     if args.trials is not None and args.trials < 1:
         raise SystemExit(f"--trials must be >= 1, got {args.trials}")
     default = LoopConfig()
@@ -274,8 +279,12 @@ def run_kind(args: ProtocolConfig, kind: str, methods: tuple[str, ...], net, mes
         for method in mine:
             label = method_label(method, net.name if net else None)
             update, chunks, bar = _progress(args, cfg.num_ticks * cfg.tick_dt, f"{label} / {kind}")
-            ws, trace = loop.run(layouts, use_perception=METHODS[method][1] is not None, progress=update,
-                                 on_chunk=recorder)
+            use = METHODS[method][1] is not None
+            if args.world_slots:
+                ws, trace = loop.run_queue(layouts, args.world_slots, use_perception=use, progress=update,
+                                           on_chunk=recorder)
+            else:
+                ws, trace = loop.run(layouts, use_perception=use, progress=update, on_chunk=recorder)
             if bar is not None:
                 bar.close()
             latency = float("nan")
@@ -286,9 +295,10 @@ def run_kind(args: ProtocolConfig, kind: str, methods: tuple[str, ...], net, mes
             records += report.trial_records(label, kind, seeds, closed_loop.trial_metrics(ws), latency)
             traces[(label, kind)] = (trace, ws, layouts, loop)
             timing["wall_s"] += sum(w for _, w in chunks)
-            timing["world_sim_s"] += trials * sum(s for s, _ in chunks)
+            batch = min(args.world_slots, trials) if args.world_slots else trials  # worlds each chunk advanced
+            timing["world_sim_s"] += batch * sum(s for s, _ in chunks)
             timing["steady_wall_s"] += sum(w for _, w in chunks[1:])
-            timing["steady_world_sim_s"] += trials * sum(s for s, _ in chunks[1:])
+            timing["steady_world_sim_s"] += batch * sum(s for s, _ in chunks[1:])
     timing["planning_paired"] = paired_planning_time(args, kind, recorder.problems) if recorder else None
     return records, traces, timing
 
