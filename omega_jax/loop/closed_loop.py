@@ -339,7 +339,8 @@ class ClosedLoop:
         A world starts only at a batch tick that is a multiple of :func:`schedule_period` (every chunk boundary
         when ``batching.chunk_ticks`` is one of its multiples, as by default), so that the schedules read from the
         batch's tick meet it at its own ticks; a finished slot waits until then. ``slots`` is capped at N and, on
-        a mesh, rounded up to a multiple of its devices (the extra slots idle).
+        a mesh, rounded up to a multiple of its devices (extra slots beyond N run copies of the last layout that
+        count for nothing, though ``on_chunk`` sees them).
 
         progress: as :meth:`run`'s, per chunk of the batch (simulated seconds each slot advanced, wall seconds).
         on_chunk: callable(before, after) of the ``slots`` slots' states around each chunk (before: after the
