@@ -80,7 +80,8 @@ class ProtocolConfig:
     latency_model: Literal["none", "reference"] = "none"
     devices: int | None = None  # split the worlds over this many devices (default: all visible)
     # > 0: each method's trials go through a batch of this many worlds, a finished trial's slot taken by the next
-    # (ClosedLoop.run_queue: the same per-trial results as all at once); 0: all trials in one batch
+    # (ClosedLoop.run_queue: per trial as in all-at-once batches of that many worlds, so against one batch of all
+    # trials the same up to XLA's rounding, which differs between batch sizes); 0: all trials in one batch
     world_slots: int = 0
     out: Path = Path("runs/rollout")
     plots: bool = True

@@ -334,7 +334,8 @@ class ClosedLoop:
         outcome leave the batch and the next layouts (in order) start in their slots, so wall time follows the
         total work rather than the longest trial. Each world runs as in :meth:`run` (its own tick 0 at its start,
         its own time limit; worlds never read each other), so with as many slots as :meth:`run`'s batch has worlds
-        (the same compiled program) its results are :meth:`run`'s bit for bit.
+        (the same compiled program) its results are :meth:`run`'s bit for bit (against another batch size, up to
+        XLA's rounding, which differs between programs).
 
         A world starts only at a batch tick that is a multiple of :func:`schedule_period` (every chunk boundary
         when ``batching.chunk_ticks`` is one of its multiples, as by default), so that the schedules read from the
@@ -345,7 +346,7 @@ class ClosedLoop:
         progress: as :meth:`run`'s, per chunk of the batch (simulated seconds each slot advanced, wall seconds).
         on_chunk: callable(before, after) of the ``slots`` slots' states around each chunk (before: after the
         refill, so a new world's state is its initial one); a slot whose world finished and was not replaced
-        holds that world, frozen. Returns the final states (leading axis N, the layouts' order) and the traces
+        holds that world, frozen. Returns the final states (numpy, leading axis N, the layouts' order) and the traces
         (numpy, leading axes ticks, N): world i's row t is its state after its own tick t, as :meth:`run`'s, over
         the chunks it ran (a multiple of ``batching.chunk_ticks`` ticks), then padded with its last row (a world
         with an outcome is frozen, so as :meth:`run`'s) to the longest world's.
