@@ -4,7 +4,7 @@ state (``state``), mover tracking (``tracking``), replanning policy (``policy``)
 SemanticKITTI data (``sim_dataset``).
 """
 
-from omega_jax.loop.closed_loop import ClosedLoop, airborne_height, trial_metrics
+from omega_jax.loop.closed_loop import ClosedLoop, airborne_height, schedule_period, trial_metrics
 from omega_jax.loop.config import (
     BATCH_PLANNERS,
     CAMERA,
@@ -93,7 +93,7 @@ __all__ = [
     "closed_loop", "config", "perception", "policy", "replan", "sim_dataset", "state", "tracking", "BATCH_PLANNERS",
     "BatchingConfig", "CAMERA", "COLLISION", "COMPLETIONS", "ClosedLoop", "ExportArgs", "FRAME_STRIDE",
     "FusionConfig", "GRID", "GROUND_CLASSES", "GridConfig", "LIDAR", "LatencyConfig", "LoopConfig", "MAP",
-    "MOVER_CLASSES", "MOVER_SOURCES", "UNKNOWN_RULES", "UnknownConfig", "Motion", "MoverConfig", "Movers", "NUMERICAL", "ORACLE_COMPLETIONS", "ORACLE_GRID", "MAP_ORACLE_GRID", "layout_key", "OUTCOMES",
+    "MOVER_CLASSES", "MOVER_SOURCES", "UNKNOWN_RULES", "UnknownConfig", "schedule_period", "Motion", "MoverConfig", "Movers", "NUMERICAL", "ORACLE_COMPLETIONS", "ORACLE_GRID", "MAP_ORACLE_GRID", "layout_key", "OUTCOMES",
     "PLANNER", "PLANNERS", "POINT_IDS", "PRETRAINED", "Pending", "PendingPrediction", "Perception", "PlanProblem", "RUNNING",
     "STATUS_COUNT", "SUCCESS", "SafetyConfig", "SensingConfig", "Stats", "TIMEOUT", "TargetConfig", "Trace",
     "Tracks", "VOXEL", "VOXEL_IDS", "WorldState", "airborne_height", "checkpoint_perception", "escape_start",

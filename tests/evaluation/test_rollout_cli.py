@@ -60,6 +60,8 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     (["--loop.fusion.completion", "oracle"], "--loop.fusion.completion: the protocol sets it by method"),
     (["--devices", "0"], "--devices"),
     (["--paired-problems", "-1"], "--paired-problems must be >= 0"),
+    (["--world-slots", "-1"], "--world-slots must be >= 0"),
+    (["--latency-model", "reference", "--loop.latency.planner", "0.1"], "--loop.latency"),
     (["--videos", "2"], "--videos: trial indices \\[2\\]"),
     (["--videos", "0", "--video-size", "8", "8"], "16 pixels"),
 ])
