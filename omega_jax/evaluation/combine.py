@@ -1,7 +1,7 @@
 """One results folder from several protocol runs of the same layouts (made one method at a time, on other calls or
 machines): the trial records pooled, the summary, failures by cause and the paired comparisons recomputed.
 
-    python -m omega_jax.evaluation.combine --out DIR RUN_DIR [RUN_DIR ...] [--labels LABEL ...]
+    python -m omega_jax.evaluation.combine --out DIR --runs RUN_DIR [RUN_DIR ...] [--labels LABEL ...]
 
 Each RUN_DIR holds a ``rollout.py`` run's ``trials.json`` and ``results.json``. ``--labels`` renames each run's
 methods (one label per run, for runs of one method each that differ only in their options, e.g. the movers'

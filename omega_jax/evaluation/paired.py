@@ -207,15 +207,17 @@ def paired_row(method_a: str, method_b: str, world: str, pairs: list[tuple[dict,
 
 
 def paired_rows(trials: list[dict]) -> list[dict]:
-    """:func:`paired_row` for every pair of methods (in order of appearance, A before B) and every world kind they
-    ran, plus ``all`` when there are several kinds; [] for fewer than two methods. A ValueError names the method and
-    world when two methods' seeds of a kind differ (or a method lacks a kind the other ran)."""
+    """:func:`paired_row` for every pair of methods (in order of appearance, A before B) and every world kind both
+    ran, plus ``all`` (over those kinds) when there are several; [] for fewer than two methods. A ValueError names
+    the method and world when two methods' seeds of a kind differ."""
     rows = []
     methods = list(dict.fromkeys(t["method"] for t in trials))
     for a, b in itertools.combinations(methods, 2):
-        kinds = list(dict.fromkeys(t["world"] for t in trials if t["method"] in (a, b)))
+        ran = [[t["world"] for t in trials if t["method"] == m] for m in (a, b)]
+        kinds = [w for w in dict.fromkeys(ran[0]) if w in set(ran[1])]
+        shared = [t for t in trials if t["world"] in kinds]
         for world in kinds + (["all"] if len(kinds) > 1 else []):
-            rows.append(paired_row(a, b, world, match_trials(trials, a, b, world)))
+            rows.append(paired_row(a, b, world, match_trials(shared, a, b, world)))
     return rows
 
 

@@ -157,11 +157,15 @@ def test_paired_rows_one_method_gives_none():
 @pytest.mark.parametrize("drop, message", [
     (lambda t: t["method"] == "B" and t["seed"] == 3, "method 'B', world 'static' lacks the seeds \\[3\\]"),
     (lambda t: t["method"] == "A" and t["seed"] == 104, "method 'A', world 'dynamic' lacks the seeds \\[104\\]"),
-    (lambda t: t["method"] == "B" and t["world"] == "dynamic", "method 'B', world 'dynamic' lacks"),
 ])
 def test_paired_rows_reject_mismatched_seeds(drop, message):
     with pytest.raises(ValueError, match=message):
         paired.paired_rows([t for t in _two_methods() if not drop(t)])
+
+
+def test_paired_rows_compare_only_the_kinds_both_methods_ran():
+    rows = paired.paired_rows([t for t in _two_methods() if not (t["method"] == "B" and t["world"] == "dynamic")])
+    assert [r["world"] for r in rows] == ["static"]
 
 
 def test_paired_rows_reject_a_repeated_seed():
