@@ -199,38 +199,37 @@ def _planner_runner(cfg: LoopConfig):
     return jax.jit(lambda p: _map_worlds(cfg, plan, p))
 
 
-def planning_latency(cfg: LoopConfig, problems: PlanProblem, repeats: int = 3) -> float:
-    """Median wall time (ms) per plan of the loop's planner on ``problems`` (leading axis W), called exactly as in
-    the loop (``lax.map`` with ``batching.plan_batch`` worlds at a time, one vmap, or the pools of
-    ``batching.plan_pool`` lanes), after compilation, each call ended by ``block_until_ready``. The compiled planner
-    is shared by every loop config with the same planner."""
-    # The planner reads only these fields: one compilation serves every world kind.
-    run = _planner_runner(LoopConfig(planner=cfg.planner, planner_kind=cfg.planner_kind, map=cfg.map,
-                                     batching=cfg.batching, targets=cfg.targets))
+def _median_call_s(run, problems: PlanProblem, repeats: int) -> float:
+    """Median wall time (s) of ``repeats`` calls of ``run`` on ``problems`` after a first (compiling) one, each
+    ended by ``block_until_ready``."""
     jax.block_until_ready(run(problems))
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(run(problems))
         times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times)) / problems.start_pos.shape[0]
+    return float(np.median(times))
+
+
+def _timed_runner(cfg: LoopConfig, batching: BatchingConfig):
+    # The planner reads only these fields: one compilation serves every world kind.
+    return _planner_runner(LoopConfig(planner=cfg.planner, planner_kind=cfg.planner_kind, map=cfg.map,
+                                      batching=batching, targets=cfg.targets))
+
+
+def planning_latency(cfg: LoopConfig, problems: PlanProblem, repeats: int = 3) -> float:
+    """Median wall time (ms) per plan of the loop's planner on ``problems`` (leading axis W), called exactly as in
+    the loop (``lax.map`` with ``batching.plan_batch`` worlds at a time, one vmap, or the pools of
+    ``batching.plan_pool`` lanes), after compilation, each call ended by ``block_until_ready``. The compiled planner
+    is shared by every loop config with the same planner."""
+    run = _timed_runner(cfg, cfg.batching)
+    return 1e3 * _median_call_s(run, problems, repeats) / problems.start_pos.shape[0]
 
 
 def planning_times(cfg: LoopConfig, problems: PlanProblem, repeats: int = 3) -> np.ndarray:
     """(W,) wall time (ms) of one call of the loop's planner on each of ``problems`` (leading axis W) alone, the
     median of ``repeats`` calls after compilation, each ended by ``block_until_ready``: one robot's planning
     latency, comparable between planners on the same problems."""
-    one = LoopConfig(planner=cfg.planner, planner_kind=cfg.planner_kind, map=cfg.map, targets=cfg.targets,
-                     batching=BatchingConfig(plan_batch=1))
-    run = _planner_runner(one)
-    out = np.empty(problems.start_pos.shape[0])
-    for w in range(out.size):
-        p = jax.tree.map(lambda a, w=w: a[w:w + 1], problems)
-        jax.block_until_ready(run(p))
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(run(p))
-            times.append(time.perf_counter() - t0)
-        out[w] = 1e3 * float(np.median(times))
-    return out
+    run = _timed_runner(cfg, BatchingConfig(plan_batch=1))
+    return np.array([1e3 * _median_call_s(run, jax.tree.map(lambda a, w=w: a[w:w + 1], problems), repeats)
+                     for w in range(problems.start_pos.shape[0])])
