@@ -12,8 +12,8 @@ run=${2:?usage: train_pretrained.sh DATA_DIR RUN_DIR [EPOCHS]}
 epochs=${3:-60}
 model=${4:-occmamba}
 if [ ! -d "$data/sequences" ]; then
-  # Nine worlds: sequences 00-07 train, 08 is the valid split.
-  python -m omega_jax.loop.sim_dataset --out "$data" --world static --sequences 9 --frames 10 \
+  # Nine worlds: eight train (sequences 00-07), one valid (sequence 08).
+  python -m omega_jax.loop.sim_dataset --out "$data" --world static --splits 8 1 0 --frames 10 \
     --azimuths 180 --elevations 16 --elevation-deg -15 15 --max-range 10
 fi
 python train.py --model "$model" --dataset "$data" --run-dir "$run" --frame-stride 5 \
