@@ -45,7 +45,6 @@ from omega_jax.planning import planner as _planner
 from omega_jax.planning.bspline_optimizer import OptimizerConfig, OptResult, optimizer_loop
 from omega_jax.planning.costs import CostTerms, Problem, assemble, cost_terms, weighted_cost
 from omega_jax.planning.inflated_map import OccupancyMap, make_map
-from omega_jax.planning.kinodynamic_astar import search_loop
 from omega_jax.planning.planner import PlannerConfig, PlanResult, pair_term
 from omega_jax.planning.planner_esdf import trilinear
 
@@ -219,23 +218,8 @@ def plan_fixed(term, m: OccupancyMap, start_pos, start_vel, start_acc, goal, con
     candidates, best candidate, retry from the other initial curve) with the back end's fixed parts kept.
     Inputs as ``plan_with_collision``'s (float32)."""
     cfg = config
-    movers = None if movers is None else jnp.asarray(movers, jnp.float32)
-    st = _planner._start(m, start_pos, start_vel, start_acc, goal, goal_vel)
-    path = lane_pool.run(search_loop(cfg.search), _planner._search(m, st, movers))
-    loop = _keeping_loop(term, cfg.optimizer)
-
-    def attempt(from_guide: bool):
-        xs, valid = _planner._candidates(term, m, _planner._initial_curve(path, st, cfg, from_guide), path, st, cfg, movers)
-        if valid.shape[0] == 1:
-            results = jax.tree.map(lambda a: a[None], lane_pool.run(loop, jax.tree.map(lambda a: a[0], xs)))
-        else:
-            results = jax.vmap(lambda x: lane_pool.run(loop, x))(xs)
-        return _planner._best(m, results, valid, cfg)
-
-    chosen = attempt(cfg.init_from_guide)
-    if cfg.retry_other_init:
-        chosen = lane_pool.when(_planner._needs_retry(st, path, chosen),
-                                lambda a: _planner._after_retry(a, attempt(not cfg.init_from_guide)), chosen)
+    st, path, chosen = _planner.run_pipeline(term, m, start_pos, start_vel, start_acc, goal, cfg,
+                                             _keeping_loop(term, cfg.optimizer), movers, goal_vel)
     result = _planner._plan_result(m, st, path, chosen, cfg)
     return FixedPlan(**chosen.result.kept, m=m, start_pos=st.pos, start_vel=st.vel, start_acc=st.acc, goal=st.goal,
                      result=result)

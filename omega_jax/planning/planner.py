@@ -394,14 +394,15 @@ def _plan_result(m: OccupancyMap, st: _Start, path: KinoPath, chosen: _Attempt, 
     )
 
 
-def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, goal, config: PlannerConfig,
-                        movers: jax.Array | None = None, goal_vel: jax.Array | None = None) -> PlanResult:
-    """The planning pipeline on an inflated map with any collision term (see ``plan``)."""
+def run_pipeline(term, m: OccupancyMap, start_pos, start_vel, start_acc, goal, config: PlannerConfig, loop: lane_pool.Loop,
+                 movers: jax.Array | None = None, goal_vel: jax.Array | None = None):
+    """The planning pipeline's steps with back end ``loop`` (``optimizer_loop`` or a variant of it): pre-check,
+    search, candidates, best candidate, retry from the other initial curve. Returns (start, search path, chosen
+    attempt); ``plan_with_collision`` turns them into its result."""
     cfg = config
     movers = None if movers is None else jnp.asarray(movers, jnp.float32)
     st = _start(m, start_pos, start_vel, start_acc, goal, goal_vel)
     path = lane_pool.run(search_loop(cfg.search), _search(m, st, movers))
-    loop = optimizer_loop(term, cfg.optimizer)
 
     def attempt(from_guide: bool) -> _Attempt:
         xs, valid = _candidates(term, m, _initial_curve(path, st, cfg, from_guide), path, st, cfg, movers)
@@ -416,7 +417,15 @@ def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, 
     chosen = attempt(cfg.init_from_guide)
     if cfg.retry_other_init:
         chosen = lane_pool.when(_needs_retry(st, path, chosen), lambda a: _after_retry(a, attempt(not cfg.init_from_guide)), chosen)
-    return _plan_result(m, st, path, chosen, cfg)
+    return st, path, chosen
+
+
+def plan_with_collision(term, m: OccupancyMap, start_pos, start_vel, start_acc, goal, config: PlannerConfig,
+                        movers: jax.Array | None = None, goal_vel: jax.Array | None = None) -> PlanResult:
+    """The planning pipeline on an inflated map with any collision term (see ``plan``)."""
+    st, path, chosen = run_pipeline(term, m, start_pos, start_vel, start_acc, goal, config,
+                                    optimizer_loop(term, config.optimizer), movers, goal_vel)
+    return _plan_result(m, st, path, chosen, config)
 
 
 def _run_some(loop: lane_pool.Loop, xs, which: jax.Array, **pool):
