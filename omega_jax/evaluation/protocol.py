@@ -79,10 +79,10 @@ class ProtocolConfig:
     # REFERENCE_FPS and REFERENCE_PLANNER_S (set --loop.latency.* yourself only with "none")
     latency_model: Literal["none", "reference"] = "none"
     devices: int | None = None  # split the worlds over this many devices (default: all visible)
-    # > 0: each method's trials go through a batch of this many worlds, a finished trial's slot taken by the next
-    # (ClosedLoop.run_queue: per trial as in all-at-once batches of that many worlds, so against one batch of all
-    # trials the same up to XLA's rounding, which differs between batch sizes); 0: all trials in one batch
     world_slots: int = 0
+    """> 0: each method's trials go through a batch of this many worlds, a finished trial's slot taken by the next
+    (ClosedLoop.run_queue: per trial as in all-at-once batches of that many worlds, so against one batch of all
+    trials the same up to XLA's rounding, which differs between batch sizes); 0: all trials in one batch"""
     out: Path = Path("runs/rollout")
     plots: bool = True
     videos: tuple[int, ...] = ()  # trial indices (per method and world kind) to render as GIF videos

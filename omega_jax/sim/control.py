@@ -53,6 +53,7 @@ class ControlConfig:
     heading_speed: float = 0.05  # m/s: below this the robot keeps its current yaw
     max_yaw_error: float = 0.6  # rad: the yaw commanded to the attitude loop is at most this far from the current one
     align_angle: float = 1.0  # rad: on the ground, a push that speeds the robot up fades to 0 at this heading error
+    reverse: bool = True  # on the ground, a way behind is driven in reverse (off: the robot turns to face it, as a forward sensor needs)
 
 
 @flax.struct.dataclass
@@ -138,7 +139,8 @@ def desired_force(
     heading, plus just enough lift to lean the thrust by it (at most ``max_tilt``, at least ``min_lift`` of the
     weight, at most ``max_lift`` of it, so the robot never leaves the ground in ground mode); the heading follows
     the reference velocity, turned toward the lateral position error, forwards or backwards, whichever is nearer
-    the current heading: the wheels roll both ways, so a target behind is reached by reversing, not by a U-turn.
+    the current heading: the wheels roll both ways, so a target behind is reached by reversing, not by a U-turn
+    (with ``cfg.reverse`` off the heading always faces the way to go: a forward camera sees where the robot drives).
     A push that would speed the robot up fades (cosine) to zero as the heading error reaches ``align_angle``, and
     the lift rises toward ``max_lift`` meanwhile for the rotors' yaw torque: the robot turns before it drives.
     Below ``heading_speed`` (a hold, a hover) the robot keeps its yaw.
@@ -150,7 +152,7 @@ def desired_force(
     steer = (ref.vel - cfg.heading_gain * e_p)[:2]
     fast = jnp.linalg.norm(steer) > cfg.heading_speed
     along = jnp.arctan2(steer[1], steer[0])
-    behind = jnp.abs(_wrap(along - current)) > np.pi / 2
+    behind = (jnp.abs(_wrap(along - current)) > np.pi / 2) & cfg.reverse
     along = jnp.where(behind, along + np.pi, along)
     yaw_ground = jnp.where(fast, along, current)
     # The wheels roll only along the heading: pushing while the heading is far from the way to go drives the

@@ -1,5 +1,7 @@
 """B-spline reference against scipy; mixer allocation; the controllers' equilibrium and force laws."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -133,6 +135,23 @@ def test_ground_target_behind_is_reached_in_reverse_and_rest_keeps_yaw():
         hold = behind.replace(pos=pos, ground=jnp.asarray(ground))
         _, yaw = control.desired_force(CFG, ROBOT, hold, pos, jnp.zeros(3), heading)
         assert float(yaw) == pytest.approx(0.3, abs=1e-5)
+
+
+def test_ground_target_behind_without_reverse_turns_to_face_it():
+    """With ``reverse`` off the commanded heading is the way to the target (forward), and the robot does not push
+    toward it until it faces it (the align fade): it turns first, however far behind the target lies."""
+    cfg = dataclasses.replace(CFG, reverse=False)
+    heading = jnp.array([np.cos(0.3), np.sin(0.3), 0.0])
+    pos = jnp.array([0.0, 0, 0.1])
+    for off in (np.pi, 2.0, -2.5):  # rad from the heading, all behind
+        away = jnp.array([np.cos(0.3 + off), np.sin(0.3 + off), 0.0])
+        ref = control.Reference(pos + 2.0 * away, jnp.zeros(3), jnp.zeros(3), jnp.asarray(0.0), jnp.asarray(True))
+        force, yaw = control.desired_force(cfg, ROBOT, ref, pos, jnp.zeros(3), heading)
+        want = np.arctan2(float(away[1]), float(away[0]))
+        assert np.mod(float(yaw) - want + np.pi, 2 * np.pi) - np.pi == pytest.approx(0.0, abs=1e-5), off
+        assert np.asarray(force)[:2] @ np.asarray(heading)[:2] == pytest.approx(0.0, abs=1e-5), off  # turns, no push
+        _, yaw_rev = control.desired_force(CFG, ROBOT, ref, pos, jnp.zeros(3), heading)  # the default reverses
+        assert np.cos(float(yaw_rev) - want) < 0, off
 
 
 def test_large_yaw_error_keeps_the_tilt_authority():
