@@ -1,10 +1,12 @@
 """The closed-loop evaluation protocols: OMEGA and its baselines on the same seeded layouts of each world kind.
 
 ``default`` is a small run (2 layouts of the ``static`` and ``dynamic`` kinds, OMEGA and AGR-Planner without
-perception); ``paper`` is the paper's 200 trials (100 static + 100 dynamic, fixed seeds) with the four methods of
-its ablation: OMEGA (OccMamba + AGR-Planner), AGR-Planner without perception, the ESDF planner with OccMamba and
-without; and the oracle bound AGR-Planner + oracle completion (the true scene in the network's grid, fused by the
-same rule), labelled as such. :func:`run` writes (``ProtocolConfig.out``) results.md / .csv / .json, trials.json, trajectories.npz,
+perception; the 360-degree LiDAR and the simulator's mover states, labelled "oracle movers"); ``paper`` is the
+paper's 200 trials (100 static + 100 dynamic, fixed seeds) with only what the robot senses
+(:func:`protocol_defaults`: the forward camera with noise, tracked movers, the reference latencies) and the four
+methods of its ablation: OMEGA (OccMamba + AGR-Planner), AGR-Planner without perception, the ESDF planner with
+OccMamba and without; and the oracle bounds (AGR-Planner + oracle completion: the true scene in the network's
+grid, fused by the same rule; + oracle map: the true scene in the whole local map), labelled as such. :func:`run` writes (``ProtocolConfig.out``) results.md / .csv / .json, trials.json, trajectories.npz,
 the PNG figures and, with ``videos``, GIF videos of chosen trials. Planning time is the planner's own latency,
 measured after the rollouts by separate timed calls on the recorded planning problems, batched as in the loop;
 when both planners ran, AGR-Planner and the ESDF planner are also timed paired, one call each on the same
@@ -24,13 +26,13 @@ import numpy as np
 
 from omega_jax.evaluation import paired, report, video
 from omega_jax.loop import closed_loop, perception, replan, state
-from omega_jax.loop.config import ORACLE_COMPLETIONS, LatencyConfig, LoopConfig
+from omega_jax.loop.config import ORACLE_COMPLETIONS, ROBOT_SENSES, LatencyConfig, LoopConfig
 from omega_jax.runtime import compile_cache, machine, parallel
 from omega_jax.sim import simulator, worlds
 from omega_jax.ssc import registry
 
 __all__ = ["METHODS", "PROTOCOLS", "KIND_SEED", "LATENCY_MODELS", "REFERENCE_FPS", "REFERENCE_PLANNER_S",
-           "ProtocolConfig", "check_args", "method_label", "method_latency", "latency_description", "loop_config",
+           "ProtocolConfig", "protocol_defaults", "parse_args", "check_args", "method_label", "oracle_movers", "method_latency", "latency_description", "loop_config",
            "paired_planning_time", "run_kind", "write_figures", "write_videos", "save_traces", "run"]
 
 # name -> (planner, completion: "network", "oracle" (the true scene in the network's grid), "oracle_map" (the true
@@ -88,6 +90,34 @@ class ProtocolConfig:
     videos: tuple[int, ...] = ()  # trial indices (per method and world kind) to render as GIF videos
     video_size: tuple[int, int] = (320, 240)  # pixels (width, height)
     progress: bool = True
+
+
+def protocol_defaults(name: str) -> ProtocolConfig:
+    """The options a protocol starts from. ``paper``: only what the robot senses (``loop.config.ROBOT_SENSES``: the
+    forward camera with the D435i's noise, movers from the tracker, no blind reversing) and the ``reference``
+    latency model; ``default``: :class:`ProtocolConfig`'s (the 360-degree LiDAR, the simulator's mover states, no
+    latency), a quick look at the loop."""
+    if name == "paper":
+        return ProtocolConfig(protocol="paper", loop=ROBOT_SENSES, latency_model="reference")
+    if name == "default":
+        return ProtocolConfig()
+    raise SystemExit(f"--protocol {name!r}: choose from {sorted(PROTOCOLS)}")
+
+
+def parse_args(argv: list[str]) -> ProtocolConfig:
+    """``rollout.py``'s command line: tyro over :class:`ProtocolConfig` starting from :func:`protocol_defaults` of
+    the ``--protocol`` given (so ``--help`` with it shows that protocol's defaults, and every flag overrides)."""
+    import tyro
+
+    name = "default"
+    for i, arg in enumerate(argv):
+        if arg == "--protocol" and i + 1 < len(argv):
+            name = argv[i + 1]
+        elif arg.startswith("--protocol="):
+            name = arg.split("=", 1)[1]
+    # Options may follow the sensor's subcommand (loop.sensing.sensor:camera).
+    return tyro.cli(ProtocolConfig, args=argv, default=protocol_defaults(name),
+                    config=(tyro.conf.CascadeSubcommandArgs,))
 
 
 def check_args(args: ProtocolConfig) -> tuple[tuple[str, ...], str | None]:
@@ -153,16 +183,27 @@ def check_args(args: ProtocolConfig) -> tuple[tuple[str, ...], str | None]:
     return tuple(names), (args.perception if uses_net else None)
 
 
-def method_label(method: str, net: str | None) -> str:
+def method_label(method: str, net: str | None, oracle_movers: bool = False) -> str:
+    """A method's row label; ``oracle_movers``: the run's movers come from the simulator's states (a ground-truth
+    bound), said in the label."""
+    suffix = " + oracle movers" if oracle_movers else ""
     planner_name = {"agr": "AGR-Planner", "esdf": "ESDF"}[METHODS[method][0]]
     if method == "omega":
-        return "OMEGA" if net == "occmamba" else f"OMEGA ({net})"
+        return ("OMEGA" if net == "occmamba" else f"OMEGA ({net})") + suffix
     completion = METHODS[method][1]
     if completion == "oracle":
-        return f"{planner_name} + oracle completion"
+        return f"{planner_name} + oracle completion" + suffix
     if completion == "oracle_map":
-        return f"{planner_name} + oracle map"
-    return f"{planner_name} + {net}" if completion else f"{planner_name} (no perception)"
+        return f"{planner_name} + oracle map" + suffix
+    return (f"{planner_name} + {net}" if completion else f"{planner_name} (no perception)") + suffix
+
+
+def oracle_movers(args: ProtocolConfig) -> bool:
+    """Whether a run's labels name oracle movers: the simulator's mover states stand in for a tracker
+    (``loop.movers.source`` "oracle") and a world kind of the run has movers. One label for every world kind of a
+    run, so that its rows over all kinds stay one method."""
+    movers = any(worlds.world_config(kind).n_movers for kind in args.worlds)
+    return movers and args.loop.movers.track and args.loop.movers.source == "oracle"
 
 
 def method_latency(args: ProtocolConfig, planner_kind: str, completion: str | None) -> LatencyConfig:
@@ -278,7 +319,7 @@ def run_kind(args: ProtocolConfig, kind: str, methods: tuple[str, ...], net, mes
         loop = closed_loop.ClosedLoop(cfg, net if with_net else None, mesh if mesh.size > 1 else None)
         layouts = _layouts(loop.sim, seeds)
         for method in mine:
-            label = method_label(method, net.name if net else None)
+            label = method_label(method, net.name if net else None, oracle_movers(args))
             update, chunks, bar = _progress(args, cfg.num_ticks * cfg.tick_dt, f"{label} / {kind}")
             use = METHODS[method][1] is not None
             if args.world_slots:

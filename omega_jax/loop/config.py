@@ -16,11 +16,11 @@ import tyro
 from omega_jax.geometry import raycast, sensor_noise
 from omega_jax.mapping import local_map, tracker
 from omega_jax.planning import bspline_optimizer, kinodynamic_astar, planner, planner_esdf
-from omega_jax.sim import robot, simulator, worlds
+from omega_jax.sim import control, robot, simulator, worlds
 
 __all__ = ["MOVER_SOURCES", "COMPLETIONS", "ORACLE_COMPLETIONS", "PLANNERS", "BATCH_PLANNERS", "LIDAR", "CAMERA", "MAP", "PLANNER",
            "UNKNOWN_RULES", "SensingConfig", "FusionConfig", "UnknownConfig", "TargetConfig", "SafetyConfig", "MoverConfig", "LatencyConfig",
-           "BatchingConfig", "LoopConfig"]
+           "BatchingConfig", "LoopConfig", "ROBOT_SENSES"]
 
 MOVER_SOURCES = ("oracle", "tracker")
 COMPLETIONS = ("network", "oracle", "oracle_map")
@@ -259,3 +259,13 @@ class LoopConfig:
     def num_planner_movers(self) -> int:
         """How many tracks the planner gets (K of its (K, 5) movers)."""
         return min(self.movers.max_count, self.num_tracks)
+
+
+# The loop with only what the robot senses (the paper protocol's default): the forward depth camera with the D435i's
+# noise, movers from the tracker built from its returns, and a grounded robot that turns to face a way behind
+# instead of reversing into space its camera cannot see. Everything else is LoopConfig's.
+ROBOT_SENSES = LoopConfig(
+    sim=dataclasses.replace(LoopConfig().sim, control=control.ControlConfig(reverse=False)),
+    sensing=SensingConfig(sensor=CAMERA, noise=sensor_noise.D435I_NOISE),
+    movers=MoverConfig(source="tracker"),
+)

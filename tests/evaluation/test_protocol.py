@@ -80,3 +80,32 @@ def test_reference_latency_model_gives_each_method_its_latencies(monkeypatch):
             latency_model="reference", loop=LoopConfig(latency=config.LatencyConfig(planner=0.1))))
     with pytest.raises(SystemExit, match="no published frame rate"):
         protocol.check_args(protocol.ProtocolConfig(latency_model="reference", perception="ssc_rs"))
+
+
+def test_paper_protocol_starts_from_the_robots_own_senses_and_flags_override():
+    paper = protocol.parse_args(["--protocol", "paper"])
+    assert paper.loop == config.ROBOT_SENSES and paper.latency_model == "reference"
+    assert paper.loop.sensing.sensor == config.CAMERA and paper.loop.sensing.noise.active
+    assert paper.loop.movers.source == "tracker" and not paper.loop.sim.control.reverse
+    assert not protocol.oracle_movers(paper)
+    # Every flag overrides the protocol's default, the sensor's subcommand and the mover source among them.
+    lidar = protocol.parse_args(["--protocol=paper", "--loop.movers.source", "oracle", "loop.sensing.sensor:lidar",
+                                 "--loop.targets.speed", "1.0"])
+    assert lidar.loop.sensing.sensor == config.LIDAR and lidar.loop.movers.source == "oracle"
+    assert lidar.loop.targets.speed == 1.0 and lidar.loop.sensing.noise == config.ROBOT_SENSES.sensing.noise
+    assert protocol.oracle_movers(lidar)
+    assert protocol.parse_args([]) == protocol.ProtocolConfig()  # the default protocol: LoopConfig's loop
+    with pytest.raises(SystemExit, match="--protocol 'mars'"):
+        protocol.protocol_defaults("mars")
+
+
+def test_labels_name_oracle_movers_in_runs_with_movers():
+    both = protocol.ProtocolConfig()  # static and dynamic, the simulator's mover states
+    assert protocol.oracle_movers(both)
+    assert not protocol.oracle_movers(protocol.ProtocolConfig(worlds=("static",)))  # no movers anywhere
+    untracked = LoopConfig(movers=config.MoverConfig(track=False))
+    assert not protocol.oracle_movers(protocol.ProtocolConfig(loop=untracked))
+    assert protocol.method_label("omega", "occmamba", True) == "OMEGA + oracle movers"
+    assert protocol.method_label("agr", None, True) == "AGR-Planner (no perception) + oracle movers"
+    assert protocol.method_label("agr_oracle", None) == "AGR-Planner + oracle completion"
+    assert protocol.method_label("esdf_occmamba", "sconet") == "ESDF + sconet"

@@ -24,7 +24,7 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     videos = ["--videos", "1", "--video-size", "64", "48"] if RENDERS else []
     result = rollout.main(TINY + ["--out", str(tmp_path)] + videos)
     printed = capsys.readouterr().out
-    assert "| AGR-Planner (no perception) | toy | 2 |" in printed
+    assert "| AGR-Planner (no perception) + oracle movers | toy | 2 |" in printed  # the toy world has movers
     for name in ("results.md", "results.csv", "results.json", "trials.json", "trajectories.npz", "summary.png",
                  "moving_time.png", "trajectories.png"):
         assert (tmp_path / name).stat().st_size > 0, name
@@ -38,7 +38,7 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
         from PIL import Image
 
         ended = trials[1]["moving_time"] if trials[1]["success"] else float(TINY[TINY.index("--loop.time-limit") + 1])
-        with Image.open(tmp_path / "video_AGR_Planner__no_perception__toy_1.gif") as gif:
+        with Image.open(tmp_path / "video_AGR_Planner__no_perception____oracle_movers_toy_1.gif") as gif:
             assert gif.size == (64, 48) and gif.n_frames == round(ended / LoopConfig().tick_dt)
 
 
