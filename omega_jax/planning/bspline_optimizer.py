@@ -48,16 +48,19 @@ from omega_jax.planning.costs import (
     ground_curvatures,
     smoothness_cost,
     terminal_cost,
+    variable_mask,
     weighted_cost,
 )
 from omega_jax.planning.inflated_map import OccupancyMap, is_occupied
-from omega_jax.planning.lane_pool import Loop, run, when
+from omega_jax.planning.lane_pool import Loop, run, select, when
 from omega_jax.planning.linesearch import scale_by_zoom_linesearch
 from omega_jax.planning.movers import dynamic_hits
+from omega_jax.planning.newton import newton_step
 
 __all__ = [
     "CollisionTerm",
     "CostTerms",
+    "FixedWork",
     "OptInput",
     "OptResult",
     "OptimizerConfig",
@@ -80,6 +83,21 @@ __all__ = [
 ]
 
 RUNNING, SUCCESS, FAILED = 0, 1, 2
+
+
+@dataclasses.dataclass(frozen=True)
+class FixedWork:
+    """The fixed-work back end's schedule (``OptimizerConfig.back_end = "fixed"``): every plan runs ``rounds``
+    rebound rounds of ``steps`` damped Newton steps each (``newton.newton_step``: dense Hessian, a line search of
+    ``backtracks`` step sizes tried at once, steepest descent where the Newton direction does not descend), then
+    ``refine_steps`` such steps in the refine stage; Tikhonov ``damping`` relative to max |diag H|. ``rounds`` is
+    the fixed back end's ``max_rounds``: a plan with no verdict after them fails."""
+
+    rounds: int = 4
+    steps: int = 6
+    refine_steps: int = 4
+    damping: float = 1e-6
+    backtracks: int = 12
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,6 +137,12 @@ class OptimizerConfig:
     check_fraction: float = 1.0
     """share of the duration the collision checks cover. 1: a success is collision-free to its end. EGO-Planner
     checks only the nearer 2/3, which suits a receding horizon (the closed loop replans before the rest)"""
+    back_end: str = "lbfgs"
+    """"lbfgs": L-BFGS with optax's zoom line search, each minimisation to convergence (the module doc), or
+    "fixed": the same rounds, checks and statuses with the same work in every plan (``fixed``; ``optimizer_loop``
+    says more)"""
+    fixed: FixedWork = FixedWork()
+    """the fixed-work back end's schedule (read only when ``back_end`` is "fixed")"""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -209,13 +233,23 @@ class OptResult:
     restarts: jax.Array
 
 
-def _restart_lbfgs(s: _Loop, x: jax.Array, opt) -> _Loop:
-    return s.replace(x=x, opt_state=opt.init(x), it=jnp.int32(0))
+def _restart_lbfgs(s: _Loop, opt) -> _Loop:
+    """A new minimisation from ``s.x``."""
+    return s.replace(opt_state=opt.init(s.x), it=jnp.int32(0))
 
 
-def _end_round(cfg, term, m, opt, start_vel, start_acc, s: _Loop, rebound: jax.Array) -> _Loop:
+def _rebound(term, m, s: _Loop, q: jax.Array) -> jax.Array:
+    """() bool: a point of q (N, 3) newly in collision (one the collision term does not know yet) once the curve is
+    smooth enough (mean squared jerk per window below 0.1 m^2)."""
+    smooth_enough = smoothness_cost(q, s.problem.mask) / jnp.maximum(num_valid(s.problem.mask) - 6, 1) < 0.1
+    return smooth_enough & jnp.any(term.new_hits(s.data, m, q, s.problem.free))
+
+
+def _end_round(cfg, term, m, start_vel, start_acc, s: _Loop, rebound: jax.Array, branch=when) -> _Loop:
     """A rebound round ended (``rebound``: a new collision stopped it; else it converged or hit the cap):
-    new pairs and another round, a restart, or the verdict, then the refine phase or the end."""
+    new pairs and another round, a restart, or the verdict, then the refine phase (re-timed, from ``x``) or the
+    end. ``branch`` runs the conditional parts (``lane_pool.when``, or ``lane_pool.select`` in fixed-work code);
+    the caller restarts its minimisation from the returned ``x``."""
     problem, rows = s.problem, s.problem.free
     q = assemble(s.x, problem, s.ground)
     s = s.replace(x=q, rounds=s.rounds + 1)
@@ -234,28 +268,27 @@ def _end_round(cfg, term, m, opt, start_vel, start_acc, s: _Loop, rebound: jax.A
             return s.replace(data=data, ground=ground, restarts=s.restarts + 1, lambda_collision=2.0 * s.lambda_collision)
 
         # New pairs only when restarting (a single plan then skips building them on success).
-        return when(restart, restarted, s)
+        return branch(restart, restarted, s)
 
-    s = when(rebound, after_rebound, s)
-    s = when(~rebound, after_convergence, s)
+    s = branch(rebound, after_rebound, s)
+    s = branch(~rebound, after_convergence, s)
     s = s.replace(status=jnp.where((s.status == RUNNING) & (s.rounds >= cfg.max_rounds), FAILED, s.status))
-    s = _restart_lbfgs(s, q, opt)
     done = s.status != RUNNING
     needs_time = done & (feasibility_ratio(q, problem.mask, problem.dt, cfg.v_max, cfg.a_max) > 1.0 + cfg.feasibility_tolerance)
-    s = when(needs_time, lambda s: _start_refine(cfg, opt, start_vel, start_acc, s), s)
+    s = branch(needs_time, lambda s: _retimed(cfg, start_vel, start_acc, s), s)
     return s.replace(phase=jnp.where(done, jnp.where(needs_time, _REFINE, _DONE), _ROUND).astype(jnp.int32))
 
 
-def _start_refine(cfg, opt, start_vel, start_acc, s: _Loop) -> _Loop:
-    """Time re-allocation: stretch dt by the feasibility ratio and re-fit; the refine phase then polishes
-    the curve with the fitness cost against the re-timed reference."""
+def _retimed(cfg, start_vel, start_acc, s: _Loop) -> _Loop:
+    """Time re-allocation: stretch dt by the feasibility ratio and re-fit (``x`` the re-fitted curve); the refine
+    phase then polishes the curve with the fitness cost against the re-timed reference."""
     q, problem = s.x, s.problem
     stretch = jnp.maximum(feasibility_ratio(q, problem.mask, problem.dt, cfg.v_max, cfg.a_max), 1.0)
     q_new, mask, dt = retime_bspline(q, problem.mask, problem.dt, stretch, start_vel, start_acc)
     reference, _, _ = evaluate_bspline(q_new, mask, dt, jnp.arange(q.shape[0]) * dt)
     q_new = q_new.at[:, 2].set(jnp.where(s.ground, problem.z_ground, q_new[:, 2]))
     refined = problem.replace(base=q_new, mask=mask, dt=dt, reference=reference, free=problem.free & mask)
-    return _restart_lbfgs(s.replace(problem=refined), q_new, opt)
+    return s.replace(problem=refined, x=q_new)
 
 
 def _objective(cfg, term, m, s: _Loop):
@@ -301,9 +334,7 @@ def _iteration(cfg, term, m, opt, s: _Loop) -> _Loop:
     finite = jnp.all(jnp.isfinite(x))
     x = jnp.where(converged | ~finite, s.x, x)
 
-    q = assemble(x, s.problem, s.ground)
-    smooth_enough = smoothness_cost(q, s.problem.mask) / jnp.maximum(num_valid(s.problem.mask) - 6, 1) < 0.1
-    rebound = ~refine & (s.it > 3) & smooth_enough & jnp.any(term.new_hits(s.data, m, q, s.problem.free))
+    rebound = ~refine & (s.it > 3) & _rebound(term, m, s, assemble(x, s.problem, s.ground))
     it = s.it + 1
     # A finished plan's flat cost reads as converged: without ``active`` its lane would ask for a round's end every
     # iteration, and under vmap that makes every plan pay for it (vmap discards a finished lane's results anyway).
@@ -316,7 +347,7 @@ def _iteration(cfg, term, m, opt, s: _Loop) -> _Loop:
 def _round_end(cfg, term, m, opt, start_vel, start_acc, s: _Loop) -> _Loop:
     """The rare step: the due round's end and the budget check, then the cost and gradient where the plan goes on."""
     ended, rebound = s.due >= _DUE_END, s.due == _DUE_REBOUND
-    s = when(ended, lambda s: _end_round(cfg, term, m, opt, start_vel, start_acc, s, rebound), s)
+    s = when(ended, lambda s: _restart_lbfgs(_end_round(cfg, term, m, start_vel, start_acc, s, rebound), opt), s)
     s = s.replace(due=jnp.int32(_DUE_NONE))
     s = _close(cfg, s, jnp.bool_(False))
     return when(s.phase != _DONE, lambda s: _evaluated(cfg, term, m, s), s)
@@ -335,28 +366,60 @@ class OptInput:
     start_acc: jax.Array
 
 
-def optimizer_loop(term: CollisionTerm, cfg: OptimizerConfig) -> Loop:
-    """``optimize`` as a ``lane_pool.Loop`` over ``OptInput`` (one L-BFGS iteration per step): for pooled batches."""
-    opt = _lbfgs(cfg)
+def _initial(cfg: OptimizerConfig, x: OptInput, opt_state, due) -> _Loop:
+    """The optimiser's state before its first round: the initial curve, no rounds, RUNNING."""
+    x0 = assemble(x.problem.base, x.problem, x.ground)
+    return _Loop(
+        x=x0,
+        opt_state=opt_state(x0),
+        it=jnp.int32(0),
+        phase=jnp.int32(_ROUND),
+        problem=x.problem,
+        ground=x.ground,
+        data=x.data,
+        lambda_collision=jnp.asarray(cfg.lambda_collision, jnp.float32),
+        rounds=jnp.int32(0),
+        rebounds=jnp.int32(0),
+        restarts=jnp.int32(0),
+        iterations=jnp.int32(0),
+        status=jnp.int32(RUNNING),
+        due=jnp.int32(due),
+    )
 
-    def init(x: OptInput) -> _Loop:
-        x0 = assemble(x.problem.base, x.problem, x.ground)
-        return _Loop(
-            x=x0,
-            opt_state=opt.init(x0),
-            it=jnp.int32(0),
-            phase=jnp.int32(_ROUND),
-            problem=x.problem,
-            ground=x.ground,
-            data=x.data,
-            lambda_collision=jnp.asarray(cfg.lambda_collision, jnp.float32),
-            rounds=jnp.int32(0),
-            rebounds=jnp.int32(0),
-            restarts=jnp.int32(0),
-            iterations=jnp.int32(0),
-            status=jnp.int32(RUNNING),
-            due=jnp.int32(_DUE_START),
-        )
+
+def _finish(cfg: OptimizerConfig, term, x: OptInput, s: _Loop) -> OptResult:
+    """The final checks of an ended run: collision-free (``check_trajectory``), feasible (velocity, acceleration
+    and ground curvature within 1 + ``feasibility_tolerance`` of their limits), at the goal; the terms and cost."""
+    m, problem = x.m, x.problem
+    q, mask, dt = s.x, s.problem.mask, s.problem.dt
+    final = problem.replace(base=q, mask=mask, dt=dt)
+    hit, _ = check_trajectory(m, q, mask, dt, cfg.check_samples, cfg.check_fraction, problem.movers)
+    kappa, triple = ground_curvatures(q, mask, s.ground)
+    tol = 1.0 + cfg.feasibility_tolerance
+    feasible = feasibility_ratio(q, mask, dt, cfg.v_max, cfg.a_max) <= tol
+    feasible &= jnp.all(~triple | (kappa <= cfg.kappa_max * tol))
+    reached = jnp.sqrt(terminal_cost(q, mask, problem.goal)) <= cfg.goal_tolerance
+    terms = cost_terms(q, final, s.ground, cfg, term, s.data, m, False)
+    return OptResult(
+        control_points=q,
+        mask=mask,
+        dt=dt,
+        ground=s.ground,
+        success=(s.status == SUCCESS) & ~hit & feasible & reached,
+        collision_free=~hit,
+        feasible=feasible,
+        reached=reached,
+        terms=terms,
+        cost=weighted_cost(terms, cfg, cfg.lambda_collision),
+        iterations=s.iterations,
+        rebounds=s.rebounds,
+        restarts=s.restarts,
+    )
+
+
+def _lbfgs_loop(term: CollisionTerm, cfg: OptimizerConfig) -> Loop:
+    """The L-BFGS back end: one L-BFGS iteration per step, a round's end as the rare step."""
+    opt = _lbfgs(cfg)
 
     def body(x: OptInput, s: _Loop) -> _Loop:
         return _iteration(cfg, term, x.m, opt, s)
@@ -364,35 +427,69 @@ def optimizer_loop(term: CollisionTerm, cfg: OptimizerConfig) -> Loop:
     def rare(x: OptInput, s: _Loop) -> _Loop:
         return _round_end(cfg, term, x.m, opt, x.start_vel, x.start_acc, s)
 
-    def finish(x: OptInput, s: _Loop) -> OptResult:
-        m, problem = x.m, x.problem
-        q, mask, dt = s.x, s.problem.mask, s.problem.dt
-        final = problem.replace(base=q, mask=mask, dt=dt)
-        hit, _ = check_trajectory(m, q, mask, dt, cfg.check_samples, cfg.check_fraction, problem.movers)
-        kappa, triple = ground_curvatures(q, mask, s.ground)
-        tol = 1.0 + cfg.feasibility_tolerance
-        feasible = feasibility_ratio(q, mask, dt, cfg.v_max, cfg.a_max) <= tol
-        feasible &= jnp.all(~triple | (kappa <= cfg.kappa_max * tol))
-        reached = jnp.sqrt(terminal_cost(q, mask, problem.goal)) <= cfg.goal_tolerance
-        terms = cost_terms(q, final, s.ground, cfg, term, s.data, m, False)
-        return OptResult(
-            control_points=q,
-            mask=mask,
-            dt=dt,
-            ground=s.ground,
-            success=(s.status == SUCCESS) & ~hit & feasible & reached,
-            collision_free=~hit,
-            feasible=feasible,
-            reached=reached,
-            terms=terms,
-            cost=weighted_cost(terms, cfg, cfg.lambda_collision),
-            iterations=s.iterations,
-            rebounds=s.rebounds,
-            restarts=s.restarts,
-        )
+    return Loop(init=lambda x: _initial(cfg, x, opt.init, _DUE_START), cond=lambda x, s: s.phase != _DONE, body=body,
+                finish=lambda x, s: _finish(cfg, term, x, s), rare=rare, wants_rare=lambda x, s: s.due != _DUE_NONE)
 
-    return Loop(init=init, cond=lambda x, s: s.phase != _DONE, body=body, finish=finish, rare=rare,
-                wants_rare=lambda x, s: s.due != _DUE_NONE)
+
+# ----------------------------------------------------------------------------------------------
+# Fixed-work back end: the same rounds with the same work in every plan
+# ----------------------------------------------------------------------------------------------
+#
+# Every plan runs ``FixedWork.rounds`` rounds of ``steps`` damped Newton steps (a ``lax.scan``; each step's line
+# search tries its step sizes at once), each round ended by ``_end_round`` with ``lane_pool.select`` (every branch
+# computed, no loop), then ``refine_steps`` in the refine stage. A plan whose verdict came early keeps its curve
+# through the remaining steps (its steps are computed and discarded). No while loop: under ``vmap`` no lane waits.
+# A rebound is looked for at a round's end only (the L-BFGS back end stops a minimisation at one).
+
+
+def _newton_steps(cfg: OptimizerConfig, term, m, s: _Loop, phase: int, steps: int) -> _Loop:
+    """``steps`` damped Newton steps on the current phase's objective from ``s.x`` for a plan in ``phase``; any
+    other plan's curve (and one that would not be finite) is kept."""
+    fun = _objective(cfg, term, m, s)
+    vm = variable_mask(s.problem, s.ground)
+
+    def step(x, _):
+        return newton_step(fun, x, vm, cfg.fixed.damping, cfg.fixed.backtracks, fallback=True), None
+
+    x = jax.lax.scan(step, s.x, None, length=steps)[0]
+    return s.replace(x=jnp.where((s.phase == phase) & jnp.all(jnp.isfinite(x)), x, s.x))
+
+
+def _fixed_round(cfg: OptimizerConfig, term, x: OptInput, s: _Loop) -> _Loop:
+    """One rebound round of a plan still in its rounds: the Newton steps, then the round's end (a rebound if the
+    curve reached a new collision)."""
+    s = _newton_steps(cfg, term, x.m, s, _ROUND, cfg.fixed.steps)
+    rebound = _rebound(term, x.m, s, assemble(s.x, s.problem, s.ground))
+    end = lambda s: _end_round(cfg, term, x.m, x.start_vel, x.start_acc, s, rebound, branch=select)
+    return select(s.phase == _ROUND, end, s)
+
+
+def _fixed_run(cfg: OptimizerConfig, term, x: OptInput, s: _Loop) -> _Loop:
+    """A whole optimisation of fixed work: the rounds, then the refine stage; ``iterations`` counts every step."""
+    s = jax.lax.scan(lambda s, _: (_fixed_round(cfg, term, x, s), None), s, None, length=cfg.max_rounds)[0]
+    s = _newton_steps(cfg, term, x.m, s, _REFINE, cfg.fixed.refine_steps)
+    work = cfg.max_rounds * cfg.fixed.steps + cfg.fixed.refine_steps
+    return s.replace(x=assemble(s.x, s.problem, s.ground), phase=jnp.int32(_DONE), iterations=jnp.int32(work))
+
+
+def _fixed_loop(term: CollisionTerm, cfg: OptimizerConfig) -> Loop:
+    """The fixed-work back end as a one-pass ``Loop`` (its whole run is one ``body`` call)."""
+    cfg = dataclasses.replace(cfg, max_rounds=cfg.fixed.rounds)
+    return Loop(init=lambda x: _initial(cfg, x, lambda x0: (), _DUE_NONE), cond=lambda x, s: s.phase != _DONE,
+                body=lambda x, s: _fixed_run(cfg, term, x, s), finish=lambda x, s: _finish(cfg, term, x, s),
+                one_pass=True)
+
+
+def optimizer_loop(term: CollisionTerm, cfg: OptimizerConfig) -> Loop:
+    """``optimize`` as a ``lane_pool.Loop`` over ``OptInput``: for pooled batches. ``cfg.back_end`` "lbfgs": one
+    L-BFGS iteration per step, each minimisation to convergence, a round's end as the rare step; "fixed": a
+    one-pass loop of the same rounds, round ends, refine stage and final checks (so the same statuses) with
+    ``cfg.fixed``'s fixed number of damped Newton steps in each, and no data-dependent control flow."""
+    if cfg.back_end == "lbfgs":
+        return _lbfgs_loop(term, cfg)
+    if cfg.back_end == "fixed":
+        return _fixed_loop(term, cfg)
+    raise ValueError(f"OptimizerConfig.back_end {cfg.back_end!r} is not 'lbfgs' or 'fixed'")
 
 
 def optimize(term: CollisionTerm, data, m: OccupancyMap, problem: Problem, ground, cfg: OptimizerConfig, start_vel, start_acc) -> OptResult:

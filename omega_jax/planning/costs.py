@@ -44,6 +44,7 @@ __all__ = [
     "ground_curvatures",
     "smoothness_cost",
     "terminal_cost",
+    "variable_mask",
     "weighted_cost",
 ]
 
@@ -100,6 +101,12 @@ def assemble(x: jax.Array, problem: Problem, ground: jax.Array) -> jax.Array:
     """Control points (N, 3) from variables x (N, 3): fixed rows from ``base``, ground z on the floor."""
     q = jnp.where(problem.free[:, None], x, problem.base)
     return q.at[:, 2].set(jnp.where(ground, problem.z_ground, q[:, 2]))
+
+
+def variable_mask(problem: Problem, ground: jax.Array) -> jax.Array:
+    """(N, 3) bool: the entries of the variables that the cost depends on (``assemble`` takes the others from
+    ``base`` or the floor): the free rows, less the z of the ground points."""
+    return problem.free[:, None] & ~(ground[:, None] & (jnp.arange(3) == 2))
 
 
 def _rows(mask: jax.Array, lo: int, hi_from_end: int) -> jax.Array:

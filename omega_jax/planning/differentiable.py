@@ -40,11 +40,12 @@ import jax
 import jax.numpy as jnp
 
 from omega_jax.geometry.bspline import boundary_control_points, evaluate_bspline, num_valid
-from omega_jax.planning import lane_pool
+from omega_jax.planning import costs, lane_pool
 from omega_jax.planning import planner as _planner
 from omega_jax.planning.bspline_optimizer import OptimizerConfig, OptResult, optimizer_loop
 from omega_jax.planning.costs import CostTerms, Problem, assemble, cost_terms, weighted_cost
 from omega_jax.planning.inflated_map import OccupancyMap, make_map
+from omega_jax.planning.newton import damped_hessian, line_step, masked_solve, newton_step
 from omega_jax.planning.planner import PlannerConfig, PlanResult, pair_term
 from omega_jax.planning.planner_esdf import trilinear
 
@@ -253,49 +254,20 @@ def objective(term, x: jax.Array, params: PlanParams, fixed: FixedPlan) -> jax.A
 
 def variable_mask(fixed: FixedPlan) -> jax.Array:
     """(N, 3) bool: the entries of x the minimisation moves (free rows; not the z of ground rows)."""
-    axis = jnp.arange(3)
-    return fixed.problem.free[:, None] & ~(fixed.ground[:, None] & (axis == 2))
+    return costs.variable_mask(fixed.problem, fixed.ground)
 
 
 def _hessian(term, x, params, fixed, damping):
     """Damped Hessian (3N, 3N) of J over the variables, identity on the other entries."""
-    size = x.size
-    vm = variable_mask(fixed).reshape(size)
-    h = jax.hessian(lambda z: objective(term, z.reshape(x.shape), params, fixed))(x.reshape(size))
-    h = jnp.where(vm[:, None] & vm[None, :], h, 0.0)
-    lam = damping * jnp.maximum(1.0, jnp.max(jnp.abs(jnp.diag(h))))
-    return h + jnp.diag(jnp.where(vm, lam, 1.0)), vm
-
-
-def _masked_solve(h, vm, r):
-    """(H)^-1 r on the variables (zero elsewhere); zero where the solve is not finite."""
-    v = jnp.where(vm, jnp.linalg.solve(h, jnp.where(vm, r, 0.0)), 0.0)
-    return jnp.where(jnp.all(jnp.isfinite(v)), v, 0.0)
-
-
-def _line_step(fun, x, d, value, slope, backtracks):
-    """x + alpha d for the first alpha of 1, 1/2, ... (``backtracks`` of them) meeting Armijo's condition
-    J(x + alpha d) <= J(x) + 1e-4 alpha slope + 16 ulp |J(x)|; x where none does (all trial costs are computed at
-    once)."""
-    alphas = 0.5 ** jnp.arange(backtracks, dtype=x.dtype)
-    trial = jax.vmap(fun)(x[None] + alphas[:, None, None] * d[None])
-    # Slack of a few ulps of J: at the minimum a step that changes J only by rounding is still taken.
-    slack = 16 * jnp.finfo(x.dtype).eps * jnp.abs(value)
-    ok = jnp.isfinite(trial) & (trial <= value + 1e-4 * alphas * slope + slack)
-    alpha = jnp.where(jnp.any(ok), alphas[jnp.argmax(ok)], 0.0)
-    return x + alpha * d
+    return damped_hessian(lambda z: objective(term, z, params, fixed), x, variable_mask(fixed), damping)
 
 
 def _newton(term, opts: SolveOptions, x, params, fixed):
     fun = lambda z: objective(term, z, params, fixed)
+    vm = variable_mask(fixed)
 
     def step(x, _):
-        value, g = jax.value_and_grad(fun)(x)
-        h, vm = _hessian(term, x, params, fixed, opts.damping)
-        d = -_masked_solve(h, vm, g.reshape(-1)).reshape(x.shape)
-        slope = jnp.sum(g * d)
-        x_new = _line_step(fun, x, d, value, jnp.minimum(slope, 0.0), opts.backtracks)
-        return jnp.where(slope < 0, x_new, x), None
+        return newton_step(fun, x, vm, opts.damping, opts.backtracks), None
 
     return jax.lax.scan(step, x, None, length=opts.newton_steps)[0]
 
@@ -314,7 +286,7 @@ def _stationary_fwd(term, opts, x0, params, fixed):
 def _stationary_bwd(term, opts, res, x_bar):
     x, params, fixed = res
     h, vm = _hessian(term, x, params, fixed, opts.damping)
-    v = _masked_solve(h.T, vm, x_bar.reshape(-1)).reshape(x.shape)
+    v = masked_solve(h.T, vm, x_bar.reshape(-1)).reshape(x.shape)
     _, vjp = jax.vjp(lambda p: jax.grad(objective, argnums=1)(term, x, p, fixed), params)
     (params_bar,) = vjp(-v)
     fixed_bar = jax.tree.map(lambda a: jnp.zeros_like(a) if jnp.issubdtype(a.dtype, jnp.inexact)
@@ -403,7 +375,7 @@ def solve_unrolled(term, params: PlanParams, fixed: FixedPlan, steps: int, metho
         slope = jnp.sum(g * d)
         d = jnp.where(slope < 0, d, -scale0 * g)  # not a descent direction: steepest descent
         slope = jnp.sum(g * d)
-        x_new = _line_step(fun, x, d, value, slope, backtracks)
+        x_new = line_step(fun, x, d, value, slope, backtracks)
         g_new = jnp.where(vm, jax.grad(fun)(x_new), 0.0)
         # The curvature memory is a preconditioner: its derivative is dropped (differentiated, the pairs' tiny
         # differences near convergence make it explode), so each step's derivative is I - alpha H_k grad^2 J.

@@ -22,7 +22,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Loop", "run", "run_pooled", "when"]
+__all__ = ["Loop", "run", "run_pooled", "select", "when"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,7 +30,11 @@ class Loop:
     """One run per item x: ``s = init(x)``; ``while cond(x, s): s = body(x, s)``, where after ``init`` and after
     each ``body`` call comes ``s = rare(x, s)`` if ``wants_rare(x, s)``; the result is ``finish(x, s)``. The
     functions see one item (no batch axis) and must be vmap-able. ``rare`` and ``wants_rare`` come together or not
-    at all; ``wants_rare`` is false after ``rare``."""
+    at all; ``wants_rare`` is false after ``rare``.
+
+    one_pass: every run ends after one ``body`` call (a loop of fixed work, its iterations inside ``body``, and no
+    rare step): ``run`` then calls ``body`` once without a while loop, and ``run_pooled`` finishes and refills the
+    whole pool at each step (a batch in chunks of ``pool_size``)."""
 
     init: Callable[[Any], Any]
     cond: Callable[[Any, Any], jax.Array]
@@ -38,10 +42,13 @@ class Loop:
     finish: Callable[[Any, Any], Any]
     rare: Callable[[Any, Any], Any] | None = None
     wants_rare: Callable[[Any, Any], jax.Array] | None = None
+    one_pass: bool = False
 
     def __post_init__(self):
         if (self.rare is None) != (self.wants_rare is None):
             raise ValueError("Loop: rare and wants_rare come together (both functions or both None)")
+        if self.one_pass and self.rare is not None:
+            raise ValueError("Loop: a one-pass loop has no rare step")
 
 
 def when(pred: jax.Array, fn, state):
@@ -50,12 +57,21 @@ def when(pred: jax.Array, fn, state):
     return jax.lax.while_loop(lambda c: c[0], lambda c: (jnp.zeros_like(c[0]), fn(c[1])), (pred, state))[1]
 
 
+def select(pred: jax.Array, fn, state):
+    """``fn(state)`` where ``pred``, else ``state``, with ``fn`` computed always and no loop: ``when``'s
+    counterpart for fixed-work code (under ``vmap`` the same as ``when`` where some lane needs ``fn``)."""
+    return jax.tree.map(lambda new, old: jnp.where(pred, new, old), fn(state), state)
+
+
 def _settle(loop: Loop, x, s):
     return s if loop.rare is None else when(loop.wants_rare(x, s), lambda s: loop.rare(x, s), s)
 
 
 def run(loop: Loop, x):
-    """The result of one item's run (jit-able; under ``vmap`` it is the plain batched while loop)."""
+    """The result of one item's run (jit-able; under ``vmap`` it is the plain batched while loop, or for a one-pass
+    loop no loop at all)."""
+    if loop.one_pass:
+        return loop.finish(x, loop.body(x, loop.init(x)))
 
     def step(s):
         return _settle(loop, x, loop.body(x, s))
@@ -121,8 +137,8 @@ def run_pooled(loop: Loop, xs, *, pool_size: int, count=None, harvest: int | Non
     ``pool_size`` lanes (jit-able). Results past ``count`` (default N; it may be traced) are zeros.
 
     harvest: at most this many ended lanes are finished and refilled per step of the pool (default
-    ``pool_size // 8``): ``finish`` and ``init`` run on that many lanes in each step that harvests; the
-    other ended lanes wait for the next.
+    ``pool_size // 8``; a one-pass loop's: the whole pool, whatever is given): ``finish`` and ``init`` run on that
+    many lanes in each step that harvests; the other ended lanes wait for the next.
     harvest_when: harvest only in the steps where at least this many lanes have ended (or no lane is still
     running; default: a quarter of ``harvest``); ended lanes wait idle until then. Fewer harvests run
     ``finish`` / ``init`` less often at the price of idle lanes; every item's result is the same whatever it is.
@@ -135,7 +151,7 @@ def run_pooled(loop: Loop, xs, *, pool_size: int, count=None, harvest: int | Non
             raise ValueError(f"{name} must be >= 1, got {value}")
     n = jax.tree.leaves(xs)[0].shape[0]
     p = max(1, min(pool_size, n))
-    k = max(1, min(harvest or p // 8, p))
+    k = p if loop.one_pass else max(1, min(harvest or p // 8, p))
     pool = _Pool(n=n, p=p, k=k, w=min(harvest_when or max(1, k // 4), p), r=min(rare_when or max(1, p // 16), p))
     count = jnp.asarray(n if count is None else count, jnp.int32)
     first = jnp.arange(p)
