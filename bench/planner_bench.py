@@ -1,8 +1,13 @@
-"""AGR-Planner benchmark: success rate, single-plan latency, batched throughput, ESDF baseline.
+"""AGR-Planner benchmark: success rate, plan quality, single-plan latency, batched throughput, ESDF baseline.
 
 CPU (modest):  python bench/planner_bench.py --chunk 0 --batch-sizes 1 8
 GPU (full):    python bench/planner_bench.py --num-problems 1000 --batch-sizes 1 64 1024 4096 --pool-sizes 1024 4096
+Fixed work:    python bench/planner_bench.py --back-end fixed --fixed-steps 6 --chunk 0 --batch-sizes 1 64 --no-esdf
 Times are medians over ``repeats`` calls after compilation; the ESDF time includes its distance transform.
+Quality (the sweep's successful plans): weighted cost, clearance (the least distance of the curve, 256 samples, to
+the raw grid's obstacles, by the exact distance field), duration, energy (the search's units: int |a|^2 dt +
+w_time T + w_air x air time). With a back end other than the default, the default's sweep runs too and the quality
+figures of both are given over the problems both solve (paired).
 """
 
 from __future__ import annotations
@@ -22,10 +27,11 @@ import tyro
 
 from omega_jax.devtools import kernel_profile
 from omega_jax.devtools.planner_scenarios import random_problems
-from omega_jax.planning.bspline_optimizer import OptimizerConfig
+from omega_jax.geometry.bspline import evaluate_bspline
+from omega_jax.planning.bspline_optimizer import FixedWork, OptimizerConfig
 from omega_jax.planning.inflated_map import make_map
 from omega_jax.planning.planner import PlannerConfig, plan, plan_batch
-from omega_jax.planning.planner_esdf import esdf, plan_esdf
+from omega_jax.planning.planner_esdf import esdf, plan_esdf, trilinear
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +61,15 @@ class Args:
     """time the plain vmap at each batch size (off: the pools only)"""
     retry: bool = True
     """AGR-Planner's second attempt for failed plans (``PlannerConfig.retry_other_init``)"""
+    back_end: str = "lbfgs"
+    """``OptimizerConfig.back_end``: "lbfgs" (the default) or "fixed" (fixed work per plan)"""
+    fixed_rounds: int = FixedWork().rounds
+    fixed_steps: int = FixedWork().steps
+    """the fixed back end's Newton steps per rebound round (``FixedWork.steps``)"""
+    fixed_refine_steps: int = FixedWork().refine_steps
+    paired: bool = True
+    """with a back end other than the default: sweep the default too and give both quality figures over the
+    problems both solve"""
     esdf: bool = True
     kernels: int = 0
     """trace each pooled call once with the JAX profiler and print its this many costliest HLO instructions and
@@ -107,19 +122,56 @@ def _planner(fn, cfg):
     return lambda occ, origin, res, start, goal: fn(occ, origin, res, start, jnp.zeros_like(start), jnp.zeros_like(start), goal, cfg)
 
 
-def _sweep(single, batched, problems, chunk):
+def _quality(cfg: PlannerConfig, samples: int = 256):
+    """fn(occupancy, origin, resolution, plan) -> dict of () figures of one plan: status, cost, clearance (m, least
+    distance of the curve to the raw grid's obstacles), duration (s), energy (int |a|^2 dt + w_time T + w_air x
+    air time, the search's weights)."""
+    search = cfg.search
+
+    def fn(occ, origin, res, p):
+        raw = make_map(occ, origin, res, 0.0, 0)
+        field = esdf(raw)
+        t = jnp.linspace(0.0, 1.0, samples) * p.duration
+        pos, _, acc = evaluate_bspline(p.control_points, p.mask, p.dt, t)
+        w = jnp.full(samples, 1.0).at[0].set(0.5).at[-1].set(0.5) * p.duration / (samples - 1)
+        energy = jnp.sum(w * jnp.sum(acc**2, -1)) + search.w_time * p.duration + search.w_air * p.air_time
+        clearance = jnp.min(trilinear(field, raw, pos))
+        return {"status": p.status, "cost": p.cost, "clearance": clearance, "duration": p.duration, "energy": energy}
+
+    return fn
+
+
+def _sweep(single, batched, quality, problems, chunk) -> dict:
+    """Each problem's ``quality`` figures (arrays over the problems), planned one by one (chunk 0) or in chunks."""
+    def figures(plan_fn, idx):
+        inputs = _batch(problems, idx)
+        return jax.device_get(quality(*inputs[:3], plan_fn(*inputs)))
+
     if chunk == 0:
-        return np.array([int(single(*_batch(problems, i)).status) for i in range(len(problems.start))])
-    statuses = []
+        rows = [figures(single, i) for i in range(len(problems.start))]
+        return {k: np.array([r[k] for r in rows]) for k in rows[0]}
+    vq, rows = jax.vmap(quality), []
     for lo in range(0, len(problems.start), chunk):
         idx = np.arange(lo, lo + chunk) % len(problems.start)
-        statuses.append(np.asarray(batched(*_batch(problems, idx)).status)[: len(problems.start) - lo])
-    return np.concatenate(statuses)
+        inputs = _batch(problems, idx)
+        rows.append({k: np.asarray(v)[: len(problems.start) - lo] for k, v in jax.device_get(vq(*inputs[:3], batched(*inputs))).items()})
+    return {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
+
+
+def _quality_figures(sweeps: dict) -> dict:
+    """Success rate and the mean of each quality figure over the problems every sweep solves, per sweep."""
+    both = np.all([s["status"] == 0 for s in sweeps.values()], axis=0)
+    out = {"paired_problems": int(np.sum(both))}
+    for name, s in sweeps.items():
+        out[name] = {"success_rate": float(np.mean(s["status"] == 0)),
+                     **{k: float(np.mean(s[k][both])) for k in ("cost", "clearance", "duration", "energy")}}
+    return out
 
 
 def main(args: Args):
-    cfg = PlannerConfig(topo_segments=args.topo_segments, retry_other_init=args.retry,
-                        solver=OptimizerConfig(linesearch_steps=args.linesearch_steps))
+    fixed = FixedWork(rounds=args.fixed_rounds, steps=args.fixed_steps, refine_steps=args.fixed_refine_steps)
+    solver = OptimizerConfig(linesearch_steps=args.linesearch_steps, back_end=args.back_end, fixed=fixed)
+    cfg = PlannerConfig(topo_segments=args.topo_segments, retry_other_init=args.retry, solver=solver)
     problems = random_problems(args.seed, max(args.num_problems, max(args.batch_sizes)))
     sweep_set = dataclasses.replace(problems, **{f.name: getattr(problems, f.name)[: args.num_problems] for f in dataclasses.fields(problems)})
     out = {"device": str(jax.devices()[0]), "jax": jax.__version__, "machine": platform.processor() or platform.machine(), "config": repr(cfg)}
@@ -127,10 +179,17 @@ def main(args: Args):
     ours = _planner(plan, cfg)
     single = jax.jit(ours)
     batched = jax.jit(jax.vmap(ours))
-    status = _sweep(single, batched, sweep_set, args.chunk)
+    quality = jax.jit(_quality(cfg))
+    sweeps = {args.back_end: _sweep(single, batched, quality, sweep_set, args.chunk)}
+    status = sweeps[args.back_end]["status"]
     out["success_rate"] = float(np.mean(status == 0))
     out["status_counts"] = np.bincount(status, minlength=6).tolist()
     _progress("success", f"{out['success_rate']:.3f} over {len(status)} problems")
+    if args.paired and args.back_end != OptimizerConfig().back_end:
+        default = _planner(plan, dataclasses.replace(cfg, solver=OptimizerConfig(linesearch_steps=args.linesearch_steps)))
+        sweeps["default"] = _sweep(jax.jit(default), jax.jit(jax.vmap(default)), quality, sweep_set, args.chunk)
+    out["quality"] = _quality_figures(sweeps)
+    _progress("quality", json.dumps(out["quality"]))
     out.update(_latency(single, problems, min(args.latency_problems, args.num_problems), args.repeats, "single"))
     _progress("single plan", f"{out['single_ms']:.2f} ms median")
     out["throughput"] = {}

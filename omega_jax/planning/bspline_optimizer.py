@@ -19,6 +19,10 @@ fails, another hit restarts with lc' doubled (at most ``max_restarts``), none su
 re-allocation if the feasibility ratio exceeds 1 + tol. All of it is one ``lax.while_loop`` of L-BFGS
 iterations (see "Solver" below: what that buys under ``vmap``).
 
+``OptimizerConfig.back_end = "fixed"`` swaps the solver for one of fixed work (see "Fixed-work back end"
+below): the same cost, rounds, checks and statuses, each round a fixed number of damped Newton steps
+(``newton``) with a line search of fixed work, so a vmapped batch of plans has no divergent control flow.
+
 The cost's public names (``Problem``, ``CostTerms``, ``CollisionTerm``, ``cost_terms``, the terms, ...) are
 re-exported here from ``costs``.
 """
@@ -91,13 +95,18 @@ class FixedWork:
     rebound rounds of ``steps`` damped Newton steps each (``newton.newton_step``: dense Hessian, a line search of
     ``backtracks`` step sizes tried at once, steepest descent where the Newton direction does not descend), then
     ``refine_steps`` such steps in the refine stage; Tikhonov ``damping`` relative to max |diag H|. ``rounds`` is
-    the fixed back end's ``max_rounds``: a plan with no verdict after them fails."""
+    the fixed back end's ``max_rounds``: a plan with no verdict after them fails. ``hessian_band``: the cost's
+    Hessian couples only control points at most this many rows apart (3 for the jerk over four rows, every other
+    term of ``costs`` over three or fewer, the collision terms per point), so it is computed from
+    (2 band + 1) x 3 Hessian-vector products (``newton.banded_hessian``); None: the dense Hessian (3N products),
+    for a collision term that couples points further apart."""
 
-    rounds: int = 4
-    steps: int = 6
-    refine_steps: int = 4
+    rounds: int = 6
+    steps: int = 3
+    refine_steps: int = 2
     damping: float = 1e-6
     backtracks: int = 12
+    hessian_band: int | None = 3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -449,7 +458,8 @@ def _newton_steps(cfg: OptimizerConfig, term, m, s: _Loop, phase: int, steps: in
     vm = variable_mask(s.problem, s.ground)
 
     def step(x, _):
-        return newton_step(fun, x, vm, cfg.fixed.damping, cfg.fixed.backtracks, fallback=True), None
+        return newton_step(fun, x, vm, cfg.fixed.damping, cfg.fixed.backtracks, fallback=True,
+                           band=cfg.fixed.hessian_band), None
 
     x = jax.lax.scan(step, s.x, None, length=steps)[0]
     return s.replace(x=jnp.where((s.phase == phase) & jnp.all(jnp.isfinite(x)), x, s.x))

@@ -3,9 +3,11 @@
 The variables are an array x (for the planner: control points (N, 3) m, at most 3N = 96 unknowns) of which a
 boolean mask ``vm`` (x's shape) marks the entries that move; the others keep their values. One step:
 
-- the Hessian H of ``fun`` over the flattened variables, by ``jax.hessian`` (dense, size^2 entries), with the
-  masked entries' rows and columns replaced by the identity and Tikhonov damping
-  lambda = damping * max(1, max |diag H|) added on the variables;
+- the Hessian H of ``fun`` over the flattened variables, by ``jax.hessian`` (size Hessian-vector products), or,
+  for a function whose Hessian couples only rows of x at most ``band`` apart (a B-spline cost of local terms), by
+  (2 band + 1) x (x's columns) products of colour-grouped rows (``banded_hessian``); the masked entries' rows and
+  columns replaced by the identity and Tikhonov damping lambda = damping * max(1, max |diag H|) added on the
+  variables;
 - the direction d = -H^-1 g (one dense solve; zero where it is not finite);
 - Armijo's condition J(x + alpha d) <= J(x) + 1e-4 alpha g.d + 16 ulp |J(x)| tried at the ``backtracks`` step
   sizes 1, 1/2, 1/4, ... *all at once* (``jax.vmap`` over the trial points), the largest one that meets it taken,
@@ -24,15 +26,38 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-__all__ = ["damped_hessian", "line_step", "masked_solve", "newton_step"]
+__all__ = ["banded_hessian", "damped_hessian", "line_step", "masked_solve", "newton_step"]
 
 
-def damped_hessian(fun: Callable[[jax.Array], jax.Array], x: jax.Array, vm: jax.Array, damping: float):
+def banded_hessian(fun: Callable[[jax.Array], jax.Array], x: jax.Array, band: int) -> jax.Array:
+    """The Hessian (size, size) of ``fun`` at x (R, C), for a function whose Hessian couples only rows of x at most
+    ``band`` apart (entries between rows further apart are taken as zero, not computed): rows of equal index mod
+    2 band + 1 share a Hessian-vector product, (2 band + 1) C products in all (R C for the dense Hessian)."""
+    rows, cols = x.shape
+    period = 2 * band + 1
+    colour = jnp.arange(rows) % period
+    # probe (c, a): ones at the entries (i, a) with i = c mod period
+    probes = (colour[None, None, :, None] == jnp.arange(period)[:, None, None, None]) & (
+        jnp.arange(cols)[None, :, None, None] == jnp.arange(cols)[None, None, None, :])
+    probes = probes.reshape(period * cols, rows, cols).astype(x.dtype)
+    hv = jax.vmap(lambda v: jax.jvp(jax.grad(fun), (x,), (v,))[1])(probes).reshape(period, cols, rows, cols)
+    # H[(i, b), (j, a)] = hv[j mod period, a, i, b] for |i - j| <= band: the one row of j's colour within reach
+    near = jnp.abs(jnp.arange(rows)[:, None] - jnp.arange(rows)[None, :]) <= band  # (i, j)
+    h = jnp.transpose(hv[colour], (2, 3, 0, 1)) * near[:, None, :, None]
+    return h.reshape(rows * cols, rows * cols)
+
+
+def damped_hessian(fun: Callable[[jax.Array], jax.Array], x: jax.Array, vm: jax.Array, damping: float,
+                   band: int | None = None):
     """(H, vm_flat): the damped Hessian (size, size) of ``fun`` at x over the entries where ``vm`` (x's shape)
-    holds, the identity on the others; and ``vm`` flattened (size,)."""
+    holds, the identity on the others; and ``vm`` flattened (size,). ``band``: x is (R, C) and the Hessian
+    couples only rows at most this far apart (``banded_hessian``); None: dense."""
     size = x.size
     vm = vm.reshape(size)
-    h = jax.hessian(lambda z: fun(z.reshape(x.shape)))(x.reshape(size))
+    if band is None:
+        h = jax.hessian(lambda z: fun(z.reshape(x.shape)))(x.reshape(size))
+    else:
+        h = banded_hessian(fun, x, band)
     h = jnp.where(vm[:, None] & vm[None, :], h, 0.0)
     lam = damping * jnp.maximum(1.0, jnp.max(jnp.abs(jnp.diag(h))))
     return h + jnp.diag(jnp.where(vm, lam, 1.0)), vm
@@ -57,12 +82,14 @@ def line_step(fun, x: jax.Array, d: jax.Array, value: jax.Array, slope: jax.Arra
     return x + alpha * d
 
 
-def newton_step(fun, x: jax.Array, vm: jax.Array, damping: float, backtracks: int, fallback: bool = False) -> jax.Array:
-    """One damped Newton step on ``fun`` from x over the entries ``vm`` (module doc); x itself where the direction
-    is not a descent direction (``fallback``: then steepest descent -g / max(1, |g|) instead)."""
+def newton_step(fun, x: jax.Array, vm: jax.Array, damping: float, backtracks: int, fallback: bool = False,
+                band: int | None = None) -> jax.Array:
+    """One damped Newton step on ``fun`` from x over the entries ``vm`` (module doc; ``band`` as
+    ``damped_hessian``'s); x itself where the direction is not a descent direction (``fallback``: then steepest
+    descent -g / max(1, |g|) instead)."""
     value, g = jax.value_and_grad(fun)(x)
     g = jnp.where(vm, g, 0.0)
-    h, vm_flat = damped_hessian(fun, x, vm, damping)
+    h, vm_flat = damped_hessian(fun, x, vm, damping, band)
     d = -masked_solve(h, vm_flat, g.reshape(-1)).reshape(x.shape)
     slope = jnp.sum(g * d)
     if fallback:

@@ -1,5 +1,7 @@
 """lane_pool: pooled runs of a while loop give each item the result of its own run, whatever the pool."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -119,3 +121,47 @@ def test_a_rare_step_needs_its_predicate():
     with pytest.raises(ValueError, match="rare and wants_rare"):
         lane_pool.Loop(init=lambda x: x, cond=lambda x, s: False, body=lambda x, s: s, finish=lambda x, s: s,
                        rare=lambda x, s: s)
+
+
+def _collatz_one_pass_loop(steps: int = 120):
+    """The Collatz loop as a loop of fixed work: ``steps`` map steps in one ``body`` call (a scan; steps past 1
+    leave the state as it is), so every run ends after one call."""
+    inner = _collatz_loop()
+
+    def body(x, s):
+        def step(s, _):
+            return jax.tree.map(lambda a, b: jnp.where(s[0] > 1, a, b), inner.body(x, s), s), None
+
+        return jax.lax.scan(step, s, None, length=steps)[0]
+
+    return lane_pool.Loop(init=inner.init, cond=inner.cond, body=body, finish=inner.finish, one_pass=True)
+
+
+@pytest.mark.cross_program
+@pytest.mark.parametrize(("pool", "harvest", "count"), [(8, None, 57), (8, 1, 40), (57, None, 57), (100, 2, 5)])
+def test_a_one_pass_loop_runs_without_a_while_loop_and_pools_in_whole_chunks(pool, harvest, count):
+    loop = _collatz_one_pass_loop()
+    n = jnp.asarray(np.random.default_rng(2).permutation(np.arange(1, 58)), jnp.int32)  # all end within 120 steps
+    xs = {"n": n, "w": jnp.linspace(0.5, 1.5, 57, dtype=jnp.float32), "id": jnp.arange(57)}
+    x0 = jax.tree.map(lambda a: a[0], xs)
+    assert "while[" not in str(jax.make_jaxpr(lambda x: lane_pool.run(loop, x))(x0))
+    ref = _reference(_collatz_loop(), xs, count)
+    pooled = jax.jit(lambda xs: lane_pool.run_pooled(loop, xs, pool_size=pool, harvest=harvest, count=count))(xs)
+    for i, r in enumerate(ref):
+        assert int(pooled["steps"][i]) == int(r["steps"]) and int(pooled["id"][i]) == i
+        assert float(pooled["total"][i]) == pytest.approx(float(r["total"]), rel=1e-6)
+    assert not np.any(np.asarray(pooled["id"][count:]))
+    # Each step of the pool finishes and refills all its lanes (``harvest`` is overridden): ceil(count / pool)
+    # steps, each one vmapped body call (a debug callback under vmap runs once for the batch).
+    calls = []
+    counted = dataclasses.replace(loop, body=lambda x, s: (jax.debug.callback(lambda: calls.append(1)), loop.body(x, s))[1])
+    jax.block_until_ready(jax.jit(lambda xs: lane_pool.run_pooled(counted, xs, pool_size=pool, harvest=harvest,
+                                                                   count=count))(xs))
+    jax.effects_barrier()
+    assert len(calls) == -(-count // min(pool, 57))
+
+
+def test_a_one_pass_loop_has_no_rare_step():
+    with pytest.raises(ValueError, match="one-pass"):
+        lane_pool.Loop(init=lambda x: x, cond=lambda x, s: False, body=lambda x, s: s, finish=lambda x, s: s,
+                       rare=lambda x, s: s, wants_rare=lambda x, s: False, one_pass=True)
