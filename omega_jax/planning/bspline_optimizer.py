@@ -102,8 +102,8 @@ class FixedWork:
     for a collision term that couples points further apart."""
 
     rounds: int = 6
-    steps: int = 3
-    refine_steps: int = 2
+    steps: int = 6
+    refine_steps: int = 3
     damping: float = 1e-6
     backtracks: int = 12
     hessian_band: int | None = 3

@@ -98,10 +98,10 @@ def test_fixed_back_end_matches_the_default_on_easy_problems(problems, fixed_sin
         assert float(f.cost) <= 1.01 * float(d.cost) and float(f.cost) >= 0.85 * float(d.cost)
         short = np.max(np.abs(c.control_points - d.control_points))
         assert np.max(np.abs(f.control_points - d.control_points)) <= short + 0.05
-        # Against the converged default: the same minimum, cost within 1 %, control points within 3 cm (an easy
-        # plan's verdict comes after its first round: ``FixedWork.steps`` Newton steps, 3 by default).
-        assert float(f.cost) == pytest.approx(float(c.cost), rel=0.01)
-        np.testing.assert_allclose(f.control_points, c.control_points, atol=0.03)
+        # Against the converged default: the same minimum, cost within 0.5 %, control points within 1 cm (an easy
+        # plan's verdict comes after its first round: ``FixedWork.steps`` Newton steps, 6 by default).
+        assert float(f.cost) == pytest.approx(float(c.cost), rel=0.005)
+        np.testing.assert_allclose(f.control_points, c.control_points, atol=0.01)
 
 
 @pytest.mark.cross_program
