@@ -1,7 +1,7 @@
 """The package's dependency rule, read from its import statements (ast): data flows one way.
 
-points -> voxels -> network -> local map -> planner -> controller -> physics -> metrics. ``geometry`` and
-``runtime`` are the base every part may use; the completion networks (``ssc``), the planner (``planning``), the
+points -> voxels -> network -> local map -> planner -> controller -> physics -> metrics. ``geometry``,
+``runtime`` and ``stats`` (bootstrap intervals) are the base every part may use; the completion networks (``ssc``), the planner (``planning``), the
 simulator (``sim``) and the local map (``mapping``) need none of each other; only the closed loop (``loop``) and
 the evaluation (``evaluation``) join them; developer tools (``devtools``) and the command lines (train.py,
 rollout.py) are imported by nothing in the package. No import cycle between modules either.
@@ -15,10 +15,11 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "omega_jax"
 
-BASE = {"geometry", "runtime"}
+BASE = {"geometry", "runtime", "stats"}
 ALLOWED = {  # subpackage -> the subpackages it may import
     "geometry": set(),
     "runtime": set(),
+    "stats": set(),
     "ssc": BASE,
     "planning": BASE,
     "sim": BASE,

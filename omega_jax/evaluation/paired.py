@@ -28,13 +28,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from omega_jax.stats.bootstrap import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, bootstrap_interval, bootstrap_mean_interval
+
 __all__ = ["BOOTSTRAP_RESAMPLES", "BOOTSTRAP_SEED", "DEFINITIONS", "PAIRED_COLUMNS", "bootstrap_interval",
            "bootstrap_mean_interval", "match_trials", "paired_speedup", "mcnemar_exact", "newcombe_paired_interval", "paired_markdown_table", "paired_row",
            "paired_rows", "succeeded", "wilson_interval"]
 
 DEFINITIONS = ("success", "collision_free")
-BOOTSTRAP_RESAMPLES = 4000
-BOOTSTRAP_SEED = 0
 _Z95 = 1.959964  # standard normal 97.5 % quantile
 _CONTINUOUS = (("moving_time", "s"), ("energy", "J"))
 
@@ -104,28 +104,6 @@ def newcombe_paired_interval(both: int, only_a: int, only_b: int, neither: int,
     lower = d - math.sqrt(max(0.0, (pa - la) ** 2 - 2 * phi * (pa - la) * (ub - pb) + (ub - pb) ** 2))
     upper = d + math.sqrt(max(0.0, (ua - pa) ** 2 - 2 * phi * (ua - pa) * (pb - lb) + (pb - lb) ** 2))
     return max(-1.0, lower), min(1.0, upper)
-
-
-def bootstrap_interval(values, statistic, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED,
-                       level: float = 0.95) -> tuple[float, float]:
-    """Percentile bootstrap interval of ``statistic`` (a function of an (n, ...) array along axis 0 that takes
-    ``axis=1`` over a stack of resamples, e.g. ``np.mean``) of ``values`` (n, ...): rows (one per layout or
-    problem, so paired columns stay together) resampled with replacement ``resamples`` times from a generator
-    seeded ``seed``, so equal inputs give equal intervals; (nan, nan) for fewer than 2 rows."""
-    x = np.asarray(values, float)
-    if x.shape[0] < 2:
-        return math.nan, math.nan
-    idx = np.random.default_rng(seed).integers(0, x.shape[0], (resamples, x.shape[0]))
-    stats = statistic(x[idx], axis=1)
-    lo, hi = np.quantile(stats, [(1 - level) / 2, (1 + level) / 2])
-    return float(lo), float(hi)
-
-
-def bootstrap_mean_interval(values: Sequence[float], resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED,
-                            level: float = 0.95) -> tuple[float, float]:
-    """Percentile bootstrap interval of the mean of ``values`` (paired differences, one per layout)
-    (:func:`bootstrap_interval`)."""
-    return bootstrap_interval(np.asarray(values, float).ravel(), np.mean, resamples, seed, level)
 
 
 def _speedup(times: np.ndarray, axis: int = 0) -> np.ndarray:

@@ -76,19 +76,6 @@ def test_newcombe_interval_covers_the_true_difference(n, probs):
     assert np.mean(covered) >= 0.93
 
 
-# ---------------------------------------------------------------- bootstrap
-
-
-def test_bootstrap_interval_is_deterministic_and_brackets_the_mean():
-    x = np.random.default_rng(3).normal(1.5, 2.0, 50)
-    lo, hi = paired.bootstrap_mean_interval(x)
-    assert (lo, hi) == paired.bootstrap_mean_interval(x.copy())
-    assert lo < x.mean() < hi
-    half = 1.96 * x.std(ddof=1) / math.sqrt(x.size)  # the normal interval, for scale
-    assert hi - lo == pytest.approx(2 * half, rel=0.2)
-    assert all(math.isnan(v) for v in paired.bootstrap_mean_interval([1.0]))
-
-
 # ---------------------------------------------------------------- paired rows from trial records
 
 
@@ -226,16 +213,6 @@ def test_paired_speedup_of_known_times():
         paired.paired_speedup(a[:3], b)
     with pytest.raises(ValueError, match="finite"):
         paired.paired_speedup(np.full(3, np.nan), np.ones(3))
-
-
-def test_bootstrap_interval_of_a_median_resamples_rows():
-    x = np.random.default_rng(1).normal(0.0, 1.0, (60, 2))
-    lo, hi = paired.bootstrap_interval(x[:, 0] - x[:, 1], np.median)
-    assert lo < np.median(x[:, 0] - x[:, 1]) < hi
-    # Rows stay together: a statistic of paired columns that is the same for every resample has a point interval.
-    same = np.stack([x[:, 0], x[:, 0] + 1.0], -1)
-    lo, hi = paired.bootstrap_interval(same, lambda s, axis: np.mean(s[..., 1] - s[..., 0], axis=axis))
-    assert lo == pytest.approx(1.0) and hi == pytest.approx(1.0)
 
 
 def test_write_results_adds_the_planning_time_table(tmp_path):
