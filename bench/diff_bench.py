@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from omega_jax.devtools.planner_scenarios import random_problems
+from omega_jax.experiments.problems import random_problems
 from omega_jax.planning import differentiable as D
 from omega_jax.planning.planner import PlannerConfig, plan
 

@@ -21,7 +21,7 @@ import numpy as np
 import tyro
 
 from omega_jax.devtools import kernel_profile
-from omega_jax.devtools.planner_scenarios import random_problems
+from omega_jax.experiments.problems import random_problems
 from omega_jax.planning.bspline_optimizer import OptimizerConfig
 from omega_jax.planning.inflated_map import make_map
 from omega_jax.planning.planner import PlannerConfig, plan, plan_batch
@@ -121,7 +121,7 @@ def main(args: Args):
     cfg = PlannerConfig(topo_segments=args.topo_segments, retry_other_init=args.retry,
                         solver=OptimizerConfig(linesearch_steps=args.linesearch_steps))
     problems = random_problems(args.seed, max(args.num_problems, max(args.batch_sizes)))
-    sweep_set = dataclasses.replace(problems, **{f.name: getattr(problems, f.name)[: args.num_problems] for f in dataclasses.fields(problems)})
+    sweep_set = problems.subset(slice(0, args.num_problems))
     out = {"device": str(jax.devices()[0]), "jax": jax.__version__, "machine": platform.processor() or platform.machine(), "config": repr(cfg)}
 
     ours = _planner(plan, cfg)

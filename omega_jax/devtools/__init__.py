@@ -1,5 +1,5 @@
-"""Developer tools, never imported by the runtime: kernel profiles and seeded benchmark problems."""
+"""Developer tools, never imported by the runtime: kernel profiles."""
 
 __all__ = [
-    "kernel_profile", "planner_scenarios",
+    "kernel_profile",
 ]

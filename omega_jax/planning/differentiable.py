@@ -53,6 +53,7 @@ __all__ = [
     "FixedPlan",
     "PlanParams",
     "SolveOptions",
+    "curve_energy",
     "energy",
     "objective",
     "plan_differentiable",
@@ -448,18 +449,25 @@ def plan_differentiable(occupancy, origin, resolution, start_pos, start_vel, sta
 # ----------------------------------------------------------------------------------------------
 
 
-def energy(plan: DiffPlan, samples: int = 256, w_time: float = 10.0, softness: float = 0.02) -> jax.Array:
-    """A smooth energy () of the curve in the search's units (``kinodynamic_astar``'s edge cost, integrated along
-    the curve): int |a|^2 dt + w_time T + w_air int sigma((h - ground_judge) / softness) dt, h the height above
-    the floor (m), ground_judge 0.1 m, w_air theta's flying-energy weight; by the trapezoid rule over ``samples``
-    uniform times. T is held fixed (``DiffPlan.duration``)."""
-    duration = plan.duration
+def curve_energy(control_points: jax.Array, mask: jax.Array, dt: jax.Array, z_ground: jax.Array, w_air: jax.Array,
+                 samples: int = 256, w_time: float = 10.0, softness: float = 0.02) -> jax.Array:
+    """A smooth energy () of a uniform cubic B-spline (control points (N, 3) m, mask (N,), knot interval dt s) in the
+    search's units (``kinodynamic_astar``'s edge cost, integrated along the curve): int |a|^2 dt + w_time T +
+    w_air int sigma((h - ground_judge) / softness) dt, h = z - z_ground the height above the floor (m), ground_judge
+    0.1 m, T = (n - 3) dt; by the trapezoid rule over ``samples`` uniform times."""
+    duration = (num_valid(mask) - 3) * dt
     t = jnp.linspace(0.0, 1.0, samples) * duration
-    pos, _, acc = evaluate_bspline(plan.control_points, plan.mask, plan.dt, t)
-    height = pos[:, 2] - plan.fixed.problem.z_ground
-    air = jax.nn.sigmoid((height - 0.1) / softness)
+    pos, _, acc = evaluate_bspline(control_points, mask, dt, t)
+    air = jax.nn.sigmoid((pos[:, 2] - z_ground - 0.1) / softness)
     w = jnp.full(samples, 1.0).at[0].set(0.5).at[-1].set(0.5) * duration / (samples - 1)
-    return jnp.sum(w * (jnp.sum(acc**2, -1) + plan.params.w_air * air)) + w_time * duration
+    return jnp.sum(w * (jnp.sum(acc**2, -1) + w_air * air)) + w_time * duration
+
+
+def energy(plan: DiffPlan, samples: int = 256, w_time: float = 10.0, softness: float = 0.02) -> jax.Array:
+    """``curve_energy`` () of a plan's curve with theta's flying-energy weight w_air; T is held fixed
+    (``DiffPlan.duration``)."""
+    return curve_energy(plan.control_points, plan.mask, plan.dt, plan.fixed.problem.z_ground, plan.params.w_air,
+                        samples, w_time, softness)
 
 
 def soft_clearance(plan: DiffPlan, field: jax.Array, samples: int = 256, temperature: float = 0.05) -> jax.Array:

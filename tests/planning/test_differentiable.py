@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
-from omega_jax.devtools.planner_scenarios import random_problems
+from omega_jax.experiments.problems import random_problems
 from omega_jax.geometry.bspline import boundary_control_points
 from omega_jax.planning import differentiable as D
 from omega_jax.planning.inflated_map import make_map

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from agreement import assert_plans_agree, differing
-from omega_jax.devtools.planner_scenarios import random_problems
+from omega_jax.experiments.problems import random_problems
 from omega_jax.geometry.bspline import evaluate_bspline
 from omega_jax.planning.inflated_map import make_map
 from omega_jax.planning.planner import (
