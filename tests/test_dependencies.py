@@ -3,7 +3,9 @@
 points -> voxels -> network -> local map -> planner -> controller -> physics -> metrics. ``geometry``,
 ``runtime`` and ``stats`` (bootstrap intervals) are the base every part may use; the completion networks (``ssc``), the planner (``planning``), the
 simulator (``sim``) and the local map (``mapping``) need none of each other; only the closed loop (``loop``) and
-the evaluation (``evaluation``) join them; developer tools (``devtools``) and the command lines (train.py,
+the evaluation (``evaluation``) join them. The batch planning experiments (``experiments``) use the planner and,
+to read SemanticKITTI voxel files and write files atomically, ``ssc.kitti``: no simulator or loop (recorded
+closed-loop problems reach them as a ``.npz`` file, ``experiments.problems.save_problems``). Developer tools (``devtools``) and the command lines (train.py,
 rollout.py) are imported by nothing in the package. No import cycle between modules either.
 """
 
@@ -26,7 +28,8 @@ ALLOWED = {  # subpackage -> the subpackages it may import
     "mapping": BASE,
     "loop": BASE | {"ssc", "planning", "sim", "mapping"},
     "evaluation": BASE | {"ssc", "planning", "sim", "mapping", "loop"},
-    "devtools": BASE | {"ssc", "planning", "sim", "mapping", "loop", "evaluation"},
+    "experiments": BASE | {"planning", "ssc"},
+    "devtools": BASE | {"ssc", "planning", "sim", "mapping", "loop", "evaluation", "experiments"},
 }
 SCRIPTS = ("train", "rollout")
 

@@ -1,0 +1,216 @@
+"""A sweep: every planner (``PLANNERS``: AGR-Planner, the ESDF baseline) x every point of a grid over named
+``PlannerConfig`` fields, on one problem set, batched through lane pools.
+
+A field is named by its dotted path in ``PlannerConfig`` (``clearance``, ``solver.lambda_smooth``,
+``astar.w_time``); ``optimizer.`` and ``search.`` stand for ``solver.`` and ``astar.`` (the config's properties of
+those names). The robot limits v_max, a_max, ground_judge and kappa_max are set at the top level (the config copies
+them into the solver and the search), so ``solver.v_max`` is refused. A sweep argument is ``PATH=V1,V2,...``; the
+grid is the product of every argument's values, in their order.
+
+``run_planner`` plans a problem set in chunks of ``batch`` problems (the last chunk padded with the first problems,
+whose plans are dropped): ``planner.plan_batch`` or ``planner_esdf.plan_esdf_batch`` with a pool of ``pool_size``
+lanes, one compiled program per planner and configuration (its compile time reported apart); ``batch`` 0 plans
+one problem per call (``plan`` / ``plan_esdf``). Its seconds are the plans' wall time after compilation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+import time
+import typing
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from omega_jax.experiments.metrics import PlanMetrics, distance_field, plan_metrics, summarize
+from omega_jax.experiments.problems import Problems
+from omega_jax.planning.planner import PlannerConfig, plan, plan_batch
+from omega_jax.planning.planner_esdf import plan_esdf, plan_esdf_batch
+
+__all__ = ["PLANNERS", "config_value", "distance_fields", "grid", "parse_sweep", "run_planner", "run_sweep", "with_value"]
+
+PLANNERS = {"agr": (plan, plan_batch), "esdf": (plan_esdf, plan_esdf_batch)}
+_ALIASES = {"optimizer": "solver", "search": "astar"}
+_LIMITS = ("v_max", "a_max", "ground_judge", "kappa_max")
+
+
+def _resolve(config, path: str) -> tuple[list[str], type]:
+    """The field names along ``path`` (aliases replaced) and the last field's type; a ValueError naming path."""
+    parts = path.split(".")
+    parts = [_ALIASES.get(parts[0], parts[0])] + parts[1:]
+    if len(parts) > 1 and parts[-1] in _LIMITS:
+        raise ValueError(f"{path}: set the robot limit {parts[-1]} at the top level (PlannerConfig.{parts[-1]}), "
+                         f"the config copies it into the solver and the search")
+    node = config
+    for i, name in enumerate(parts):
+        fields = {f.name: f for f in dataclasses.fields(node)} if dataclasses.is_dataclass(node) else {}
+        if name not in fields:
+            where = ".".join(parts[:i]) or "PlannerConfig"
+            raise ValueError(f"{path}: {where} has no field {name!r} (fields: {', '.join(sorted(fields))})")
+        node = getattr(node, name)
+    if dataclasses.is_dataclass(node):
+        raise ValueError(f"{path}: names a group of fields, not one (e.g. {path}.{dataclasses.fields(node)[0].name})")
+    return parts, type(node)
+
+
+def config_value(config: PlannerConfig, path: str):
+    """The value of the field at ``path`` (module doc) of ``config``."""
+    parts, _ = _resolve(config, path)
+    return functools.reduce(getattr, parts, config)
+
+
+def _convert(path: str, kind: type, text):
+    if not isinstance(text, str):
+        return kind(text)
+    try:
+        if kind is bool:
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError
+            return text.lower() in ("true", "1")
+        return kind(text)
+    except ValueError:
+        raise ValueError(f"{path}={text!r}: not a {kind.__name__}") from None
+
+
+def with_value(config: PlannerConfig, path: str, value) -> PlannerConfig:
+    """``config`` with the field at ``path`` set to ``value`` (a string is parsed as the field's type: float, int,
+    bool as true/false); a ValueError naming the path for an unknown field or a bad value."""
+    parts, kind = _resolve(config, path)
+    value = _convert(path, kind, value)
+
+    def replace(node, names):
+        if len(names) == 1:
+            return dataclasses.replace(node, **{names[0]: value})
+        return dataclasses.replace(node, **{names[0]: replace(getattr(node, names[0]), names[1:])})
+
+    return replace(config, parts)
+
+
+def parse_sweep(spec: str, config: PlannerConfig = PlannerConfig()) -> tuple[str, tuple]:
+    """``PATH=V1,V2,...`` -> (PATH, (V1, V2, ...)) with the values parsed as the field's type; a ValueError
+    naming the argument when it is malformed, the field unknown or a value bad."""
+    path, eq, values = spec.partition("=")
+    if not eq or not path.strip() or not values.strip():
+        raise ValueError(f"--sweep {spec!r}: expected PATH=V1,V2,... (e.g. optimizer.lambda_smooth=0.5,1,2)")
+    path = path.strip()
+    _, kind = _resolve(config, path)
+    parsed = tuple(_convert(path, kind, v.strip()) for v in values.split(","))
+    if len(set(parsed)) != len(parsed):
+        raise ValueError(f"--sweep {spec!r}: repeated values")
+    return path, parsed
+
+
+def grid(specs: typing.Sequence[str], config: PlannerConfig = PlannerConfig()) -> list[dict]:
+    """Every point {path: value} of the product of the sweep arguments ``specs`` (one empty point when none); a
+    ValueError when a path is swept twice."""
+    parsed = [parse_sweep(s, config) for s in specs]
+    paths = [p for p, _ in parsed]
+    if len(set(paths)) != len(paths):
+        raise ValueError(f"--sweep: a field is swept twice ({', '.join(paths)})")
+    return [dict(zip(paths, values)) for values in itertools.product(*(v for _, v in parsed))]
+
+
+def _inputs(problems: Problems):
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    return (jnp.asarray(problems.occupancy), f32(problems.origin), f32(problems.resolution), f32(problems.start),
+            f32(problems.start_vel), f32(problems.start_acc), f32(problems.goal),
+            None if problems.movers is None else f32(problems.movers), f32(problems.goal_vel))
+
+
+@functools.lru_cache(maxsize=16)
+def _program(planner: str, config: PlannerConfig, batched: bool, pool_size: int, w_air: float):
+    """jit of the planner and the plans' metrics, (field, occupancy, origin, resolution, start, start_vel, start_acc,
+    goal, movers, goal_vel) -> PlanMetrics, one problem or a batch."""
+    single, batch = PLANNERS[planner]
+
+    def run(field, occ, origin, res, start, vel, acc, goal, movers, goal_vel):
+        if batched:
+            result = batch(occ, origin, res, start, vel, acc, goal, config, movers, goal_vel, pool_size=pool_size)
+            return jax.vmap(lambda r, f, org, s: plan_metrics(r, f, org, s, w_air))(result, field, origin, res)
+        result = single(occ, origin, res, start, vel, acc, goal, config, movers, goal_vel)
+        return plan_metrics(result, field, origin, res, w_air)
+
+    return jax.jit(run)
+
+
+_COMPILED: dict = {}
+
+
+def _compiled(program, args):
+    """``program`` compiled for the shapes and dtypes of ``args`` (kept for the process: a sweep's later calls with
+    the same planner, configuration and batch reuse it)."""
+    leaves, tree = jax.tree.flatten(args)
+    key = (program, tree, tuple((a.shape, a.dtype) for a in leaves))
+    if key not in _COMPILED:
+        _COMPILED[key] = program.lower(*args).compile()
+    return _COMPILED[key]
+
+
+def distance_fields(problems: Problems, batch: int = 64) -> np.ndarray:
+    """(B, X, Y, Z) float16 m: ``metrics.distance_field`` of every problem (computed in chunks of ``batch``;
+    float16 keeps 10,000 fields of 64 x 64 x 16 voxels in 1.3 GB, to 1e-3 relative)."""
+    fn = jax.jit(jax.vmap(distance_field))
+    out = []
+    for lo in range(0, len(problems), batch):
+        part = _inputs(problems.subset(slice(lo, lo + batch)))
+        out.append(np.asarray(fn(*part[:3]), np.float16))
+    return np.concatenate(out)
+
+
+def run_planner(planner: str, problems: Problems, config: PlannerConfig, fields: np.ndarray | None = None,
+                batch: int = 256, pool_size: int = 64, w_air: float = 10.0,
+                progress: tqdm | None = None) -> tuple[PlanMetrics, float, float]:
+    """``planner`` (a key of ``PLANNERS``) with ``config`` on every problem: (PlanMetrics (B,) as numpy, seconds of
+    planning after compilation, seconds of compilation); ``fields`` the problems' ``distance_fields`` (None:
+    computed here); ``progress`` advanced by the plans done."""
+    if planner not in PLANNERS:
+        raise ValueError(f"--planners {planner!r}: choose from {tuple(PLANNERS)}")
+    n = len(problems)
+    fields = distance_fields(problems) if fields is None else fields
+    chunk = batch or 1
+    program = _program(planner, config, batch > 0, min(pool_size, chunk), w_air)
+    out, seconds, compile_s = [], 0.0, 0.0
+    for lo in range(0, n, chunk):
+        idx = np.arange(lo, lo + chunk) % n
+        args = (jnp.asarray(fields[idx], jnp.float32), *_inputs(problems.subset(idx)))
+        if batch == 0:
+            args = jax.tree.map(lambda a: a[0], args)
+        if lo == 0:
+            t = time.perf_counter()
+            compiled = _compiled(program, args)
+            compile_s = time.perf_counter() - t
+        t = time.perf_counter()
+        metrics = jax.block_until_ready(compiled(*args))
+        seconds += time.perf_counter() - t
+        metrics = jax.tree.map(lambda a: np.atleast_1d(np.asarray(a))[: n - lo], metrics)
+        out.append(metrics)
+        if progress is not None:
+            progress.update(min(chunk, n - lo))
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *out), seconds, compile_s
+
+
+def run_sweep(problems: Problems, points: list[dict], planners: typing.Sequence[str], base: PlannerConfig = PlannerConfig(),
+              batch: int = 256, pool_size: int = 64, w_air: float = 10.0,
+              esdf_count: int | None = None) -> list[dict]:
+    """One row per (planner, grid point): the point's values (its paths as keys), planner, the summary of its plans
+    (``metrics.summarize``), planning_s, ms_per_plan, compile_s. ``esdf_count``: the ESDF planner plans only the
+    first this many problems (None: all)."""
+    sizes = {p: min(len(problems), esdf_count) if p == "esdf" and esdf_count else len(problems) for p in planners}
+    fields = distance_fields(problems)
+    rows = []
+    with tqdm(total=sum(sizes.values()) * len(points), desc="sweep", unit="plan") as bar:
+        for planner in planners:
+            subset, part = problems.subset(slice(0, sizes[planner])), fields[: sizes[planner]]
+            for point in points:
+                config = base
+                for path, value in point.items():
+                    config = with_value(config, path, value)
+                bar.set_postfix_str(f"{planner} {point}")
+                metrics, seconds, compile_s = run_planner(planner, subset, config, part, batch, pool_size, w_air, bar)
+                rows.append({**point, "planner": planner, **summarize(metrics), "planning_s": seconds,
+                             "ms_per_plan": 1e3 * seconds / len(subset), "compile_s": compile_s})
+    return rows
