@@ -159,7 +159,7 @@ def tune_weights(problems: Problems, base: PlannerConfig = PlannerConfig(), cfg:
     reference = references(fixed, cfg.objective)
     history = []
     for step in tqdm(range(cfg.steps + 1), desc="tune", disable=not progress):
-        if step and cfg.refresh and step % cfg.refresh == 0:
+        if step and cfg.refresh and step % cfg.refresh == 0 and step < cfg.steps:
             fixed = fixed_plans(problems, tuned_config(base, cfg.params, u))
         (value, (_, converged)), grad = loss(u, fixed, fields, reference, jnp.asarray(use))
         history.append({"step": step, "loss": float(value), "converged": int(np.sum(np.asarray(converged) & use)),
