@@ -1,5 +1,6 @@
-"""Sweeps (experiments.sweep): field paths, values and grids parsed with errors naming the argument; a batched,
-padded, pooled sweep's measures equal each problem planned alone by ``planner.plan`` and measured one by one."""
+"""Sweeps (experiments.sweep): field paths, values and grids parsed with errors naming the argument; a sweep of
+single plans equals ``planner.plan`` and the measures computed one by one; a batched, padded, pooled sweep equals
+``vmap(plan)`` of its chunks, measured one by one."""
 
 import jax
 import jax.numpy as jnp
@@ -50,20 +51,51 @@ def test_a_field_swept_twice_and_an_unknown_planner_are_refused():
         sweep.run_planner("rrt", random_problems(0, 1), PlannerConfig())
 
 
-def test_batched_sweep_equals_plans_one_by_one():
-    problems = random_problems(7, 4)  # 4 problems in chunks of 3: the last chunk is padded
-    cfg = PlannerConfig()
-    got, seconds, compile_s = sweep.run_planner("agr", problems, cfg, batch=BATCH, pool_size=POOL)
+def _check(got, i, want):
+    for name in ("success", "status", "iterations"):
+        assert int(getattr(got, name)[i]) == int(getattr(want, name)), f"problem {i}: {name}"
+    for name in ("energy", "duration", "smoothness", "clearance", "air_time"):
+        # The sweep keeps the distance fields in float16 (1e-3 m at 1 m); the jerk's third differences of the
+        # control points cancel about three digits of rounding.
+        tol = 1e-3 if name in ("clearance", "smoothness") else 1e-5
+        np.testing.assert_allclose(getattr(got, name)[i], np.asarray(getattr(want, name)), rtol=tol, atol=tol,
+                                   err_msg=f"problem {i}: {name}")
+
+
+def _args(problems, i):
+    return (problems.occupancy[i], np.float32(problems.origin[i]), np.float32(problems.resolution[i]),
+            np.float32(problems.start[i]), np.float32(problems.goal[i]))
+
+
+def _reference(result, problems, i):
+    occ, origin, res = _args(problems, i)[:3]
+    return jax.jit(plan_metrics)(result, distance_field(occ, origin, res), origin, res)
+
+
+CFG = PlannerConfig()
+_plan = lambda o, org, r, s, g: plan(o, org, r, s, jnp.zeros(3), jnp.zeros(3), g, CFG)
+
+
+def test_a_sweep_of_single_plans_equals_plan_one_by_one():
+    problems = random_problems(7, 4)
+    got, seconds, compile_s = sweep.run_planner("agr", problems, CFG, batch=0)
     assert seconds > 0 and compile_s > 0
-    single = jax.jit(lambda o, org, r, s, g: plan(o, org, r, s, jnp.zeros(3), jnp.zeros(3), g, cfg))
-    measure = jax.jit(plan_metrics)
+    single = jax.jit(_plan)
     for i in range(len(problems)):
-        args = (problems.occupancy[i], np.float32(problems.origin[i]), np.float32(problems.resolution[i]))
-        result = single(*args, np.float32(problems.start[i]), np.float32(problems.goal[i]))
-        want = measure(result, distance_field(*args), *args[1:])
-        for name in ("success", "status", "energy", "duration", "smoothness", "clearance", "air_time", "iterations"):
-            # the sweep keeps the distance fields in float16 (1e-3 m at 1 m)
-            tol = 1e-3 if name == "clearance" else 1e-5
-            np.testing.assert_allclose(getattr(got, name)[i], np.asarray(getattr(want, name)), rtol=tol, atol=tol,
-                                       err_msg=f"problem {i}: {name}")
+        _check(got, i, _reference(single(*_args(problems, i)), problems, i))
     assert np.asarray(got.success).any()
+
+
+def test_a_batched_padded_pooled_sweep_equals_its_chunks_planned_by_vmap():
+    """Chunks of 3 over 4 problems (the last padded with the first two), pools of 2 lanes, against ``vmap(plan)``
+    of each padded chunk measured plan by plan (``plan_batch`` equals the vmap at equal width). Not against single
+    plans: the batched program rounds differently, and on problem 3 the optimiser grows that into another restart
+    and a curve with 6 % more jerk."""
+    problems = random_problems(7, 4)
+    got, _, _ = sweep.run_planner("agr", problems, CFG, batch=BATCH, pool_size=POOL)
+    batched = jax.jit(jax.vmap(_plan))
+    for lo in range(0, len(problems), BATCH):
+        idx = np.arange(lo, lo + BATCH) % len(problems)
+        results = batched(*(np.stack(a) for a in zip(*(_args(problems, i) for i in idx))))
+        for k, i in enumerate(idx[: len(problems) - lo]):
+            _check(got, i, _reference(jax.tree.map(lambda a, k=k: a[k], results), problems, i))
