@@ -1,9 +1,12 @@
 """The package's dependency rule, read from its import statements (ast): data flows one way.
 
-points -> voxels -> network -> local map -> planner -> controller -> physics -> metrics. ``geometry`` and
-``runtime`` are the base every part may use; the completion networks (``ssc``), the planner (``planning``), the
-simulator (``sim``) and the local map (``mapping``) need none of each other; only the closed loop (``loop``) and
-the evaluation (``evaluation``) join them; developer tools (``devtools``) and the command lines (train.py,
+points -> voxels -> network -> local map -> planner -> controller -> physics -> metrics. ``geometry``, ``runtime``
+and ``stats`` (bootstrap intervals) are the base every part may use; the completion networks (``ssc``), the
+planner (``planning``), the simulator (``sim``) and the local map (``mapping``) need none of each other; only the
+closed loop (``loop``) and the evaluation (``evaluation``) join them. The batch planning experiments
+(``experiments``) use the planner and, to read SemanticKITTI voxel files and write files atomically, ``ssc.kitti``:
+no simulator or loop (recorded closed-loop problems reach them as a ``.npz`` file,
+``experiments.problems.save_problems``). Developer tools (``devtools``) and the command lines (train.py,
 rollout.py) are imported by nothing in the package. No import cycle between modules either.
 """
 
@@ -15,17 +18,19 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "omega_jax"
 
-BASE = {"geometry", "runtime"}
+BASE = {"geometry", "runtime", "stats"}
 ALLOWED = {  # subpackage -> the subpackages it may import
     "geometry": set(),
     "runtime": set(),
+    "stats": set(),
     "ssc": BASE,
     "planning": BASE,
     "sim": BASE,
     "mapping": BASE,
     "loop": BASE | {"ssc", "planning", "sim", "mapping"},
     "evaluation": BASE | {"ssc", "planning", "sim", "mapping", "loop"},
-    "devtools": BASE | {"ssc", "planning", "sim", "mapping", "loop", "evaluation"},
+    "experiments": BASE | {"planning", "ssc"},
+    "devtools": BASE | {"ssc", "planning", "sim", "mapping", "loop", "evaluation", "experiments"},
 }
 SCRIPTS = ("train", "rollout")
 

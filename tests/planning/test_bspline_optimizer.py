@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from agreement import assert_plans_agree
-from omega_jax.devtools.planner_scenarios import random_problems
+from omega_jax.experiments.problems import random_problems
 from omega_jax.planning.bspline_optimizer import (
     FixedWork,
     OptimizerConfig,
