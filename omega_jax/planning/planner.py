@@ -8,7 +8,8 @@ Pipeline of ``plan`` (one pure, jit- and vmap-able function):
      points on colliding edges of the control polygon (``anchor_pairs``);
   3. back end: topological alternatives (flip v on up to ``topo_segments`` segments, 2^S candidates;
      off by default, see ``PlannerConfig``) optimised in parallel by ``vmap``
-     (``bspline_optimizer.optimize``: L-BFGS with rebound, restarts and time re-allocation); the
+     (``bspline_optimizer.optimize``: L-BFGS with rebound, restarts and time re-allocation, or the same rounds
+     with fixed work per plan, ``OptimizerConfig.back_end = "fixed"``); the
      cheapest successful candidate (cost + ``w_air_rank`` x air time) is kept; if none succeeds, the
      back end runs once more from the other initial curve (``retry_other_init``: the search's path, or
      the minimum-jerk curve when ``init_from_guide`` started from the path);
