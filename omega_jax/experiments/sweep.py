@@ -10,7 +10,10 @@ grid is the product of every argument's values, in their order.
 ``run_planner`` plans a problem set in chunks of ``batch`` problems (the last chunk padded with the first problems,
 whose plans are dropped): ``planner.plan_batch`` or ``planner_esdf.plan_esdf_batch`` with a pool of ``pool_size``
 lanes, one compiled program per planner and configuration (its compile time reported apart); ``batch`` 0 plans
-one problem per call (``plan`` / ``plan_esdf``). Its seconds are the plans' wall time after compilation.
+one problem per call (``plan`` / ``plan_esdf``). Its seconds are the plans' wall time after compilation. The
+clearance metric's distance fields (``metrics.distance_field``) are computed once per problem set, outside the
+timed plans. A batched and a single-plan sweep can differ on a few problems (a batched program rounds differently,
+and the optimiser may grow that into another restart).
 """
 
 from __future__ import annotations
