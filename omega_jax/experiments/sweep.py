@@ -34,7 +34,8 @@ from omega_jax.experiments.problems import Problems
 from omega_jax.planning.planner import PlannerConfig, plan, plan_batch
 from omega_jax.planning.planner_esdf import plan_esdf, plan_esdf_batch
 
-__all__ = ["PLANNERS", "config_value", "distance_fields", "grid", "parse_sweep", "run_planner", "run_sweep", "with_value"]
+__all__ = ["PLANNERS", "config_value", "distance_fields", "grid", "parse_sweep", "planner_inputs", "run_planner",
+           "run_sweep", "with_value"]
 
 PLANNERS = {"agr": (plan, plan_batch), "esdf": (plan_esdf, plan_esdf_batch)}
 _ALIASES = {"optimizer": "solver", "search": "astar"}
@@ -117,7 +118,9 @@ def grid(specs: typing.Sequence[str], config: PlannerConfig = PlannerConfig()) -
     return [dict(zip(paths, values)) for values in itertools.product(*(v for _, v in parsed))]
 
 
-def _inputs(problems: Problems):
+def planner_inputs(problems: Problems) -> tuple:
+    """``planner.plan``'s batched inputs of ``problems`` as jax arrays (float32): occupancy, origin, resolution,
+    start, start_vel, start_acc, goal, movers (or None), goal_vel."""
     f32 = lambda a: jnp.asarray(a, jnp.float32)
     return (jnp.asarray(problems.occupancy), f32(problems.origin), f32(problems.resolution), f32(problems.start),
             f32(problems.start_vel), f32(problems.start_acc), f32(problems.goal),
@@ -159,7 +162,7 @@ def distance_fields(problems: Problems, batch: int = 64) -> np.ndarray:
     fn = jax.jit(jax.vmap(distance_field))
     out = []
     for lo in range(0, len(problems), batch):
-        part = _inputs(problems.subset(slice(lo, lo + batch)))
+        part = planner_inputs(problems.subset(slice(lo, lo + batch)))
         out.append(np.asarray(fn(*part[:3]), np.float16))
     return np.concatenate(out)
 
@@ -179,7 +182,7 @@ def run_planner(planner: str, problems: Problems, config: PlannerConfig, fields:
     out, seconds, compile_s = [], 0.0, 0.0
     for lo in range(0, n, chunk):
         idx = np.arange(lo, lo + chunk) % n
-        args = (jnp.asarray(fields[idx], jnp.float32), *_inputs(problems.subset(idx)))
+        args = (jnp.asarray(fields[idx], jnp.float32), *planner_inputs(problems.subset(idx)))
         if batch == 0:
             args = jax.tree.map(lambda a: a[0], args)
         if lo == 0:
@@ -189,7 +192,7 @@ def run_planner(planner: str, problems: Problems, config: PlannerConfig, fields:
         t = time.perf_counter()
         metrics = jax.block_until_ready(compiled(*args))
         seconds += time.perf_counter() - t
-        metrics = jax.tree.map(lambda a: np.atleast_1d(np.asarray(a))[: n - lo], metrics)
+        metrics = jax.tree.map(lambda a, keep=n - lo: np.atleast_1d(np.asarray(a))[:keep], metrics)
         out.append(metrics)
         if progress is not None:
             progress.update(min(chunk, n - lo))

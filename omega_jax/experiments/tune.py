@@ -31,7 +31,7 @@ import optax
 from tqdm import tqdm
 
 from omega_jax.experiments.problems import Problems
-from omega_jax.experiments.sweep import _inputs, config_value, distance_fields, run_planner, with_value
+from omega_jax.experiments.sweep import config_value, distance_fields, planner_inputs, run_planner, with_value
 from omega_jax.geometry.bspline import evaluate_bspline
 from omega_jax.planning import differentiable as D
 from omega_jax.planning.inflated_map import make_map
@@ -93,7 +93,7 @@ def fixed_plans(problems: Problems, config: PlannerConfig) -> D.FixedPlan:
         m = make_map(occ, origin, res, config.robot_radius, config.max_inflation_voxels)
         return D.plan_fixed(term, m, start, vel, acc, goal, config, movers, goal_vel)
 
-    return jax.jit(jax.vmap(one))(*_inputs(problems))
+    return jax.jit(jax.vmap(one))(*planner_inputs(problems))
 
 
 def objective(plan: D.DiffPlan, field: jax.Array, reference: jax.Array, base: PlannerConfig,

@@ -9,7 +9,7 @@ import pytest
 
 from omega_jax.experiments import families
 from omega_jax.experiments.families import FamilyConfig, kitti_problems, load_family
-from omega_jax.experiments.problems import save_problems, random_problems
+from omega_jax.experiments.problems import random_problems, save_problems
 from omega_jax.ssc import kitti, synth
 from omega_jax.ssc.data import KITTI_ORIGIN, VOXEL_SIZE
 

@@ -3,9 +3,6 @@ provenance block, and the figures written for each swept parameter."""
 
 import math
 
-import numpy as np
-import pytest
-
 from omega_jax.experiments import results
 from omega_jax.experiments.metrics import CLEARANCE_BINS
 
