@@ -123,3 +123,11 @@ def test_no_import_cycles():
     for name in sorted(top):
         if name not in state:
             visit(name, [name])
+
+
+def test_test_files_have_unique_names():
+    """pytest imports test files by their base name (no packages under tests/), so two test_x.py in different
+    folders make one of them fail to collect."""
+    names = [p.name for p in (ROOT / "tests").rglob("test_*.py")]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    assert not repeated, f"test files with the same name in different folders: {repeated}"
