@@ -3,6 +3,7 @@
     python -m omega_jax.loop.sim_dataset --out DIR [--world static] [--splits 2 0 0] [--frames 5]
         [--sensor hdl64|loop-lidar|loop-camera] [--noise.sigma-constant 0.03 ...]
         [--poses ground|ground+air|closed-loop] [--air-fraction 0.5] [--air-height 0.1 2.5]
+        [--label-offset 0 112 8 --label-shape 32 32 16]
 
 **Worlds and splits.** ``--splits TRAIN VALID TEST`` worlds (layouts) are exported: world i (train worlds first,
 then valid, then test) has layout seed ``seed + i``, so the splits' seeds are disjoint. The sequences follow
@@ -25,6 +26,11 @@ robot's centre at a height uniform in ``--air-height`` (m), level, clear as on t
 poses (position and full orientation) of the robot in a closed-loop run of the world without perception
 (:class:`omega_jax.loop.closed_loop.ClosedLoop` with the export's loop sensor and noise, ``--loop-time-limit``),
 ``--frames`` ticks evenly spread over the run until its outcome, each at its tick's time.
+
+**Labelled box.** ``--label-offset X Y Z --label-shape NX NY NZ`` (voxels of the official grid; default the whole
+grid) label and observe only that box of every frame's grid: voxels outside it are written empty, ``.invalid``
+and ``.occluded``. The loop's network sees only its crop (``--label-offset 0 112 8 --label-shape 32 32 16``, as
+``train.py --data.crop-offset 0 112 8 --data.crop-shape 32 32 16`` reads it), which labels about 1/64 of the voxels.
 
 **The grid as the loop places it.** Points and voxels are in the network's *virtual LiDAR frame*
 (:mod:`omega_jax.loop.perception`): the robot's x, y and yaw, level, ``robot.LIDAR_OFFSET`` above the floor even
@@ -105,6 +111,8 @@ class ExportArgs:
     loop_time_limit: float = 40.0  # closed-loop: s of each run (the loop's time limit)
     loop_batch: int = 4  # closed-loop: worlds per closed-loop run
     window: int = 5  # frames (of the same world, either side) whose scans decide a frame's .invalid
+    label_offset: tuple[int, int, int] = (0, 0, 0)  # first voxel (x, y, z) of the labelled box of the grid
+    label_shape: tuple[int, int, int] = kitti.GRID_SHAPE  # voxels of the labelled box (default: the whole grid)
     frame_dt: float = 0.5  # s between frames of ground / ground+air poses (the movers move)
     azimuths: int = 1024  # hdl64: beams per revolution
     elevations: int = 64  # hdl64: beam rows
@@ -124,6 +132,11 @@ class ExportArgs:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.window < 0:
             raise ValueError(f"--window must be >= 0, got {self.window}")
+        if (len(self.label_offset) != 3 or len(self.label_shape) != 3 or min(self.label_offset) < 0
+                or min(self.label_shape) < 1
+                or any(o + n > g for o, n, g in zip(self.label_offset, self.label_shape, kitti.GRID_SHAPE))):
+            raise ValueError(f"--label-offset {self.label_offset} and --label-shape {self.label_shape} must give a box "
+                             f"of voxels inside the {kitti.GRID_SHAPE} grid")
         for name in ("frame_dt", "loop_time_limit", "max_range"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(self, name)}")
@@ -134,6 +147,11 @@ class ExportArgs:
             raise ValueError(f"--air-height must be 0 < low <= high (m), got {self.air_height}")
         if self.noise.active and self.sensor == "hdl64":
             raise ValueError("--noise applies to the loop's sensors: pass --sensor loop-lidar or loop-camera")
+
+    @property
+    def label_box(self) -> tuple[slice, slice, slice]:
+        """The labelled box as an index of the (256, 256, 32) grid."""
+        return tuple(slice(o, o + n) for o, n in zip(self.label_offset, self.label_shape))
 
     def to_json(self) -> dict:
         """The arguments as JSON (``out`` left out: a moved export is the same export)."""
@@ -301,13 +319,16 @@ class _Exporter:
 
     def voxel_labels(self, scn, origin: np.ndarray, rot: np.ndarray) -> np.ndarray:
         """Complete raw-id labels (256, 256, 32) of the grid at ``origin`` (3,) with yaw-only axes ``rot`` (3, 3)
-        (0 outside the world). Blocks of 8^3, then 2^3 voxels that no obstacle reaches into (the sphere around the
+        (0 outside the world and outside the labelled box). Blocks of 8^3, then 2^3 voxels that no obstacle reaches into (the sphere around the
         block is clear) are empty without a per-voxel test."""
         cfg = self.sim.cfg
         world = self.centres @ rot.T + origin
         half = cfg.world.half_extent
         inside = np.all(np.abs(world[:, :2]) <= half, axis=1) & (world[:, 2] > -VOXEL / 2) & (world[:, 2] < cfg.world.size[2])
-        busy = np.ones(kitti.GRID_SHAPE, bool)
+        box = np.zeros(kitti.GRID_SHAPE, bool)
+        box[self.args.label_box] = True
+        inside &= box.reshape(-1)
+        busy = box
         for block in _BLOCKS:  # coarse to fine: only the blocks inside busy coarser blocks are tested
             shape = tuple(n // block for n in kitti.GRID_SHAPE)
             candidate = busy.reshape(shape[0], block, shape[1], block, shape[2], block).any(axis=(1, 3, 5))
@@ -338,23 +359,31 @@ class _Exporter:
     def observed(self, frames: list[_Frame], k: int):
         """Frame ``k``'s grid as the scans of its window observed it: (free, hit) of its own scan and seen, the
         voxels some scan saw through or hit, all bool (256, 256, 32). The own scan's hit voxels are those of its
-        written points (``voxels/*.bin``), so that rounding never puts an occupied voxel outside the observed."""
+        written points (``voxels/*.bin``), so that rounding never puts an occupied voxel outside the observed.
+        Outside the labelled box nothing is observed (so it is ``.invalid`` and ``.occluded``)."""
         me = frames[k]
         to_grid = me.grid_rot.T
+        box = self.args.label_box
+        corner = np.asarray(KITTI_ORIGIN) + np.asarray(self.args.label_offset) * VOXEL  # the labelled box's
         seen = np.zeros(kitti.GRID_SHAPE, bool)
         lo, hi = max(0, k - self.args.window), min(len(frames), k + self.args.window + 1)
         for j in range(lo, hi):
             f = frames[j]
-            free, hit = (np.asarray(a) for a in visibility.observe(
+            free_box, hit_box = visibility.observe(
                 self.sensor, jnp.asarray(f.dist), jnp.asarray(to_grid @ (f.sensor - me.grid_origin), jnp.float32),
-                jnp.asarray(to_grid @ f.sensor_rot, jnp.float32), jnp.asarray(KITTI_ORIGIN, jnp.float32),
-                kitti.GRID_SHAPE, VOXEL))  # fmt: skip
+                jnp.asarray(to_grid @ f.sensor_rot, jnp.float32), jnp.asarray(corner, jnp.float32),
+                self.args.label_shape, VOXEL)  # fmt: skip
+            free, hit = np.zeros(kitti.GRID_SHAPE, bool), np.zeros(kitti.GRID_SHAPE, bool)
+            free[box], hit[box] = np.asarray(free_box), np.asarray(hit_box)
             if j == k:
                 hit = np.zeros(free.size, bool)
                 hit[f.occupied] = True
                 hit = hit.reshape(free.shape)
                 own = (free, hit)
             seen |= free | hit
+        outside = np.ones(kitti.GRID_SHAPE, bool)
+        outside[box] = False
+        seen &= ~outside
         return *own, seen
 
     # -- one world ---------------------------------------------------------------------------------------------
@@ -436,7 +465,8 @@ def _write_plan(args: ExportArgs, plans: list[WorldPlan]) -> None:
            "worlds": [dataclasses.asdict(p) for p in plans]}
     if path.is_file():
         old = json.loads(path.read_text())
-        if old.get("args") != doc["args"]:
+        # Arguments added since the export was written read as their defaults.
+        if {**ExportArgs(out=args.out).to_json(), **old.get("args", {})} != doc["args"]:
             raise ValueError(f"--out {args.out} holds an export made with other arguments ({path}); "
                              "pass the same arguments to resume it, or another --out")
         return

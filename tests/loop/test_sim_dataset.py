@@ -174,6 +174,49 @@ def test_export_resumes_and_refuses_other_arguments(camera_export, capsys):
     assert not list(camera_export.rglob("*.tmp"))
 
 
+def test_label_box_labels_and_observes_only_the_box(exported, tmp_path):
+    """--label-offset / --label-shape: inside the box, the same labels and masks as the whole grid's export;
+    outside it, empty, invalid and occluded; the scans unchanged."""
+    offset, shape = (0, 120, 8), (16, 16, 8)  # part of the toy world's 8 x 8 m, so that some labels lie outside
+    sim_dataset.main(["--out", str(tmp_path), "--world", "toy", "--splits", "1", "0", "0", "--frames", "2",
+                      "--azimuths", "128", "--label-offset", *map(str, offset), "--label-shape", *map(str, shape)])
+    box = tuple(slice(o, o + n) for o, n in zip(offset, shape))
+    outside = np.ones(kitti.GRID_SHAPE, bool)
+    outside[box] = False
+    for name in ("000000", "000005"):
+        full, boxed = (kitti.sequence_dir(root, 0) / "voxels" for root in (exported, tmp_path))
+        labels, want = kitti.read_voxel_labels(boxed / f"{name}.label"), kitti.read_voxel_labels(full / f"{name}.label")
+        np.testing.assert_array_equal(labels[box], want[box])
+        assert not labels[outside].any() and want[outside].any()
+        assert len(set(np.unique(labels[box]).tolist()) - {0}) >= 1  # the floor at least
+        for suffix in (".invalid", ".occluded"):
+            mask, want = kitti.read_voxel_mask(boxed / f"{name}{suffix}"), kitti.read_voxel_mask(full / f"{name}{suffix}")
+            np.testing.assert_array_equal(mask[box], want[box])
+            assert mask[outside].all()
+        np.testing.assert_array_equal(kitti.read_voxel_mask(boxed / f"{name}.bin"), kitti.read_voxel_mask(full / f"{name}.bin"))
+        np.testing.assert_array_equal(kitti.read_scan(boxed.parent / "velodyne" / f"{name}.bin"),
+                                      kitti.read_scan(full.parent / "velodyne" / f"{name}.bin"))
+    with pytest.raises(ValueError, match="--label-offset"):
+        sim_dataset.ExportArgs(out=tmp_path, label_offset=(0, 240, 0), label_shape=(32, 32, 16))
+
+
+def test_an_export_from_before_the_label_box_resumes(exported):
+    """splits.json written without the label box's arguments reads them as their defaults."""
+    path = exported / "splits.json"
+    original = path.read_text()
+    doc = json.loads(original)
+    for key in ("label_offset", "label_shape"):
+        del doc["args"][key]
+    path.write_text(json.dumps(doc))
+    try:
+        before = {p: p.stat().st_mtime_ns for p in exported.rglob("*") if p.is_file()}
+        sim_dataset.main(["--out", str(exported), "--world", "toy", "--splits", "1", "0", "0", "--frames", "2",
+                          "--azimuths", "128"])  # nothing to do
+        assert {p: p.stat().st_mtime_ns for p in exported.rglob("*") if p.is_file()} == before
+    finally:
+        path.write_text(original)
+
+
 def test_bad_arguments_name_the_argument(tmp_path):
     with pytest.raises(ValueError, match="--air-fraction"):
         sim_dataset.ExportArgs(out=tmp_path, air_fraction=1.5)
