@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 import train
+from omega_jax.runtime import parallel
 from omega_jax.ssc import checkpoint, data, kitti, train_step, trainer
 
 REPO = Path(__file__).resolve().parents[2]
@@ -112,15 +113,17 @@ def test_resume_after_sigkill_is_exact(trained, dataset, tmp_path):
 def test_non_finite_step_keeps_the_state_and_stops(trained, tmp_path):
     config, _ = trained
     session = trainer.open_session(config, config.run_dir)
-    # The optimizer and device placement of fit(), so that the step is the program fit() compiled.
+    # The optimizer, mesh and device placement of fit(), so that the step is the program fit() compiled.
     tx = train_step.make_optimizer(config.optim, train_step.steps_per_epoch(len(session.frames("train")), config.batch_size))
-    state = jax.device_put(train_step.init_state(session.params, session.rest, tx, config.seed), jax.devices()[0])
+    mesh = trainer.training_mesh(config)
+    state = train_step.init_state(session.params, session.rest, tx, config.seed)
     leaves, tree = jax.tree.flatten(state.params)
     poisoned = state.replace(params=jax.tree.unflatten(tree, [leaves[0].at[(0,) * leaves[0].ndim].set(jnp.nan)] + leaves[1:]))
+    poisoned = parallel.replicate(poisoned, mesh)
     before = [np.asarray(x) for x in jax.tree.leaves(poisoned.params)]
     batch = next(iter(data.make_dataset(session.frames("train"), session.label_config, config.data, batch_size=2, train=True)))
-    step = train_step.make_train_step(session.model, tx)
-    after, out = step(poisoned, train_step.model_batch(batch))
+    step = train_step.make_train_step(session.model, tx, mesh)
+    after, out = step(poisoned, parallel.shard_leading(train_step.model_batch(batch), mesh))
     assert not np.isfinite(float(out["loss"]))
     assert int(after.bad_step) == 0 and int(after.step) == 0
     for a, b in zip(before, jax.tree.leaves(after.params)):
