@@ -56,8 +56,9 @@ def test_paired_planning_time_times_both_planners_on_the_same_problems():
     agr, esdf = (np.asarray(row["times_ms"][p]) for p in ("agr", "esdf"))
     assert agr.shape == esdf.shape == (2,) and np.all(agr > 0) and np.all(esdf > 0)
     assert row["speedup"] == pytest.approx(1 - np.median(agr) / np.median(esdf))
-    # The per-method latency column: the planner as the loop calls it, per plan.
-    assert 0 < replan.planning_latency(LoopConfig(), protocol._ProblemRecorder.stack(rec.problems, SHAPE)) < np.inf
+    # The per-method latency column: the planner as the loop calls it, per plan. One problem: the loop's planner
+    # at the default batching is then the program the AGR timing above compiled.
+    assert 0 < replan.planning_latency(LoopConfig(), protocol._ProblemRecorder.stack(rec.problems[:1], SHAPE)) < np.inf
     assert protocol.paired_planning_time(protocol.ProtocolConfig(paired_problems=0), "static", rec.problems) is None
     assert protocol.paired_planning_time(args, "static", []) is None
 
