@@ -10,9 +10,10 @@ from omega_jax.ssc import data, metrics, trainer
 
 
 def test_tiny_learns_beyond_copying_the_input(synthetic_dataset, tmp_path):
-    """120 steps (30 epochs of the 8-frame split): the loss falls and the validation completion IoU beats the
-    occupancy of the scan itself taken as the completed scene."""
-    config = _config(synthetic_dataset, tmp_path / "learn", max_steps=120, eval_every=10, checkpoint_every=1000, log_every=20)
+    """80 steps (20 epochs of the 8-frame split): the loss falls and the validation completion IoU beats the
+    occupancy of the scan itself taken as the completed scene. One validation, after the last step."""
+    config = _config(synthetic_dataset, tmp_path / "learn", max_steps=80, eval_every=1000, checkpoint_every=1000,
+                     log_every=20)
     summary = trainer.fit(config, progress=False)
     rows = [json.loads(line) for line in (config.run_dir / "metrics.jsonl").read_text().splitlines()]
     losses = [r["loss"] for r in rows if r["split"] == "train"]
