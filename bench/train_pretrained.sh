@@ -29,5 +29,5 @@ case "$sensor" in
 esac
 python -m omega_jax.loop.sim_dataset --out "$data" "${export_args[@]}"  # skips the worlds already written
 python train.py --model "$model" --dataset "$data" --run-dir "$run" --frame-stride 5 \
-  --data.crop-offset 0 112 8 --data.crop-shape 32 32 16 --data.max-points 3000 \
+  --data.crop-offset 0 112 8 --data.crop-shape 32 32 16 --data.max-points 3840 \
   --batch-size 8 --epochs "$epochs" --eval-every 10 --log-every 20 --checkpoint-every 1000
