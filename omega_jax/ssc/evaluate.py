@@ -8,7 +8,9 @@ prints the official per-class table; ``--output DIR`` also writes the official `
 Beside them it prints the hidden IoU and mIoU: the same scores over the valid voxels the frame's input did not
 observe (:func:`omega_jax.ssc.metrics.input_observation`: seen through or hit by ``velodyne/NNNNNN.bin``, or
 occupied in ``voxels/NNNNNN.bin``; the voxelized input alone where the scan is absent). ``--no-hidden`` skips
-them; ``--grid-origin`` is the grid's lower corner in the LiDAR frame that places the scan (v1.0 data: z = -2.2).
+them; ``--grid-origin`` is the grid's lower corner in the LiDAR frame that places the scan (v1.0 data: z = -2.2);
+``--observation occluded`` takes the observed voxels from the dataset's own ``voxels/*.occluded`` instead (the
+simulator's depth-camera exports, whose ``.occluded`` follows the camera's rays).
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ import yaml
 from omega_jax.ssc import kitti, metrics
 from omega_jax.ssc.data import KITTI_ORIGIN
 
-__all__ = ["evaluate_predictions", "format_report", "frame_observation", "ground_truth_files", "main", "scores_txt"]
+__all__ = ["OBSERVATIONS", "evaluate_predictions", "format_report", "frame_observation", "ground_truth_files", "main",
+           "scores_txt"]
 
 
 def ground_truth_files(dataset: str | os.PathLike, split: str, config: kitti.LabelConfig) -> list[tuple[int, Path]]:
@@ -41,12 +44,31 @@ def ground_truth_files(dataset: str | os.PathLike, split: str, config: kitti.Lab
     return files
 
 
-def frame_observation(gt: Path, origin: tuple[float, float, float] = KITTI_ORIGIN) -> tuple[np.ndarray, np.ndarray]:
-    """(free, observed) bool grids of the input of the frame whose ``voxels/NNNNNN.label`` is ``gt``, by
-    :func:`metrics.input_observation` from ``velodyne/NNNNNN.bin`` and ``voxels/NNNNNN.bin`` (either may be
-    absent, not both); ``origin`` m is the grid's lower corner in the LiDAR frame."""
+OBSERVATIONS = ("scan", "occluded")
+
+
+def frame_observation(gt: Path, origin: tuple[float, float, float] = KITTI_ORIGIN,
+                      observation: str = "scan") -> tuple[np.ndarray, np.ndarray]:
+    """(free, observed) bool grids of the input of the frame whose ``voxels/NNNNNN.label`` is ``gt``.
+
+    observation "scan": by :func:`metrics.input_observation` from ``velodyne/NNNNNN.bin`` and ``voxels/NNNNNN.bin``
+    (either may be absent, not both; ``origin`` m is the grid's lower corner in the LiDAR frame). "occluded": from
+    the dataset's own ``voxels/NNNNNN.occluded`` (the voxels the frame's scan did not see through, its hits
+    included): free = not occluded and not in ``voxels/NNNNNN.bin``, observed = not occluded or in it. This is
+    exact for data whose ``.occluded`` was traced along the sensor's own rays, as the simulator's export does for
+    its depth camera, which the LiDAR lattice of "scan" does not model."""
+    if observation not in OBSERVATIONS:
+        raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
     scan = gt.parent.parent / "velodyne" / f"{gt.stem}.bin"
     occupancy_path = gt.with_suffix(".bin")
+    if observation == "occluded":
+        occluded_path = gt.with_suffix(".occluded")
+        for path in (occluded_path, occupancy_path):
+            if not path.is_file():
+                raise FileNotFoundError(f"{path}: missing; observation 'occluded' reads it")
+        occupancy = kitti.read_voxel_mask(occupancy_path)
+        seen = ~kitti.read_voxel_mask(occluded_path)
+        return seen & ~occupancy, seen | occupancy
     points = kitti.read_scan(scan) if scan.is_file() else None
     occupancy = kitti.read_voxel_mask(occupancy_path) if occupancy_path.is_file() else None
     if points is None and occupancy is None:
@@ -56,12 +78,12 @@ def frame_observation(gt: Path, origin: tuple[float, float, float] = KITTI_ORIGI
 
 def evaluate_predictions(
     dataset: str | os.PathLike, predictions: str | os.PathLike, split: str, config: kitti.LabelConfig,
-    hidden: bool = False, origin: tuple[float, float, float] = KITTI_ORIGIN,
+    hidden: bool = False, origin: tuple[float, float, float] = KITTI_ORIGIN, observation: str = "scan",
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """int64 (20, 20) confusion (rows = prediction) over every ground-truth frame; missing predictions raise.
 
     hidden: return (confusion, hidden confusion), the latter over the voxels each frame's input did not observe
-    (:func:`frame_observation` with the grid's lower corner ``origin`` m).
+    (:func:`frame_observation` with the grid's lower corner ``origin`` m and ``observation``).
     """
     files = ground_truth_files(dataset, split, config)
     pairs = [(gt, kitti.prediction_path(predictions, seq, gt.stem)) for seq, gt in files]
@@ -79,7 +101,7 @@ def evaluate_predictions(
             raise ValueError(f"{pred_path}: raw ids {ids.tolist()} map to no class; predict learning_map_inv ids")
         confusion += np.asarray(metrics.ssc_confusion(pred, target, invalid, num_classes=config.num_classes))
         if hidden:
-            _, observed = frame_observation(gt, origin)
+            _, observed = frame_observation(gt, origin, observation)
             hidden_confusion += np.asarray(
                 metrics.hidden_confusion(pred, target, observed, invalid, num_classes=config.num_classes))
     return (confusion, hidden_confusion) if hidden else confusion
@@ -133,13 +155,16 @@ class Args:
     """also score the voxels each frame's input did not observe (reads the scans)"""
     grid_origin: tuple[float, float, float] = KITTI_ORIGIN
     """metres, the grid's lower corner in the LiDAR frame, for the hidden voxels (v1.0 data: 0 -25.6 -2.2)"""
+    observation: Literal["scan", "occluded"] = "scan"
+    """what the input observed: "scan", traced from the scan on a LiDAR lattice; "occluded", the dataset's own
+    voxels/*.occluded (the simulator's camera exports)"""
 
 
 def main(args: Args) -> dict:
     """Prints the report; returns :func:`metrics.ssc_scores`, with the hidden scores under ``"hidden"``."""
     config = kitti.load_label_config(args.datacfg)
     result = evaluate_predictions(args.dataset, args.predictions or args.dataset, args.split, config,
-                                  hidden=args.hidden, origin=args.grid_origin)  # fmt: skip
+                                  hidden=args.hidden, origin=args.grid_origin, observation=args.observation)  # fmt: skip
     confusion, hidden_confusion = result if args.hidden else (result, None)
     scores = metrics.ssc_scores(confusion)
     if hidden_confusion is not None:

@@ -217,6 +217,31 @@ def test_cli_prints_hidden_scores(split_dataset, tmp_path, capsys):
     assert metrics.ssc_scores(hidden)["iou"] < 1.0
 
 
+def test_hidden_scores_from_the_datasets_occluded_files(split_dataset, tmp_path):
+    """observation "occluded": the observed voxels are those not in ``.occluded`` or in the input occupancy, and
+    the hidden confusion is the numpy reference's over the others."""
+    config = kitti.load_label_config()
+    rng = np.random.default_rng(3)
+    write_predictions(split_dataset, tmp_path, config, lambda c: np.where(rng.random(c.shape) < 0.05, 13, c))
+    _, hidden = evaluate.evaluate_predictions(split_dataset, tmp_path, "valid", config, hidden=True,
+                                              observation="occluded")
+    expected = np.zeros((20, 20), np.int64)
+    for seq, gt in evaluate.ground_truth_files(split_dataset, "valid", config):
+        occupancy = kitti.read_voxel_mask(gt.with_suffix(".bin"))
+        occluded = kitti.read_voxel_mask(gt.with_suffix(".occluded"))
+        free, observed = evaluate.frame_observation(gt, observation="occluded")
+        np.testing.assert_array_equal(observed, ~occluded | occupancy)
+        assert not (free & occupancy).any() and (free | occupancy == observed).all()
+        target = config.to_completion(kitti.read_voxel_labels(gt))
+        invalid = kitti.read_voxel_mask(gt.with_suffix(".invalid"))
+        pred = config.to_learning(kitti.read_voxel_labels(kitti.prediction_path(tmp_path, seq, gt.stem)))
+        expected += reference_confusion(pred, target, invalid | observed)
+    np.testing.assert_array_equal(hidden, expected)
+    assert 0 < hidden[1:, 1:].sum()
+    with pytest.raises(ValueError, match="observation"):
+        evaluate.frame_observation(gt, observation="lidar")
+
+
 MINI = Path(os.environ.get("OMEGA_KITTI_MINI", Path(__file__).resolve().parents[3] / "shared/data/semantickitti_mini"))
 MINI = MINI / "sequences" / "08"
 
