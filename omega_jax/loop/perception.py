@@ -30,7 +30,7 @@ from omega_jax.mapping import local_map
 from omega_jax.sim import robot, worlds
 from omega_jax.ssc import checkpoint, kitti, registry
 
-__all__ = ["GRID", "GROUND_CLASSES", "MOVER_CLASSES", "PRETRAINED", "GridConfig", "ORACLE_GRID", "MAP_ORACLE_GRID", "Perception",
+__all__ = ["GRID", "GROUND_CLASSES", "MOVER_CLASSES", "PRETRAINED", "PRETRAINED_CAMERA", "GridConfig", "ORACLE_GRID", "MAP_ORACLE_GRID", "Perception",
            "random_perception", "checkpoint_perception", "load_perception", "obstacle_classes", "network_inputs",
            "to_local_map", "predict_obstacles", "oracle_obstacles"]
 
@@ -40,6 +40,9 @@ GROUND_CLASSES = ("road", "parking", "sidewalk", "other-ground", "terrain")
 # SemanticKITTI's classes of things that move (vehicles and people); the export labels the movers other-vehicle.
 MOVER_CLASSES = ("car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist", "motorcyclist")
 PRETRAINED = checkpoint.PRETRAINED_DIR / "occmamba_tiny_sim"
+# The tiny OccMamba trained on the loop's depth camera with its noise, 30 % of the frames airborne
+# (``bench/train_pretrained.sh``'s camera recipe); not yet the default (``--checkpoint`` selects it).
+PRETRAINED_CAMERA = checkpoint.PRETRAINED_DIR / "occmamba_tiny_camera"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -60,13 +60,16 @@ def test_without_movers_the_moving_classes_are_not_obstacles():
     np.testing.assert_array_equal(np.asarray(static), np.asarray(every) & ~moving)
 
 
-@pytest.mark.skipif(not perception.PRETRAINED.exists(), reason="the shipped checkpoint is not in this checkout")
-def test_the_shipped_network_is_loaded_by_default_and_sees_a_wall():
-    """load_perception() without a checkpoint gives the shipped tiny OccMamba. On a scan of a wall 3 m ahead
-    across a floor it marks the wall's voxels as obstacles and neither the floor nor the open air before the wall
-    (random weights mark most of the grid)."""
-    net = perception.load_perception("occmamba")
-    assert net.source == str(perception.PRETRAINED) and net.config.grid_shape == (32, 32, 16)
+@pytest.mark.parametrize("shipped", ["PRETRAINED", "PRETRAINED_CAMERA"])
+def test_the_shipped_networks_load_and_see_a_wall(shipped):
+    """load_perception() without a checkpoint gives the shipped tiny OccMamba (PRETRAINED), ``checkpoint``
+    the camera-trained one. On a scan of a wall 3 m ahead across a floor each marks the wall's voxels as
+    obstacles and neither the floor nor the open air before the wall (random weights mark most of the grid)."""
+    path = getattr(perception, shipped)
+    if not path.exists():
+        pytest.skip(f"{path}: the shipped checkpoint is not in this checkout")
+    net = perception.load_perception("occmamba", None if shipped == "PRETRAINED" else path)
+    assert net.source == str(path) and net.config.grid_shape == (32, 32, 16)
     rng = np.random.default_rng(0)
     n = 3000
     wall = np.stack([3.0 + rng.normal(0, 0.01, n), rng.uniform(-2.5, 2.5, n), rng.uniform(0.0, 1.5, n)], -1)
