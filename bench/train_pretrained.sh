@@ -15,7 +15,7 @@
 set -euo pipefail
 data=${1:?usage: train_pretrained.sh DATA_DIR RUN_DIR [EPOCHS] [MODEL] [SENSOR]}
 run=${2:?usage: train_pretrained.sh DATA_DIR RUN_DIR [EPOCHS] [MODEL] [SENSOR]}
-epochs=${3:-50}
+epochs=${3:-10}
 model=${4:-occmamba}
 sensor=${5:-camera}
 crop=(--label-offset 0 112 8 --label-shape 32 32 16)
@@ -30,4 +30,4 @@ esac
 python -m omega_jax.loop.sim_dataset --out "$data" "${export_args[@]}"  # skips the worlds already written
 python train.py --model "$model" --dataset "$data" --run-dir "$run" --frame-stride 5 \
   --data.crop-offset 0 112 8 --data.crop-shape 32 32 16 --data.max-points 3840 \
-  --batch-size 8 --epochs "$epochs" --eval-every 10 --log-every 20 --checkpoint-every 1000
+  --batch-size 8 --epochs "$epochs" --eval-every 2 --log-every 20 --checkpoint-every 120
