@@ -4,9 +4,10 @@
 # Usage, from the repository root: bash bench/train_pretrained.sh DATA_DIR RUN_DIR [EPOCHS] [MODEL] [SENSOR]
 #   SENSOR camera (default): the loop's forward depth camera with the D435i's noise, 40 train / 5 valid / 5 test
 #     `static` worlds of 12 frames, 30 % of them airborne, labelled only in the crop; this recipe trained the
-#     shipped omega_jax/ssc/pretrained/occmamba_tiny_sim (see docs/benchmark-journal.md).
-#   SENSOR lidar: the earlier recipe, the loop's 16-beam LiDAR (16 beams, -15..15 deg, 180 columns, 10 m),
-#     8 train / 1 valid worlds of 10 frames on the ground.
+#     shipped omega_jax/ssc/pretrained/occmamba_tiny_camera (see docs/benchmark-journal.md).
+#   SENSOR lidar: the loop's 16-beam LiDAR (16 beams, -15..15 deg, 180 columns, 10 m), 8 train / 1 valid worlds
+#     of 10 frames on the ground: the recipe of omega_jax/ssc/pretrained/occmamba_tiny_sim (the loop's default),
+#     which was trained on seeds 0-8 and 60 epochs.
 # The worlds' layout seeds start at 1000, apart from every protocol layout (static 0..99, dynamic 100000..,
 # validation layouts 7000000..), so no network is trained on a layout it is scored on.
 # DATA_DIR is written first (worlds already there are kept, so an interrupted export resumes); a GPU trains in a few

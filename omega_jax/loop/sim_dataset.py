@@ -319,8 +319,8 @@ class _Exporter:
 
     def voxel_labels(self, scn, origin: np.ndarray, rot: np.ndarray) -> np.ndarray:
         """Complete raw-id labels (256, 256, 32) of the grid at ``origin`` (3,) with yaw-only axes ``rot`` (3, 3)
-        (0 outside the world and outside the labelled box). Blocks of 8^3, then 2^3 voxels that no obstacle reaches into (the sphere around the
-        block is clear) are empty without a per-voxel test."""
+        (0 outside the world and outside the labelled box). Blocks of 8^3, then 2^3 voxels that no obstacle
+        reaches into (the sphere around the block is clear) are empty without a per-voxel test."""
         cfg = self.sim.cfg
         world = self.centres @ rot.T + origin
         half = cfg.world.half_extent
