@@ -34,7 +34,7 @@ from omega_jax.geometry.raycast import (
     scan,
 )
 from omega_jax.geometry.sensor_noise import D435I_NOISE, LIDAR_NOISE, NoiseConfig, add_noise, incidence_cosines
-from omega_jax.geometry.visibility import observe
+from omega_jax.geometry.visibility import in_view, observe
 from omega_jax.geometry.voxels import voxel_index
 
 __all__ = [
@@ -42,5 +42,5 @@ __all__ = [
     "KINDS", "LIDAR_NOISE", "Lidar", "NoiseConfig", "PointCloud", "Prims", "add_noise", "incidence_cosines",
     "RayHits", "SOLIDS", "Scene", "boundary_control_points", "bounding_radius", "cast", "clearance", "cull",
     "cull_sectors", "depth_image", "derivative_control_points", "duration", "evaluate_bspline", "fit_bspline",
-    "num_valid", "observe", "retime_bspline", "scan", "signed_distances", "voxel_index", "voxel_class",
+    "in_view", "num_valid", "observe", "retime_bspline", "scan", "signed_distances", "voxel_index", "voxel_class",
 ]

@@ -35,7 +35,7 @@ import numpy as np
 from omega_jax.geometry.raycast import DepthCamera, Lidar
 from omega_jax.geometry.voxels import voxel_index
 
-__all__ = ["observe", "observe_points", "range_image"]
+__all__ = ["in_view", "observe", "observe_points", "range_image"]
 
 
 def _beam_cell(lidar: Lidar, x: jax.Array, y: jax.Array, z: jax.Array):
@@ -82,6 +82,13 @@ def _cell(sensor: Lidar | DepthCamera, x: jax.Array, y: jax.Array, z: jax.Array)
     if isinstance(sensor, DepthCamera):
         return _pixel_cell(sensor, x, y, z)
     return _beam_cell(sensor, x, y, z)
+
+
+def in_view(sensor: Lidar | DepthCamera, offsets: jax.Array) -> jax.Array:
+    """(...,) bool: whether sensor-frame offsets (..., 3) m lie inside ``sensor``'s field of view (the rule of
+    :func:`observe`) and within its ``max_range``: where a scan could see, occlusion aside."""
+    _, _, distance, in_fov = _cell(sensor, offsets[..., 0], offsets[..., 1], offsets[..., 2])
+    return in_fov & (distance <= sensor.max_range)
 
 
 def _hit_voxels(points: jax.Array, valid: jax.Array, grid_origin: jax.Array, shape: tuple[int, int, int],

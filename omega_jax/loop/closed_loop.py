@@ -7,7 +7,8 @@ per world, leading axis W). Each tick (``sensing.sensor_steps`` physics steps, 0
    ``sensing.ground_cut`` are the floor (height-based ground removal) and only clear free space; the robot-centred
    local map is re-centred and integrated;
 2. perceive, every ``fusion.perception_every`` ticks when enabled: the whole cloud in the network's grid
-   (:mod:`omega_jax.loop.perception`), predicted obstacles fused by ``local_map.mark_predicted`` at once or, with
+   (:mod:`omega_jax.loop.perception`), predicted obstacles (with ``fusion.region`` "view" only those inside the
+   sensor's field of view) fused by ``local_map.mark_predicted`` at once or, with
    ``latency.perception``, at the first tick after the network's latency (the map moved on meanwhile, and what
    the sensor observed meanwhile wins);
 3. track the movers the scan saw (:mod:`omega_jax.loop.tracking`);
@@ -38,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import PartitionSpec
 
-from omega_jax.geometry import raycast, sensor_noise
+from omega_jax.geometry import raycast, sensor_noise, visibility
 from omega_jax.loop import perception, replan, tracking
 from omega_jax.loop.config import ORACLE_COMPLETIONS, LoopConfig
 from omega_jax.loop.state import (COLLISION, NUMERICAL, RUNNING, SUCCESS, TIMEOUT, PendingPrediction, Trace,
@@ -114,6 +115,9 @@ def _perceive(cfg: LoopConfig, s: simulator.Sim, net: perception.Perception | No
                                                         movers=not cfg.tracks_movers)
     pred, covered = jax.vmap(lambda m, o, x, y: perception.to_local_map(grid, cfg.map, m, o, x, y, wheel))(
         ws.map, obstacle, pos, yaw)
+    if cfg.fusion.region == "view":
+        view = jax.vmap(functools.partial(_in_view, cfg))(ws.map, ws.sim.data)
+        pred, covered = pred & view, covered & view
     pred = _away_from_robot(cfg, ws.map, pred, pos)
     fuse = jnp.full(pos.shape[0], cfg.fusion.perceive_airborne) | (pos[:, 2] <= airborne_height(cfg))
     i32 = lambda x: x.astype(jnp.int32)  # noqa: E731
@@ -130,6 +134,14 @@ def _perceive(cfg: LoopConfig, s: simulator.Sim, net: perception.Perception | No
     stats = ws.stats.replace(perceptions=ws.stats.perceptions + i32(fuse),
                              nan_perceptions=ws.stats.nan_perceptions + i32(fuse & ~finite))
     return ws.replace(stats=stats)
+
+
+def _in_view(cfg: LoopConfig, m: local_map.LocalMap, data) -> jax.Array:
+    """(X, Y, Z) bool: the voxels of one world's map whose centres lie inside its sensor's field of view and range
+    (``geometry.visibility.in_view``) at the robot's pose in ``data``."""
+    pos, rot, _, _ = simulator.robot_pose(data)
+    sensor = pos + rot @ jnp.asarray(cfg.sensing.sensor.offset, pos.dtype)
+    return visibility.in_view(cfg.sensing.sensor, (local_map.voxel_centres(cfg.map, m) - sensor) @ rot)
 
 
 def _away_from_robot(cfg: LoopConfig, maps: local_map.LocalMap, pred: jax.Array, pos: jax.Array) -> jax.Array:

@@ -18,13 +18,14 @@ from omega_jax.mapping import local_map, tracker
 from omega_jax.planning import bspline_optimizer, kinodynamic_astar, planner, planner_esdf
 from omega_jax.sim import control, robot, simulator, worlds
 
-__all__ = ["MOVER_SOURCES", "COMPLETIONS", "ORACLE_COMPLETIONS", "PLANNERS", "BATCH_PLANNERS", "LIDAR", "CAMERA", "MAP", "PLANNER",
+__all__ = ["MOVER_SOURCES", "COMPLETIONS", "ORACLE_COMPLETIONS", "FUSION_REGIONS", "PLANNERS", "BATCH_PLANNERS", "LIDAR", "CAMERA", "MAP", "PLANNER",
            "UNKNOWN_RULES", "SensingConfig", "FusionConfig", "UnknownConfig", "TargetConfig", "SafetyConfig", "MoverConfig", "LatencyConfig",
            "BatchingConfig", "LoopConfig", "ROBOT_SENSES"]
 
 MOVER_SOURCES = ("oracle", "tracker")
 COMPLETIONS = ("network", "oracle", "oracle_map")
 ORACLE_COMPLETIONS = ("oracle", "oracle_map")
+FUSION_REGIONS = ("grid", "view")
 PLANNERS = {"agr": planner.plan, "esdf": planner_esdf.plan_esdf}
 BATCH_PLANNERS = {"agr": planner.plan_batch, "esdf": planner_esdf.plan_esdf_batch}
 
@@ -94,11 +95,16 @@ class FusionConfig:
     self_clear: float = 0.9  # m; predicted voxels this close to the robot are dropped (it stands there)
     perceive_airborne: bool = False  # fuse scans taken in the air too (off: the map keeps the last ground run's)
     obstacle_threshold: float | None = None  # obstacle: softmax mass on obstacle classes >= this (None: arg-max)
+    # where predictions enter the map: "grid", anywhere in the completion's grid; "view", only inside the sensor's
+    # field of view and range at the scan (space hidden behind what it saw, not space it never looked at)
+    region: str = "grid"
 
     def __post_init__(self):
         _check(self, non_negative=("self_clear",), at_least_one=("perception_every",))
         if self.completion not in COMPLETIONS:
             raise ValueError(f"FusionConfig.completion must be one of {COMPLETIONS}, got {self.completion!r}")
+        if self.region not in FUSION_REGIONS:
+            raise ValueError(f"FusionConfig.region must be one of {FUSION_REGIONS}, got {self.region!r}")
         if self.obstacle_threshold is not None and not 0.0 < self.obstacle_threshold <= 1.0:
             raise ValueError(f"FusionConfig.obstacle_threshold must be in (0, 1] or None, "
                              f"got {self.obstacle_threshold}")

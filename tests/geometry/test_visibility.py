@@ -220,3 +220,33 @@ def test_camera_range_image_gives_back_its_scan():
     image = visibility.range_image(CAMERA, jnp.asarray(points, jnp.float32), jnp.ones(len(dist), bool),
                                    jnp.asarray(origin, jnp.float32), jnp.asarray(rot, jnp.float32))
     np.testing.assert_allclose(np.asarray(image), dist, rtol=1e-5)
+
+
+@pytest.mark.parametrize("sensor", [raycast.DepthCamera(width=16, height=10, hfov_deg=87.0, vfov_deg=58.0, max_range=5.0),
+                                    raycast.Lidar(n_azimuth=36, n_elevation=4, elevation_deg=(-15.0, 15.0),
+                                                  max_range=5.0)], ids=["camera", "lidar"])
+def test_in_view_is_the_field_of_view_and_range_by_angles(sensor):
+    """``in_view`` against angles computed in numpy float64: a camera's offsets with |azimuth| and |elevation
+    tangents| inside its half fields of view, ahead of it; a LiDAR's within half a beam step of its elevation span;
+    both within max_range. Offsets near a boundary (1e-3 rad) are left out (rounding decides them)."""
+    rng = np.random.default_rng(0)
+    offsets = rng.uniform([-1.0, -6.0, -4.0], [6.0, 6.0, 4.0], (4000, 3))
+    x, y, z = offsets.T
+    r = np.linalg.norm(offsets, axis=1)
+    if isinstance(sensor, raycast.DepthCamera):
+        th, tv = np.tan(np.radians(sensor.hfov_deg) / 2), np.tan(np.radians(sensor.vfov_deg) / 2)
+        safe = np.where(x > 0, x, 1.0)
+        margin = np.minimum(np.abs(np.arctan(np.abs(y) / safe) - np.arctan(th)),
+                            np.abs(np.arctan(np.abs(z) / safe) - np.arctan(tv)))
+        want = (x > 0) & (np.abs(y) / safe < th) & (np.abs(z) / safe < tv)
+    else:
+        lo, hi = sensor.elevation_deg
+        half_step = (hi - lo) / (sensor.n_elevation - 1) / 2
+        el = np.degrees(np.arctan2(z, np.hypot(x, y)))
+        margin = np.radians(np.minimum(np.abs(el - (lo - half_step)), np.abs(el - (hi + half_step))))
+        want = (el > lo - half_step) & (el < hi + half_step)
+    want &= r <= sensor.max_range
+    clear = (margin > 1e-3) & (np.abs(r - sensor.max_range) > 1e-3)
+    got = np.asarray(visibility.in_view(sensor, jnp.asarray(offsets, jnp.float32)))
+    assert clear.sum() > 3000 and 0.05 < want[clear].mean() < 0.95
+    np.testing.assert_array_equal(got[clear], want[clear])

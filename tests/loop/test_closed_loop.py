@@ -183,6 +183,37 @@ def test_network_runs_are_fused_only_on_the_ground():
             jax.tree.map(np.testing.assert_array_equal, *flying)
 
 
+def test_view_region_fuses_only_inside_the_cameras_field_of_view():
+    """``fusion.region`` "view" with the forward camera: the oracle completion's voxels (the true scene in the
+    network's grid) enter the map only where their centres lie in the camera's frustum and range at the scan
+    (checked in numpy from the robot's pose), and they are exactly the "grid" region's voxels there; "grid"
+    also fuses voxels outside the view (the grid reaches 3.2 m to either side, the camera's view about 1 m at 1 m
+    ahead)."""
+    maps = {}
+    for region in ("grid", "view"):
+        cfg = dataclasses.replace(CFG, sensing=config.SensingConfig(sensor=config.CAMERA),
+                                  fusion=config.FusionConfig(completion="oracle", region=region, self_clear=0.0))
+        s = simulator.make_sim(cfg.sim)
+        ws = jax.vmap(lambda lay: state.init_world(cfg, s, lay))(simulator.sample_layouts(s, jax.random.key(1), 1))
+        ws, cloud = jax.jit(jax.vmap(lambda w: closed_loop._sense(cfg, s, w)))(ws)
+        after = jax.jit(lambda w, c: closed_loop._perceive(cfg, s, None, None, w, c))(ws, cloud)
+        maps[region] = jax.tree.map(lambda a: np.asarray(a[0]), (ws.map, after.map))
+        data = jax.tree.map(lambda a: a[0], ws.sim.data)
+    (before, grid), (_, view) = maps["grid"], maps["view"]
+    pos, rot, _, _ = (np.asarray(a, np.float64) for a in simulator.robot_pose(data))
+    sensor = pos + rot @ np.asarray(config.CAMERA.offset)
+    rel = (np.asarray(local_map.voxel_centres(cfg.map, before), np.float64) - sensor) @ rot
+    th, tv = (np.tan(np.radians(f) / 2) for f in (config.CAMERA.hfov_deg, config.CAMERA.vfov_deg))
+    ahead = np.where(rel[..., 0] > 0, rel[..., 0], 1.0)
+    inside = ((rel[..., 0] > 0) & (np.abs(rel[..., 1]) / ahead < th) & (np.abs(rel[..., 2]) / ahead < tv)
+              & (np.linalg.norm(rel, axis=-1) <= config.CAMERA.max_range))
+    new = lambda m: (m.logodds > 0) & ~before.observed  # noqa: E731 (the fused predictions)
+    assert new(grid).sum() > 50 and (new(grid) & ~inside).sum() > 10
+    assert (new(view) & inside).sum() > 10
+    np.testing.assert_array_equal(new(view), new(grid) & inside)
+    assert not (view.completed & ~inside).any() and view.completed.sum() < grid.completed.sum()
+
+
 def test_tracker_from_returns_follows_the_movers():
     """``movers.source`` "tracker": the loop tracks the movers from its scans alone (``mapping.tracker``), with
     no simulator state. In two `dynamic` worlds over 4 s, confirmed tracks exist; at least 80 % of them lie on a

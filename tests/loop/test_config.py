@@ -26,6 +26,8 @@ def test_config_errors():
         config.FusionConfig(obstacle_threshold=1.5)
     with pytest.raises(ValueError, match="FusionConfig.completion"):
         config.FusionConfig(completion="dream")
+    with pytest.raises(ValueError, match="FusionConfig.region"):
+        config.FusionConfig(region="everywhere")
     with pytest.raises(ValueError, match="MoverConfig.source"):
         config.MoverConfig(source="telepathy")
     cases = [(config.TargetConfig, name) for name in ("clearance", "mover_time", "speed", "unseen_drop")]
