@@ -4,9 +4,9 @@ points -> voxels -> network -> local map -> planner -> controller -> physics -> 
 and ``stats`` (bootstrap intervals) are the base every part may use; the completion networks (``ssc``), the
 planner (``planning``), the simulator (``sim``) and the local map (``mapping``) need none of each other; only the
 closed loop (``loop``) and the evaluation (``evaluation``) join them. The batch planning experiments
-(``experiments``) use the planner and, to read SemanticKITTI voxel files and write files atomically, ``ssc.kitti``:
-no simulator or loop (recorded closed-loop problems reach them as a ``.npz`` file,
-``experiments.problems.save_problems``). Developer tools (``devtools``) and the command lines (train.py,
+(``experiments``) use the planner and, to read SemanticKITTI voxel files, ``ssc.kitti``: no simulator or loop
+(recorded closed-loop problems reach them as a ``.npz`` file, ``planning.problem_sets.save_problems``, and tuned
+planner parameters reach the loop as ``planning.config_paths.save_tuned``'s JSON). Developer tools (``devtools``) and the command lines (train.py,
 rollout.py) are imported by nothing in the package. No import cycle between modules either.
 """
 

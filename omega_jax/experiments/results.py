@@ -1,7 +1,7 @@
 """A sweep's results files: results.json (a provenance block and the rows), results.csv (one line per row, list
 columns as JSON text) and the figures (success and mean energy against each swept parameter, one line per planner
 and value of the other parameters; clearance histograms per row). Every file is written atomically
-(``ssc.kitti.write_atomic``).
+(``runtime.files.write_atomic``).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 
 from omega_jax.experiments.metrics import CLEARANCE_BINS
 from omega_jax.runtime import machine
-from omega_jax.ssc.kitti import write_atomic
+from omega_jax.runtime.files import write_atomic
 
 __all__ = ["plot_results", "provenance", "read_csv", "read_json", "write_csv", "write_json"]
 

@@ -1,11 +1,9 @@
 """A sweep: every planner (``PLANNERS``: AGR-Planner, the ESDF baseline) x every point of a grid over named
 ``PlannerConfig`` fields, on one problem set, batched through lane pools.
 
-A field is named by its dotted path in ``PlannerConfig`` (``clearance``, ``solver.lambda_smooth``,
-``astar.w_time``); ``optimizer.`` and ``search.`` stand for ``solver.`` and ``astar.`` (the config's properties of
-those names). The robot limits v_max, a_max, ground_judge and kappa_max are set at the top level (the config copies
-them into the solver and the search), so ``solver.v_max`` is refused. A sweep argument is ``PATH=V1,V2,...``; the
-grid is the product of every argument's values, in their order.
+A field is named by its dotted path in ``PlannerConfig`` (``planning.config_paths``: ``clearance``,
+``solver.lambda_smooth``, ``astar.w_time``; ``config_value`` and ``with_value`` are re-exported here). A sweep
+argument is ``PATH=V1,V2,...``; the grid is the product of every argument's values, in their order.
 
 ``run_planner`` plans a problem set in chunks of ``batch`` problems (the last chunk padded with the first problems,
 whose plans are dropped): ``planner.plan_batch`` or ``planner_esdf.plan_esdf_batch`` with a pool of ``pool_size``
@@ -18,7 +16,6 @@ and the optimiser may grow that into another restart).
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import itertools
 import time
@@ -31,6 +28,7 @@ from tqdm import tqdm
 
 from omega_jax.experiments.metrics import PlanMetrics, distance_field, plan_metrics, summarize
 from omega_jax.experiments.problems import Problems
+from omega_jax.planning.config_paths import config_value, parse_value, with_value
 from omega_jax.planning.planner import PlannerConfig, plan, plan_batch
 from omega_jax.planning.planner_esdf import plan_esdf, plan_esdf_batch
 
@@ -38,60 +36,6 @@ __all__ = ["PLANNERS", "config_value", "distance_fields", "grid", "parse_sweep",
            "run_sweep", "with_value"]
 
 PLANNERS = {"agr": (plan, plan_batch), "esdf": (plan_esdf, plan_esdf_batch)}
-_ALIASES = {"optimizer": "solver", "search": "astar"}
-_LIMITS = ("v_max", "a_max", "ground_judge", "kappa_max")
-
-
-def _resolve(config, path: str) -> tuple[list[str], type]:
-    """The field names along ``path`` (aliases replaced) and the last field's type; a ValueError naming path."""
-    parts = path.split(".")
-    parts = [_ALIASES.get(parts[0], parts[0])] + parts[1:]
-    if len(parts) > 1 and parts[-1] in _LIMITS:
-        raise ValueError(f"{path}: set the robot limit {parts[-1]} at the top level (PlannerConfig.{parts[-1]}), "
-                         f"the config copies it into the solver and the search")
-    node = config
-    for i, name in enumerate(parts):
-        fields = {f.name: f for f in dataclasses.fields(node)} if dataclasses.is_dataclass(node) else {}
-        if name not in fields:
-            where = ".".join(parts[:i]) or "PlannerConfig"
-            raise ValueError(f"{path}: {where} has no field {name!r} (fields: {', '.join(sorted(fields))})")
-        node = getattr(node, name)
-    if dataclasses.is_dataclass(node):
-        raise ValueError(f"{path}: names a group of fields, not one (e.g. {path}.{dataclasses.fields(node)[0].name})")
-    return parts, type(node)
-
-
-def config_value(config: PlannerConfig, path: str):
-    """The value of the field at ``path`` (module doc) of ``config``."""
-    parts, _ = _resolve(config, path)
-    return functools.reduce(getattr, parts, config)
-
-
-def _convert(path: str, kind: type, text):
-    if not isinstance(text, str):
-        return kind(text)
-    try:
-        if kind is bool:
-            if text.lower() not in ("true", "false", "1", "0"):
-                raise ValueError
-            return text.lower() in ("true", "1")
-        return kind(text)
-    except ValueError:
-        raise ValueError(f"{path}={text!r}: not a {kind.__name__}") from None
-
-
-def with_value(config: PlannerConfig, path: str, value) -> PlannerConfig:
-    """``config`` with the field at ``path`` set to ``value`` (a string is parsed as the field's type: float, int,
-    bool as true/false); a ValueError naming the path for an unknown field or a bad value."""
-    parts, kind = _resolve(config, path)
-    value = _convert(path, kind, value)
-
-    def replace(node, names):
-        if len(names) == 1:
-            return dataclasses.replace(node, **{names[0]: value})
-        return dataclasses.replace(node, **{names[0]: replace(getattr(node, names[0]), names[1:])})
-
-    return replace(config, parts)
 
 
 def parse_sweep(spec: str, config: PlannerConfig = PlannerConfig()) -> tuple[str, tuple]:
@@ -101,8 +45,7 @@ def parse_sweep(spec: str, config: PlannerConfig = PlannerConfig()) -> tuple[str
     if not eq or not path.strip() or not values.strip():
         raise ValueError(f"--sweep {spec!r}: expected PATH=V1,V2,... (e.g. optimizer.lambda_smooth=0.5,1,2)")
     path = path.strip()
-    _, kind = _resolve(config, path)
-    parsed = tuple(_convert(path, kind, v.strip()) for v in values.split(","))
+    parsed = tuple(parse_value(config, path, v.strip()) for v in values.split(","))
     if len(set(parsed)) != len(parsed):
         raise ValueError(f"--sweep {spec!r}: repeated values")
     return path, parsed

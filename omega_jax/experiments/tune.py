@@ -1,6 +1,7 @@
 """Gradient tuning of the planner's cost weights: adam (optax) on a differentiable objective over a training set of
 problems, with the implicit gradients of ``planning.differentiable``; a paired comparison of the tuned and the
-default planner on held-out problems; the tuned weights saved as JSON and read back into a ``PlannerConfig``.
+default planner on held-out problems; the tuned weights saved as JSON and read back into a ``PlannerConfig``
+(``save_tuned`` / ``load_tuned``: ``planning.config_paths``'s, re-exported here).
 
 The parameters are the solver's weights named in ``TuneConfig.params`` (``OptimizerConfig`` fields, each the
 default times exp(u), u the optimised log-factor, starting at 0). Per training problem i, at the plan's
@@ -19,10 +20,7 @@ program each time: the config is static), so the fixed parts follow the weights.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -31,12 +29,12 @@ import optax
 from tqdm import tqdm
 
 from omega_jax.experiments.problems import Problems
-from omega_jax.experiments.sweep import config_value, distance_fields, planner_inputs, run_planner, with_value
+from omega_jax.experiments.sweep import distance_fields, planner_inputs, run_planner
 from omega_jax.geometry.bspline import evaluate_bspline
 from omega_jax.planning import differentiable as D
+from omega_jax.planning.config_paths import config_value, load_tuned, save_tuned, with_value
 from omega_jax.planning.inflated_map import make_map
 from omega_jax.planning.planner import PlannerConfig, pair_term
-from omega_jax.ssc.kitti import write_atomic
 from omega_jax.stats.bootstrap import bootstrap_interval, bootstrap_mean_interval
 
 __all__ = ["TUNABLE", "ObjectiveConfig", "TuneConfig", "compare", "fixed_plans", "load_tuned", "loss_fn", "objective", "references",
@@ -204,25 +202,3 @@ def compare(problems: Problems, base: PlannerConfig, tuned: PlannerConfig, batch
                 f"{name}_diff_hi": hi, f"{name}_relative": float(relative(pairs, 0)) if both.any() else math.nan,
                 f"{name}_relative_lo": rlo, f"{name}_relative_hi": rhi}
     return out
-
-
-def save_tuned(path: str | os.PathLike, values: dict, meta: dict | None = None) -> Path:
-    """Writes {"planner_params": {path: value}, "meta": meta} (``sweep.with_value`` paths) as JSON, atomically."""
-    doc = {"planner_params": dict(values), "meta": meta or {}}
-    return write_atomic(path, (json.dumps(doc, indent=1, default=str) + "\n").encode())
-
-
-def load_tuned(path: str | os.PathLike, config: PlannerConfig = PlannerConfig()) -> PlannerConfig:
-    """``config`` with the planner parameters of a ``save_tuned`` file set; a ValueError naming the file when it
-    has no "planner_params" or a parameter is unknown or bad."""
-    try:
-        doc = json.loads(Path(path).read_text())
-        values = doc["planner_params"]
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise ValueError(f"{path}: not a tuned-parameters file ({e})") from None
-    for name, value in values.items():
-        try:
-            config = with_value(config, name, value)
-        except ValueError as e:
-            raise ValueError(f"{path}: {e}") from None
-    return config

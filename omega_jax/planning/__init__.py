@@ -1,5 +1,7 @@
 """AGR-Planner and the ESDF baseline: the kinodynamic search, EGO-Planner's anchor pairs, the B-spline cost, its
-optimiser and line search, the planner's inflated grid, moving obstacles and lane pools for batched planning.
+optimiser and line search, the planner's inflated grid, moving obstacles and lane pools for batched planning;
+planner-config fields by dotted path with the tuned-parameters file, and batches of planning problems with their
+``.npz`` file.
 """
 
 from omega_jax.planning.anchor_pairs import (
@@ -19,6 +21,15 @@ from omega_jax.planning.bspline_optimizer import (
     check_trajectory,
     optimize,
     optimizer_loop,
+)
+from omega_jax.planning.config_paths import (
+    LIMITS,
+    changed_values,
+    config_value,
+    load_tuned,
+    parse_value,
+    save_tuned,
+    with_value,
 )
 from omega_jax.planning.costs import (
     CollisionTerm,
@@ -103,20 +114,21 @@ from omega_jax.planning.planner_esdf import (
     squared_edt,
     trilinear,
 )
+from omega_jax.planning.problem_sets import Problems, load_problems, save_problems
 
 __all__ = [
-    "anchor_pairs", "bspline_optimizer", "costs", "differentiable", "inflated_map", "kinodynamic_astar", "lane_pool", "linesearch",
-    "movers", "planner", "planner_esdf", "CollisionTerm", "CostTerms", "DiffPlan", "EsdfCollision", "FixedPlan", "GOAL_IN_OBSTACLE",
-    "KinoAstarConfig", "KinoPath", "Loop", "NOT_CONVERGED", "OFF_MAP", "OK", "OccupancyMap", "OptInput",
+    "anchor_pairs", "bspline_optimizer", "config_paths", "costs", "differentiable", "inflated_map", "kinodynamic_astar", "lane_pool", "linesearch",
+    "movers", "planner", "planner_esdf", "problem_sets", "CollisionTerm", "CostTerms", "DiffPlan", "EsdfCollision", "FixedPlan", "GOAL_IN_OBSTACLE",
+    "KinoAstarConfig", "KinoPath", "LIMITS", "Loop", "NOT_CONVERGED", "OFF_MAP", "OK", "OccupancyMap", "OptInput",
     "OptResult", "OptimizerConfig", "PairCollision", "PairData", "PairSet", "PlanParams", "PlanResult", "PlannerConfig",
-    "Problem", "REACHED", "RUNNING", "START_IN_OBSTACLE", "SearchInput", "SolveOptions", "add_pairs", "assemble", "assemble_ground",
-    "batch_maps", "check_trajectory", "clearances", "cost_terms", "curve_energy", "curvature_cost", "dynamic_cost", "dynamic_hits",
+    "Problem", "Problems", "REACHED", "RUNNING", "START_IN_OBSTACLE", "SearchInput", "SolveOptions", "add_pairs", "assemble", "assemble_ground",
+    "batch_maps", "changed_values", "check_trajectory", "clearances", "config_value", "cost_terms", "curve_energy", "curvature_cost", "dynamic_cost", "dynamic_hits",
     "edt_1d", "empty_pairs", "energy", "esdf", "feasibility_cost", "feasibility_ratio", "fitness_cost", "flip_segments",
     "floor_height", "ground_curvatures", "ground_height", "height_above_floor", "inflate", "initial_from_guide",
-    "initial_min_jerk", "input_set", "is_occupied", "known_collision", "least_gaps", "make_map", "mover_gaps",
-    "obvp_cost", "obvp_heuristic", "optimize", "optimizer_loop", "pair_term", "plan", "plan_batch", "plan_differentiable", "plan_fixed", "plan_params",
+    "initial_min_jerk", "input_set", "is_occupied", "known_collision", "least_gaps", "load_problems", "load_tuned", "make_map", "mover_gaps",
+    "obvp_cost", "obvp_heuristic", "optimize", "optimizer_loop", "pair_term", "parse_value", "plan", "plan_batch", "plan_differentiable", "plan_fixed", "plan_params",
     "plan_batch_with_collision", "plan_esdf", "plan_esdf_batch", "plan_with_collision", "polygon_collision_points",
-    "run", "run_pooled", "scale_by_zoom_linesearch", "search_input", "search_loop", "segment_labels",
+    "run", "run_pooled", "save_problems", "save_tuned", "scale_by_zoom_linesearch", "search_input", "search_loop", "segment_labels",
     "smoothness_cost", "soft_clearance", "solve_unrolled", "squared_edt", "terminal_cost", "trial_stepsize", "trilinear", "voxel_index",
-    "weighted_cost", "when",
+    "weighted_cost", "when", "with_value",
 ]

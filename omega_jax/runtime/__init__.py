@@ -1,7 +1,9 @@
-"""Running the programs: device meshes, the persistent compilation cache and the machine facts results depend on.
+"""Running the programs: device meshes, the persistent compilation cache, the machine facts results depend on and
+atomic file writes.
 """
 
 from omega_jax.runtime.compile_cache import cache_dir, enable
+from omega_jax.runtime.files import write_atomic
 from omega_jax.runtime.machine import cpu_isa, cpu_model, device_name, git_commit, machine_info, xla_max_isa
 from omega_jax.runtime.parallel import (
     AXIS,
@@ -16,7 +18,7 @@ from omega_jax.runtime.parallel import (
 )
 
 __all__ = [
-    "compile_cache", "machine", "parallel", "AXIS", "cache_dir", "cpu_isa", "cpu_model", "device_name", "enable",
+    "compile_cache", "files", "machine", "parallel", "AXIS", "cache_dir", "cpu_isa", "cpu_model", "device_name", "enable",
     "git_commit", "initialize", "leading", "machine_info", "make_mesh", "pad_leading", "replicate", "replicated",
-    "shard_leading", "shard_map", "xla_max_isa",
+    "shard_leading", "shard_map", "write_atomic", "xla_max_isa",
 ]

@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-import tempfile
 from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
@@ -21,6 +20,8 @@ from types import MappingProxyType
 
 import numpy as np
 import yaml
+
+from omega_jax.runtime.files import write_atomic  # re-exported: the package's writers use it from here too
 
 __all__ = [
     "GRID_SHAPE",
@@ -197,23 +198,6 @@ def _read_bytes(path: str | os.PathLike, what: str, expected: int | None = None,
             f"(expected {whole} or {whole + multiple} bytes)"
         )
     return data
-
-
-def write_atomic(path: str | os.PathLike, data: bytes) -> Path:
-    """Writes ``data`` to ``path`` atomically: a temporary file in the same directory, fsynced, then renamed over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def _check_shape(array: np.ndarray, shape: tuple, name: str, path) -> None:

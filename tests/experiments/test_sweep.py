@@ -1,4 +1,5 @@
-"""Sweeps (experiments.sweep): field paths, values and grids parsed with errors naming the argument; a sweep of
+"""Sweeps (experiments.sweep): sweep arguments and grids parsed with errors naming the argument (the paths
+themselves: tests/planning/test_config_paths.py); a sweep of
 single plans equals ``planner.plan`` and the measures computed one by one; a batched, padded, pooled sweep equals
 ``vmap(plan)`` of its chunks, measured one by one."""
 
@@ -16,13 +17,7 @@ from omega_jax.planning.planner import PlannerConfig, plan
 BATCH, POOL = 3, 2
 
 
-def test_paths_values_and_grids():
-    cfg = PlannerConfig()
-    assert sweep.with_value(cfg, "optimizer.lambda_smooth", "2").solver.lambda_smooth == 2.0
-    assert sweep.with_value(cfg, "search.w_time", 5).astar.w_time == 5.0
-    assert sweep.with_value(cfg, "topo_segments", "2").topo_segments == 2
-    assert sweep.with_value(cfg, "retry_other_init", "false").retry_other_init is False
-    assert sweep.config_value(cfg, "solver.lambda_collision") == cfg.solver.lambda_collision
+def test_sweep_arguments_and_grids():
     assert sweep.parse_sweep("clearance=0.2, 0.3") == ("clearance", (0.2, 0.3))
     points = sweep.grid(["optimizer.lambda_smooth=0.5,1", "clearance=0.2,0.3,0.4"])
     assert len(points) == 6 and points[1] == {"optimizer.lambda_smooth": 0.5, "clearance": 0.3}

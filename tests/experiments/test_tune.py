@@ -1,8 +1,6 @@
 """Gradient tuning (experiments.tune): the training loss's gradient against float64 central differences of
 re-solves (discrete parts fixed) on converged plans, a few adam steps, the paired comparison of a planner with
-itself, and tuned parameters saved and read back into a PlannerConfig, with errors naming the file."""
-
-import json
+itself, and the tuned config (saving and reading it back: tests/planning/test_config_paths.py)."""
 
 import jax
 import jax.numpy as jnp
@@ -65,18 +63,9 @@ def test_a_planner_compared_with_itself_differs_by_nothing(problems):
         assert out[f"{name}_diff_lo"] == out[f"{name}_diff_hi"] == 0.0
 
 
-def test_tuned_parameters_round_trip(tmp_path):
+def test_tuned_config_scales_the_weights_and_unknown_params_are_refused():
     config = tune.tuned_config(BASE, ("lambda_smooth", "lambda_collision"), [np.log(2.0), np.log(0.5)])
     assert config.solver.lambda_smooth == pytest.approx(2 * BASE.solver.lambda_smooth)
-    values = {"solver.lambda_smooth": config.solver.lambda_smooth, "solver.lambda_collision": config.solver.lambda_collision}
-    path = tune.save_tuned(tmp_path / "tuned.json", values, {"commit": "x"})
-    assert tune.load_tuned(path, BASE) == config
-    assert tune.load_tuned(path, PlannerConfig(clearance=0.4)).clearance == 0.4
-    (tmp_path / "bad.json").write_text(json.dumps({"planner_params": {"solver.lambda_smoth": 1.0}}))
-    with pytest.raises(ValueError, match="bad.json: solver.lambda_smoth: solver has no field"):
-        tune.load_tuned(tmp_path / "bad.json")
-    (tmp_path / "other.json").write_text("{}")
-    with pytest.raises(ValueError, match="other.json: not a tuned-parameters file"):
-        tune.load_tuned(tmp_path / "other.json")
+    assert config.solver.lambda_collision == pytest.approx(0.5 * BASE.solver.lambda_collision)
     with pytest.raises(ValueError, match="--tune.params"):
         tune.tune_weights(random_problems(0, 1), BASE, tune.TuneConfig(params=("v_max",)))
