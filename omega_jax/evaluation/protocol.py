@@ -27,12 +27,16 @@ import numpy as np
 from omega_jax.evaluation import paired, report, video
 from omega_jax.loop import closed_loop, perception, replan, state
 from omega_jax.loop.config import ORACLE_COMPLETIONS, ROBOT_SENSES, LatencyConfig, LoopConfig
+from omega_jax.planning.config_paths import changed_values, config_value, load_tuned, read_tuned, save_tuned
+from omega_jax.planning.planner import PlannerConfig
+from omega_jax.planning.problem_sets import Problems, save_problems
 from omega_jax.runtime import compile_cache, machine, parallel
 from omega_jax.sim import simulator, worlds
 from omega_jax.ssc import registry
 
 __all__ = ["METHODS", "PROTOCOLS", "KIND_SEED", "LATENCY_MODELS", "REFERENCE_FPS", "REFERENCE_PLANNER_S",
-           "ProtocolConfig", "protocol_defaults", "parse_args", "check_args", "method_label", "oracle_movers", "method_latency", "latency_description", "loop_config",
+           "ProtocolConfig", "protocol_defaults", "parse_args", "check_args", "method_label", "oracle_movers", "method_latency", "latency_description", "planner_config",
+           "planner_params_meta", "loop_config", "recorded_problems", "write_problems",
            "paired_planning_time", "run_kind", "write_figures", "write_videos", "save_traces", "run"]
 
 # name -> (planner, completion: "network", "oracle" (the true scene in the network's grid), "oracle_map" (the true
@@ -85,6 +89,14 @@ class ProtocolConfig:
     """> 0: each method's trials go through a batch of this many worlds, a finished trial's slot taken by the next
     (ClosedLoop.run_queue: per trial as in all-at-once batches of that many worlds, so against one batch of all
     trials the same up to XLA's rounding, which differs between batch sizes); 0: all trials in one batch"""
+    planner_params: str = ""
+    """a tuned-parameters file (``python -m omega_jax.experiments tune``'s tuned.json, ``planning.save_tuned``) set
+    on ``loop.planner``, the planner config of every method's loop (both planner kinds), before anything runs; "":
+    none"""
+    save_problems: str = ""
+    """a ``.npz`` file (``planning.save_problems``; the experiments' ``recorded`` family) for the planning problems
+    recorded from every run (the last planner call of each world in each chunk), labelled "method|world kind"; "":
+    none"""
     out: Path = Path("runs/rollout")
     plots: bool = True
     videos: tuple[int, ...] = ()  # trial indices (per method and world kind) to render as GIF videos
@@ -167,6 +179,12 @@ def check_args(args: ProtocolConfig) -> tuple[tuple[str, ...], str | None]:
     if args.loop.fusion.completion != default.fusion.completion:
         raise SystemExit("--loop.fusion.completion: the protocol sets it by method (agr_oracle); use --methods")
     try:
+        dataclasses.replace(args.loop, planner=planner_config(args))  # the loop's own checks of the planner
+    except ValueError as err:
+        raise SystemExit(f"--planner-params {err}") from err
+    if args.save_problems and not args.save_problems.endswith(".npz"):
+        raise SystemExit(f"--save-problems {args.save_problems}: name a .npz file")
+    try:
         parallel.make_mesh(args.devices)
     except ValueError as err:
         raise SystemExit(str(err)) from err
@@ -230,13 +248,28 @@ def latency_description(args: ProtocolConfig, methods: tuple[str, ...]) -> str:
     return "reference (" + "; ".join(parts) + ")"
 
 
+def planner_config(args: ProtocolConfig) -> PlannerConfig:
+    """``args.loop.planner`` with the parameters of the ``args.planner_params`` file set (none: as it is); a
+    ValueError naming the file, and the parameter, when the file or a parameter is bad."""
+    return load_tuned(args.planner_params, args.loop.planner) if args.planner_params else args.loop.planner
+
+
+def planner_params_meta(args: ProtocolConfig) -> dict | None:
+    """The results' record of a ``planner_params`` file: {"file", "values": {path: value as set}} (None: none)."""
+    if not args.planner_params:
+        return None
+    planner = planner_config(args)
+    return {"file": args.planner_params,
+            "values": {path: config_value(planner, path) for path in read_tuned(args.planner_params)}}
+
+
 def loop_config(args: ProtocolConfig, kind: str, planner_kind: str, completion: str | None = "network") -> LoopConfig:
-    """``args.loop`` in world kind ``kind`` with planner ``planner_kind``, completion kind ``completion`` (None: no
-    perception) and the latency model's latencies."""
+    """``args.loop`` in world kind ``kind`` with planner ``planner_kind`` (its config :func:`planner_config`),
+    completion kind ``completion`` (None: no perception) and the latency model's latencies."""
     sim = dataclasses.replace(args.loop.sim, world=worlds.world_config(kind))
     fusion = dataclasses.replace(args.loop.fusion, completion=completion or "network")
     return dataclasses.replace(args.loop, sim=sim, planner_kind=planner_kind, fusion=fusion,
-                               latency=method_latency(args, planner_kind, completion))
+                               planner=planner_config(args), latency=method_latency(args, planner_kind, completion))
 
 
 def _layouts(s: simulator.Sim, seeds: list[int]) -> worlds.Layout:
@@ -263,10 +296,12 @@ def _progress(args: ProtocolConfig, total: float, label: str):
 
 class _ProblemRecorder:
     """The planning problems of a run's worlds: after each chunk, the last planner call of every world that planned
-    in it while running (occupancy bit-packed on the host)."""
+    in it while running (occupancy bit-packed on the host), each with the recorder's ``label`` at the time (the
+    run's "method|world kind"; None: unlabelled)."""
 
     def __init__(self):
         self.problems: list[dict] = []
+        self.label: str | None = None
 
     def __call__(self, before: state.WorldState, after: state.WorldState) -> None:
         planned = (np.asarray(before.outcome) == state.RUNNING) & (
@@ -274,15 +309,45 @@ class _ProblemRecorder:
         problem = jax.tree.map(np.asarray, after.problem)
         for w in np.flatnonzero(planned):
             one = jax.tree.map(lambda a, w=w: a[w], problem)
-            self.problems.append({"occupancy": np.packbits(one.occupancy), "problem": one.replace(occupancy=None)})
+            self.problems.append({"occupancy": np.packbits(one.occupancy), "problem": one.replace(occupancy=None),
+                                  "label": self.label})
+
+    @staticmethod
+    def occupancy(chosen: list[dict], shape: tuple[int, ...]) -> np.ndarray:
+        """(W, X, Y, Z) bool: the chosen problems' occupancy unpacked (``shape``: the local map's)."""
+        return np.stack([np.unpackbits(c["occupancy"], count=int(np.prod(shape))).reshape(shape).astype(bool)
+                         for c in chosen])
 
     @staticmethod
     def stack(chosen: list[dict], shape: tuple[int, ...]) -> state.PlanProblem:
         """The chosen problems as one PlanProblem (leading axis W) with their occupancy (W, X, Y, Z) unpacked."""
-        occ = np.stack([np.unpackbits(c["occupancy"], count=int(np.prod(shape))).reshape(shape).astype(bool)
-                        for c in chosen])
         stacked = jax.tree.map(lambda *xs: np.stack(xs), *(c["problem"] for c in chosen))
-        return jax.tree.map(jax.numpy.asarray, stacked.replace(occupancy=occ))
+        return jax.tree.map(jax.numpy.asarray, stacked.replace(occupancy=_ProblemRecorder.occupancy(chosen, shape)))
+
+
+# A padded mover row of a recorded problem without movers (or with fewer than others): far away, still and of no
+# size, as the loop's unseen tracks (loop.tracking.planner_movers), so no plan comes near it.
+_NO_MOVER = np.array([1e4, 1e4, 0.0, 0.0, 0.0], np.float32)
+
+
+def recorded_problems(recorded: list[dict], shape: tuple[int, ...], resolution: float) -> Problems:
+    """The problems a :class:`_ProblemRecorder` recorded as ``planning.Problems`` (B = len(recorded)), field for
+    field of ``loop.state.PlanProblem`` (start = start_pos) with ``resolution`` (m, the local map's) per problem and
+    occupancy (B, X, Y, Z) of the local map's ``shape``, its origin the map's world-frame corner. Movers (B, K, 5)
+    when any problem has some, K the most any has, the others padded with far-away rows of radius 0 (``_NO_MOVER``;
+    None when none has movers); labels (B,) when every problem has one."""
+    ps = [c["problem"] for c in recorded]
+    field = lambda name: np.stack([np.asarray(getattr(p, name), np.float32) for p in ps])
+    k = max((len(p.movers) for p in ps if p.movers is not None), default=None)
+    movers = None
+    if k is not None:
+        pad = lambda m: np.concatenate([np.asarray(m, np.float32), np.tile(_NO_MOVER, (k - len(m), 1))])
+        movers = np.stack([pad(np.zeros((0, 5), np.float32) if p.movers is None else p.movers) for p in ps])
+    labels = [c.get("label") for c in recorded]
+    return Problems(occupancy=_ProblemRecorder.occupancy(recorded, shape), origin=field("origin"),
+                    resolution=np.full(len(ps), resolution, np.float32), start=field("start_pos"), goal=field("goal"),
+                    start_vel=field("start_vel"), start_acc=field("start_acc"), goal_vel=field("goal_vel"),
+                    movers=movers, labels=None if None in labels else np.array(labels))
 
 
 def paired_planning_time(args: ProtocolConfig, kind: str, recorded: list[dict]) -> dict | None:
@@ -299,14 +364,17 @@ def paired_planning_time(args: ProtocolConfig, kind: str, recorded: list[dict]) 
     return {"world": kind, **row, "times_ms": {p: t.tolist() for p, t in times.items()}}
 
 
-def run_kind(args: ProtocolConfig, kind: str, methods: tuple[str, ...], net, mesh) -> tuple[list[dict], dict, dict]:
+def run_kind(args: ProtocolConfig, kind: str, methods: tuple[str, ...], net, mesh,
+             recorded: list[dict] | None = None) -> tuple[list[dict], dict, dict]:
     """Every method on the same layouts of one world kind (split over ``mesh``): trial records, traces and timing
-    (with ``planning_paired``: :func:`paired_planning_time` when both planners ran)."""
+    (with ``planning_paired``: :func:`paired_planning_time` when both planners ran); ``recorded``: a list the
+    planning problems of every run are appended to (:class:`_ProblemRecorder`'s, labelled "method|kind")."""
     trials = args.trials or PROTOCOLS[args.protocol][0]
     seeds = [args.seed * 1_000_000 + KIND_SEED[kind] + i for i in range(trials)]
     records, traces, timing = [], {}, {"wall_s": 0.0, "world_sim_s": 0.0, "steady_wall_s": 0.0, "steady_world_sim_s": 0.0}
     both_planners = {METHODS[m][0] for m in methods} == {"agr", "esdf"}
-    recorder = _ProblemRecorder() if both_planners and args.paired_problems else None
+    paired = both_planners and args.paired_problems
+    recorder = _ProblemRecorder() if paired or recorded is not None else None
     # Methods that share a planner and a completion kind share one compiled loop.
     def group(m):  # network and no perception share a program (use_perception tells them apart); oracles do not
         planner_kind, completion = METHODS[m]
@@ -322,6 +390,8 @@ def run_kind(args: ProtocolConfig, kind: str, methods: tuple[str, ...], net, mes
             label = method_label(method, net.name if net else None, oracle_movers(args))
             update, chunks, bar = _progress(args, cfg.num_ticks * cfg.tick_dt, f"{label} / {kind}")
             use = METHODS[method][1] is not None
+            if recorder is not None:
+                recorder.label = f"{method}|{kind}"
             if args.world_slots:
                 ws, trace = loop.run_queue(layouts, args.world_slots, use_perception=use, progress=update,
                                            on_chunk=recorder)
@@ -341,8 +411,28 @@ def run_kind(args: ProtocolConfig, kind: str, methods: tuple[str, ...], net, mes
             timing["world_sim_s"] += batch * sum(s for s, _ in chunks)
             timing["steady_wall_s"] += sum(w for _, w in chunks[1:])
             timing["steady_world_sim_s"] += batch * sum(s for s, _ in chunks[1:])
-    timing["planning_paired"] = paired_planning_time(args, kind, recorder.problems) if recorder else None
+    timing["planning_paired"] = paired_planning_time(args, kind, recorder.problems) if paired else None
+    if recorded is not None:
+        recorded += recorder.problems
     return records, traces, timing
+
+
+def write_problems(args: ProtocolConfig, recorded: list[dict]) -> dict[str, Path]:
+    """The recorded planning problems to ``args.save_problems`` (:func:`recorded_problems`, ``planning.save_problems``)
+    and beside it, as ``NAME.planner.json``, the loop's planner config (:func:`planner_config`) as the paths where
+    it differs from ``PlannerConfig()`` (``planning.save_tuned``: a sweep's ``--planner-params`` plans them as the loop
+    did); {file name: path}, empty (and a line printed) when no problem was recorded."""
+    if not recorded:
+        print(f"--save-problems: no planning problems recorded, {args.save_problems} not written")
+        return {}
+    problems = recorded_problems(recorded, args.loop.map.shape, args.loop.map.resolution)
+    path = save_problems(args.save_problems, problems)
+    config = Path(args.save_problems).with_suffix(".planner.json")
+    meta = {"problems": str(path), "planner_params_file": args.planner_params or None}
+    save_tuned(config, changed_values(planner_config(args)), meta)
+    print(f"--save-problems: {len(problems)} planning problems ({problems.occupancy.shape[1:]} voxels of "
+          f"{args.loop.map.resolution} m) written to {path}, the loop's planner config to {config}")
+    return {path.name: path, config.name: config}
 
 
 def _ticks_run(trace: state.Trace, w: int) -> int:
@@ -425,8 +515,9 @@ def run(args: ProtocolConfig) -> dict:
     records, traces = [], {}
     timing = {"wall_s": 0.0, "world_sim_s": 0.0, "steady_wall_s": 0.0, "steady_world_sim_s": 0.0}
     planning_paired = []
+    recorded = [] if args.save_problems else None
     for kind in args.worlds:
-        recs, trs, tim = run_kind(args, kind, methods, net, mesh)
+        recs, trs, tim = run_kind(args, kind, methods, net, mesh, recorded)
         records += recs
         traces.update(trs)
         if tim["planning_paired"] is not None:
@@ -435,12 +526,14 @@ def run(args: ProtocolConfig) -> dict:
     total = time.perf_counter() - start
     rows = report.summarize(records)
     meta = {"command": " ".join(sys.argv), "args": {k: str(v) for k, v in vars(args).items()},
-            "latency_model": latency_description(args, methods),
+            "latency_model": latency_description(args, methods), "planner_params": planner_params_meta(args),
             **machine.machine_info(), "devices": mesh.size, "perception_weights": net.source if net else None,
             "total_wall_s": total, **timing,
             "world_sim_s_per_wall_s": timing["world_sim_s"] / max(timing["wall_s"], 1e-9),
             "steady_world_sim_s_per_wall_s": timing["steady_world_sim_s"] / max(timing["steady_wall_s"], 1e-9)}
-    paths = report.write_results(rows, records, args.out, meta, planning_paired)
+    saved = write_problems(args, recorded) if recorded is not None else {}
+    meta["saved_problems"] = {"file": args.save_problems, "problems": len(recorded)} if recorded is not None else None
+    paths = report.write_results(rows, records, args.out, meta, planning_paired) | saved
     paths["trajectories.npz"] = save_traces(args.out / "trajectories.npz", traces)
     # The table first: a plot or a render that fails afterwards leaves it printed and its files written.
     print(report.markdown_table(rows))

@@ -128,11 +128,17 @@ def markdown_table(rows: list[dict]) -> str:
 
 
 def provenance_line(meta: dict) -> str:
-    """One line naming what the table depends on: device, instruction set, jax, commit, latency model and command
-    (from the keys of ``machine.machine_info`` and the protocol's in ``meta``; absent keys are left out)."""
+    """One line naming what the table depends on: device, instruction set, jax, commit, latency model, tuned planner
+    parameters and command (from the keys of ``machine.machine_info`` and the protocol's in ``meta``; absent keys
+    are left out)."""
+    tuned = meta.get("planner_params")
+    if tuned:
+        meta = meta | {"planner_params": f"{tuned['file']} ("
+                       + ", ".join(f"{k}={v}" for k, v in tuned["values"].items()) + ")"}
     parts = [f"{label} {meta[key]}" for label, key in (("device", "device"), ("instruction set", "isa_used"),
                                                         ("jax", "jax"), ("commit", "commit"),
-                                                        ("latency model", "latency_model"), ("command", "command"))
+                                                        ("latency model", "latency_model"),
+                                                        ("planner parameters", "planner_params"), ("command", "command"))
              if meta.get(key)]
     return "Run on: " + "; ".join(parts) if parts else ""
 

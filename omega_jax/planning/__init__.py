@@ -28,6 +28,7 @@ from omega_jax.planning.config_paths import (
     config_value,
     load_tuned,
     parse_value,
+    read_tuned,
     save_tuned,
     with_value,
 )
@@ -126,7 +127,7 @@ __all__ = [
     "edt_1d", "empty_pairs", "energy", "esdf", "feasibility_cost", "feasibility_ratio", "fitness_cost", "flip_segments",
     "floor_height", "ground_curvatures", "ground_height", "height_above_floor", "inflate", "initial_from_guide",
     "initial_min_jerk", "input_set", "is_occupied", "known_collision", "least_gaps", "load_problems", "load_tuned", "make_map", "mover_gaps",
-    "obvp_cost", "obvp_heuristic", "optimize", "optimizer_loop", "pair_term", "parse_value", "plan", "plan_batch", "plan_differentiable", "plan_fixed", "plan_params",
+    "obvp_cost", "obvp_heuristic", "optimize", "optimizer_loop", "pair_term", "parse_value", "read_tuned", "plan", "plan_batch", "plan_differentiable", "plan_fixed", "plan_params",
     "plan_batch_with_collision", "plan_esdf", "plan_esdf_batch", "plan_with_collision", "polygon_collision_points",
     "run", "run_pooled", "save_problems", "save_tuned", "scale_by_zoom_linesearch", "search_input", "search_loop", "segment_labels",
     "smoothness_cost", "soft_clearance", "solve_unrolled", "squared_edt", "terminal_cost", "trial_stepsize", "trilinear", "voxel_index",

@@ -22,7 +22,8 @@ from pathlib import Path
 from omega_jax.planning.planner import PlannerConfig
 from omega_jax.runtime.files import write_atomic
 
-__all__ = ["LIMITS", "changed_values", "config_value", "load_tuned", "parse_value", "save_tuned", "with_value"]
+__all__ = ["LIMITS", "changed_values", "config_value", "load_tuned", "parse_value", "read_tuned", "save_tuned",
+           "with_value"]
 
 _ALIASES = {"optimizer": "solver", "search": "astar"}
 LIMITS = ("v_max", "a_max", "ground_judge", "kappa_max")  # top-level only: copied into the solver and the search
@@ -110,9 +111,9 @@ def save_tuned(path: str | os.PathLike, values: dict, meta: dict | None = None) 
     return write_atomic(path, (json.dumps(doc, indent=1, default=str) + "\n").encode())
 
 
-def load_tuned(path: str | os.PathLike, config: PlannerConfig = PlannerConfig()) -> PlannerConfig:
-    """``config`` with the planner parameters of a ``save_tuned`` file set; a ValueError naming the file when it
-    cannot be read, has no "planner_params" mapping, or a parameter is unknown or bad."""
+def read_tuned(path: str | os.PathLike) -> dict:
+    """The {path: value} parameters of a ``save_tuned`` file, unchecked against any config; a ValueError naming
+    the file when it cannot be read or has no "planner_params" mapping."""
     try:
         doc = json.loads(Path(path).read_text())
         values = doc["planner_params"]
@@ -122,7 +123,13 @@ def load_tuned(path: str | os.PathLike, config: PlannerConfig = PlannerConfig())
         raise ValueError(f"{path}: cannot read the tuned-parameters file ({e.strerror or e})") from None
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise ValueError(f"{path}: not a tuned-parameters file ({e})") from None
-    for name, value in values.items():
+    return values
+
+
+def load_tuned(path: str | os.PathLike, config: PlannerConfig = PlannerConfig()) -> PlannerConfig:
+    """``config`` with the planner parameters of a ``save_tuned`` file set; a ValueError naming the file when it
+    cannot be read, has no "planner_params" mapping, or a parameter is unknown or bad (naming the parameter)."""
+    for name, value in read_tuned(path).items():
         try:
             config = with_value(config, name, value)
         except ValueError as e:

@@ -110,3 +110,92 @@ def test_labels_name_oracle_movers_in_runs_with_movers():
     assert protocol.method_label("agr", None, True) == "AGR-Planner (no perception) + oracle movers"
     assert protocol.method_label("agr_oracle", None) == "AGR-Planner + oracle completion"
     assert protocol.method_label("esdf_occmamba", "sconet") == "ESDF + sconet"
+
+
+def _with_movers(problems: state.PlanProblem, seed: int = 3) -> state.PlanProblem:
+    """``problems`` with two movers each ((W, 2, 5): x, y, vx, vy, radius), crossing between start and goal."""
+    rng = np.random.default_rng(seed)
+    n = problems.start_pos.shape[0]
+    movers = np.stack([[[rng.uniform(3.5, 4.5), 0.8, 0.0, 0.5, 0.5], [2.5, 5.6, 0.2, -0.4, 0.45]]] * n)
+    return problems.replace(movers=jnp.asarray(movers, jnp.float32))
+
+
+def test_tuned_planner_params_reach_every_methods_loop_and_the_results_meta(tmp_path):
+    from omega_jax.evaluation import report
+    from omega_jax.planning import save_tuned
+
+    path = save_tuned(tmp_path / "tuned.json", {"solver.lambda_smooth": "2.5", "init_from_guide": False})
+    args = protocol.ProtocolConfig(planner_params=str(path))
+    protocol.check_args(args)
+    loop_planner = LoopConfig().planner
+    for planner_kind, completion in set(protocol.METHODS.values()):
+        got = protocol.loop_config(args, "dynamic", planner_kind, completion).planner
+        assert got.solver.lambda_smooth == 2.5 and got.init_from_guide is False
+        assert got.robot_radius == loop_planner.robot_radius and got.solver.check_fraction == loop_planner.solver.check_fraction
+    assert protocol.loop_config(protocol.ProtocolConfig(), "static", "agr").planner == loop_planner
+    meta = protocol.planner_params_meta(args)
+    assert meta == {"file": str(path), "values": {"solver.lambda_smooth": 2.5, "init_from_guide": False}}
+    assert protocol.planner_params_meta(protocol.ProtocolConfig()) is None
+    line = report.provenance_line({"planner_params": meta, "command": "rollout.py"})
+    assert f"planner parameters {path} (solver.lambda_smooth=2.5, init_from_guide=False)" in line
+
+
+@pytest.mark.parametrize("doc, message", [
+    ({"planner_params": {"solver.lambda_smoth": 1.0}}, "--planner-params .*bad.json: solver.lambda_smoth: solver has no field"),
+    ({"planner_params": {"robot_radius": "wide"}}, "bad.json: robot_radius='wide': not a float"),
+    ({"params": {}}, "bad.json: not a tuned-parameters file"),
+    ({"planner_params": {"robot_radius": 3.0}}, "--planner-params .*must stay inside the local map"),
+])
+def test_bad_planner_params_files_stop_before_anything_runs(tmp_path, doc, message):
+    import json
+
+    (tmp_path / "bad.json").write_text(json.dumps(doc))
+    with pytest.raises(SystemExit, match=message):
+        protocol.check_args(protocol.ProtocolConfig(planner_params=str(tmp_path / "bad.json")))
+    with pytest.raises(SystemExit, match="missing.json: cannot read"):
+        protocol.check_args(protocol.ProtocolConfig(planner_params=str(tmp_path / "missing.json")))
+
+
+def test_recorded_problems_round_trip_through_the_experiments_file_and_plan_the_same(tmp_path):
+    import jax
+
+    from omega_jax.experiments import load_family, load_problems, planner_inputs
+    from omega_jax.experiments.families import FamilyConfig
+    from omega_jax.planning import PlannerConfig, load_tuned, planner
+
+    static, dynamic = _problems(2, seed=4), _with_movers(_problems(1, seed=5))
+    rec = protocol._ProblemRecorder()
+    for label, problems in (("agr|static", static), ("omega|dynamic", dynamic)):
+        rec.label = label
+        n = problems.start_pos.shape[0]
+        rec(_world([state.RUNNING] * n, [0] * n, problems), _world([state.RUNNING] * n, [1] * n, problems))
+    cfg = LoopConfig()
+    args = protocol.ProtocolConfig(save_problems=str(tmp_path / "rec.npz"))
+    paths = protocol.write_problems(args, rec.problems)
+    assert set(paths) == {"rec.npz", "rec.planner.json"}
+    # The planner config beside the file rebuilds the loop's from the experiments' default.
+    assert load_tuned(paths["rec.planner.json"], PlannerConfig()) == cfg.planner
+    back = load_problems(paths["rec.npz"])
+    assert len(load_family(FamilyConfig(kind="recorded", count=0, path=str(paths["rec.npz"])))) == 3
+    np.testing.assert_array_equal(back.labels, ["agr|static", "agr|static", "omega|dynamic"])
+    np.testing.assert_array_equal(back.resolution.astype(np.float32), np.float32(cfg.map.resolution))
+    originals = [jax.tree.map(lambda a, w=w: np.asarray(a[w]), static) for w in range(2)] + [
+        jax.tree.map(lambda a: np.asarray(a[0]), dynamic)]
+    for i, p in enumerate(originals):
+        np.testing.assert_array_equal(back.occupancy[i], p.occupancy)
+        for mine, theirs in (("origin", "origin"), ("start", "start_pos"), ("start_vel", "start_vel"),
+                             ("start_acc", "start_acc"), ("goal", "goal"), ("goal_vel", "goal_vel")):
+            np.testing.assert_array_equal(back.__getattribute__(mine)[i], getattr(p, theirs))
+    np.testing.assert_array_equal(back.movers[2], originals[2].movers)
+    np.testing.assert_array_equal(back.movers[:2], np.broadcast_to(protocol._NO_MOVER, (2, 2, 5)))
+    # The loaded problem plans as the loop's call planned the original (same program, float32 inputs).
+    run = jax.jit(planner.plan, static_argnums=7)
+    p = originals[2]
+    want = run(p.occupancy, p.origin, jnp.float32(cfg.map.resolution), p.start_pos, p.start_vel, p.start_acc, p.goal,
+               cfg.planner, p.movers, p.goal_vel)
+    occ, origin, res, start, vel, acc, goal, movers, goal_vel = (None if a is None else a[2]
+                                                                 for a in planner_inputs(back))
+    got = run(occ, origin, res, start, vel, acc, goal, cfg.planner, movers, goal_vel)
+    assert int(got.status) == int(want.status) and bool(got.success) == bool(want.success)
+    np.testing.assert_allclose(np.asarray(got.control_points), np.asarray(want.control_points), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(float(got.duration), float(want.duration), rtol=1e-5)

@@ -64,6 +64,8 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     (["--latency-model", "reference", "--loop.latency.planner", "0.1"], "--loop.latency"),
     (["--videos", "2"], "--videos: trial indices \\[2\\]"),
     (["--videos", "0", "--video-size", "8", "8"], "16 pixels"),
+    (["--planner-params", "/nonexistent/tuned.json"], "--planner-params /nonexistent/tuned.json: cannot read"),
+    (["--save-problems", "problems.txt"], "--save-problems problems.txt: name a .npz file"),
 ])
 def test_cli_rejects_bad_options(argv, message, capsys):
     """Before anything runs: the protocol's checks exit with their message, a config's own checks through tyro
