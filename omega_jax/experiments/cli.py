@@ -98,9 +98,9 @@ def run_sweep_command(args: SweepArgs) -> list[dict]:
 
 def run_tune_command(args: TuneArgs) -> dict:
     """Tunes on the training family, compares on the held-out one and writes tuned.json and results.json."""
-    same = lambda f: (f.kind, f.seed, f.path)
+    same = lambda f: (f.kind, f.seed, f.path, f.label)
     if same(args.train) == same(args.held_out):
-        raise ValueError("--train and --held-out draw from the same problems (kind, seed and path): the held-out "
+        raise ValueError("--train and --held-out draw from the same problems (kind, seed, path and label): the held-out "
                          "problems must differ (e.g. --held-out.seed 1)")
     base = base_config(args.set)
     train, held_out = load_family(args.train), load_family(args.held_out)

@@ -32,14 +32,18 @@ _KITTI_VOXEL = 0.2  # m
 @dataclasses.dataclass(frozen=True)
 class FamilyConfig:
     """A problem family: ``kind`` (generated: seeded obstacle fields; recorded: the problems of a
-    ``save_problems`` file at ``path``, the first ``count``, or all when count is 0; kitti: ``count`` cuts of the
-    voxel files under the directory ``path``), ``count`` problems, drawn with ``seed``."""
+    ``save_problems`` file at ``path``, those labelled ``label`` if given, the first ``count``, or all when count is
+    0; kitti: ``count`` cuts of the voxel files under the directory ``path``), ``count`` problems, drawn with
+    ``seed``."""
 
     kind: Literal["generated", "recorded", "kitti"] = "generated"
     count: int = 1000
     seed: int = 0
     path: str = ""
     """recorded: the .npz file; kitti: a directory searched for ``**/voxels/*.bin``"""
+    label: str = ""
+    """recorded: only the problems with this label (rollout.py --save-problems labels them "method|world kind",
+    e.g. omega|dynamic); "": all"""
 
 
 def _dilate(occ: np.ndarray, half: int) -> np.ndarray:
@@ -123,6 +127,8 @@ def load_family(family: FamilyConfig) -> Problems:
     """The problems ``family`` names; a ValueError naming the bad field otherwise."""
     if family.count < 0:
         raise ValueError(f"--family.count {family.count}: must be >= 0")
+    if family.label and family.kind != "recorded":
+        raise ValueError(f"--family.label {family.label!r}: only recorded families have labels")
     if family.kind == "generated":
         if family.count == 0:
             raise ValueError("--family.count 0: generated families need a count")
@@ -133,5 +139,11 @@ def load_family(family: FamilyConfig) -> Problems:
         raise ValueError(f"--family.path: the {family.kind} family needs a path")
     if family.kind == "recorded":
         problems = load_problems(family.path)
+        if family.label:
+            have = [] if problems.labels is None else sorted(set(problems.labels.tolist()))
+            if family.label not in have:
+                raise ValueError(f"--family.label {family.label!r}: {family.path} has "
+                                 f"{'labels ' + ', '.join(have) if have else 'no labels'}")
+            problems = problems.subset(np.flatnonzero(problems.labels == family.label))
         return problems.subset(slice(0, family.count or len(problems)))
     return kitti_problems(family.path, family.count, family.seed)

@@ -1,5 +1,6 @@
 """rollout.py end to end on a tiny run (the toy world, two trials, one method; the loop program is the one
-test_closed_loop compiles, so the persistent cache serves it), and its option errors."""
+test_closed_loop compiles, so the persistent cache serves it) with a tuned-parameters file and its planning
+problems saved, and its option errors."""
 
 import json
 import re
@@ -9,6 +10,7 @@ import pytest
 import rollout
 from omega_jax.evaluation import video
 from omega_jax.loop import LoopConfig
+from omega_jax.planning import load_problems, load_tuned, save_tuned
 
 try:
     video.check_renderer()
@@ -22,7 +24,11 @@ TINY = ["--worlds", "toy", "--trials", "2", "--methods", "agr", "--perception", 
 
 def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     videos = ["--videos", "1", "--video-size", "64", "48"] if RENDERS else []
-    result = rollout.main(TINY + ["--out", str(tmp_path)] + videos)
+    # A tuned-parameters file of the loop's own value (the same compiled loop) and the recorded problems saved.
+    smooth = LoopConfig().planner.solver.lambda_smooth
+    tuned = save_tuned(tmp_path / "tuned.json", {"solver.lambda_smooth": smooth})
+    saved = ["--planner-params", str(tuned), "--save-problems", str(tmp_path / "problems.npz")]
+    result = rollout.main(TINY + ["--out", str(tmp_path)] + videos + saved)
     printed = capsys.readouterr().out
     assert "| AGR-Planner (no perception) + oracle movers | toy | 2 |" in printed  # the toy world has movers
     for name in ("results.md", "results.csv", "results.json", "trials.json", "trajectories.npz", "summary.png",
@@ -34,6 +40,13 @@ def test_cli_writes_table_csv_json_and_pngs(tmp_path, capsys):
     rows = json.loads((tmp_path / "results.json").read_text())["rows"]
     assert rows[0]["trials"] == 2 and 0 <= rows[0]["ci_low"] <= rows[0]["success_rate"] <= rows[0]["ci_high"] <= 1
     assert result["meta"]["world_sim_s_per_wall_s"] > 0
+    meta = json.loads((tmp_path / "results.json").read_text())["meta"]
+    assert meta["planner_params"] == {"file": str(tuned), "values": {"solver.lambda_smooth": smooth}}
+    assert f"planner parameters {tuned}" in (tmp_path / "results.md").read_text()
+    problems = load_problems(tmp_path / "problems.npz")
+    assert len(problems) == meta["saved_problems"]["problems"] > 0 and set(problems.labels) == {"agr|toy"}
+    assert problems.occupancy.shape[1:] == LoopConfig().map.shape and problems.movers is not None
+    assert load_tuned(tmp_path / "problems.planner.json") == LoopConfig().planner
     if RENDERS:  # one frame per tick of trial 1, up to the tick it ended in
         from PIL import Image
 

@@ -1,7 +1,10 @@
 """Problem families (experiments.families): KITTI cuts of synthetic voxel files (ssc.synth's street scenes
 rasterised) start at the road, have free start and goal cells after inflation and are seeded; the real mini
-SemanticKITTI voxels when present; the family dispatcher's errors name the argument."""
+SemanticKITTI voxels when present; recorded problems chosen by label; the family dispatcher's errors name the
+argument."""
 
+import dataclasses
+import re
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +65,18 @@ def test_kitti_cuts_of_the_real_mini_sample():
     _check(kitti_problems(MINI, 8, seed=0))
 
 
+def test_recorded_families_choose_problems_by_label(tmp_path):
+    p = random_problems(0, 4)
+    labels = np.array(["omega|static", "agr|static", "omega|static", "omega|dynamic"])
+    save_problems(tmp_path / "p.npz", dataclasses.replace(p, labels=labels))
+    family = FamilyConfig(kind="recorded", count=0, path=str(tmp_path / "p.npz"), label="omega|static")
+    chosen = load_family(family)
+    np.testing.assert_array_equal(chosen.occupancy, p.occupancy[[0, 2]])
+    assert len(load_family(dataclasses.replace(family, count=1))) == 1
+    with pytest.raises(ValueError, match=re.escape("has labels agr|static, omega|dynamic, omega|static")):
+        load_family(dataclasses.replace(family, label="esdf|static"))
+
+
 def test_family_errors_name_the_argument(tmp_path, voxel_root):
     with pytest.raises(FileNotFoundError, match="no voxels/"):
         kitti_problems(tmp_path, 2)
@@ -73,4 +88,8 @@ def test_family_errors_name_the_argument(tmp_path, voxel_root):
         kitti_problems(voxel_root, 2, min_ground=1.1, attempts=2)
     save_problems(tmp_path / "p.npz", random_problems(0, 3))
     assert len(load_family(FamilyConfig(kind="recorded", count=2, path=str(tmp_path / "p.npz")))) == 2
+    with pytest.raises(ValueError, match=re.escape("--family.label 'omega|static': ") + ".*p.npz has no labels"):
+        load_family(FamilyConfig(kind="recorded", path=str(tmp_path / "p.npz"), label="omega|static"))
+    with pytest.raises(ValueError, match="only recorded families have labels"):
+        load_family(FamilyConfig(label="omega|static"))
     assert len(load_family(FamilyConfig(kind="kitti", count=2, path=str(voxel_root)))) == 2
