@@ -4,8 +4,9 @@ machines): the trial records pooled, the summary, failures by cause and the pair
     python -m omega_jax.evaluation.combine --out DIR --runs RUN_DIR [RUN_DIR ...] [--labels LABEL ...]
 
 Each RUN_DIR holds a ``rollout.py`` run's ``trials.json`` and ``results.json``. ``--labels`` renames each run's
-methods (one label per run, for runs of one method each that differ only in their options, e.g. the movers'
-source), so that the runs' rows stay apart. The runs' ``meta`` (command, machine, latency model) are kept in the
+methods (one label per run, for runs that differ only in their options, e.g. the movers' source), so that the
+runs' rows stay apart: ``LABEL`` renames the one method of a run, ``METHOD=LABEL`` only that method of a run of
+several, ``-`` keeps a run's own labels. The runs' ``meta`` (command, machine, latency model) are kept in the
 combined results.json under ``meta.runs``.
 """
 
@@ -26,7 +27,8 @@ __all__ = ["CombineArgs", "combine", "main"]
 class CombineArgs:
     out: Path  # the combined results folder
     runs: tuple[Path, ...]  # rollout.py output folders (each with trials.json and results.json)
-    labels: tuple[str, ...] = ()  # one method label per run (runs of one method each); default: the runs' own
+    # one per run: LABEL (a run of one method), METHOD=LABEL (one method of a run), - (keep); default: the runs' own
+    labels: tuple[str, ...] = ()
 
 
 def _read(path: Path) -> list | dict:
@@ -50,10 +52,17 @@ def combine(args: CombineArgs) -> dict:
         records = _read(run / "trials.json")
         results = _read(run / "results.json")
         methods = sorted({t["method"] for t in records})
-        if args.labels:
+        label = args.labels[i] if args.labels else "-"
+        if "=" in label:
+            old, new = label.split("=", 1)
+            if old not in methods:
+                raise SystemExit(f"--labels: {run} holds no method {old!r} (it holds {methods})")
+            records = [{**t, "method": new} if t["method"] == old else t for t in records]
+        elif label != "-":
             if len(methods) != 1:
-                raise SystemExit(f"--labels: {run} holds {len(methods)} methods ({methods}); label runs of one method")
-            records = [{**t, "method": args.labels[i]} for t in records]
+                raise SystemExit(f"--labels: {run} holds {len(methods)} methods ({methods}); label runs of one method "
+                                 "or name the method (METHOD=LABEL)")
+            records = [{**t, "method": label} for t in records]
         trials += records
         runs.append({"folder": str(run), "methods": methods, **results.get("meta", {})})
         planning += results.get("planning_time_paired", [])

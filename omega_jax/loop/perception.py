@@ -15,6 +15,7 @@ voxel centres and fused by :func:`omega_jax.mapping.local_map.mark_predicted` (t
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import warnings
 from pathlib import Path
 from typing import Any
@@ -146,17 +147,33 @@ def network_inputs(config, world_points: jax.Array, hit: jax.Array, cls: jax.Arr
     return points, inside, occupancy.reshape(config.grid_shape)
 
 
+# Half-width (grid voxels) of the tie band at the grid's voxel faces in :func:`to_local_map`.
+FACE_TIE = 0.01
+
+
 def to_local_map(config, map_cfg: local_map.MapConfig, m: local_map.LocalMap, obstacle: jax.Array, pos: jax.Array,
                  yaw: jax.Array, wheel_radius: float) -> tuple[jax.Array, jax.Array]:
     """The network's obstacle voxels (grid (X, Y, Z) bool, virtual LiDAR frame of the robot at ``pos`` / ``yaw``
     when it was scanned) looked up at the local map's voxel centres: (map X, Y, Z) bool obstacles, and (map X,
-    Y, Z) bool the map voxels inside the network's grid."""
+    Y, Z) bool the map voxels inside the network's grid.
+
+    A map centre within :data:`FACE_TIE` grid voxels of a grid voxel's face takes both voxels beside the face and
+    is an obstacle (or inside) only if both are: a map voxel split evenly by the face is at most half filled. This
+    is not a corner case: in z the 0.1 m map voxels from the floor and the 0.2 m grid from 0.15 m below it put
+    every other map centre on a face, where float rounding would otherwise pick a side, differently on other
+    devices (a wall 2 m high became 2.1 m high on a GPU, closing the way over it)."""
     origin, rot = _frame(pos, yaw, wheel_radius)
     local = (local_map.voxel_centres(map_cfg, m) - origin) @ rot
-    ijk = jnp.floor((local - jnp.asarray(config.origin)) / config.voxel_size).astype(jnp.int32)
-    inside = jnp.all((ijk >= 0) & (ijk < jnp.asarray(config.grid_shape)), axis=-1)
-    ijk = jnp.clip(ijk, 0, jnp.asarray(config.grid_shape) - 1)
-    return inside & obstacle[ijk[..., 0], ijk[..., 1], ijk[..., 2]], inside
+    u = (local - jnp.asarray(config.origin)) / config.voxel_size  # (X, Y, Z, 3) continuous grid coordinates
+    shape = jnp.asarray(config.grid_shape)
+    obstacle_all = inside_all = True
+    for offset in itertools.product((-FACE_TIE, FACE_TIE), repeat=3):  # the 8 corners of the tie box
+        ijk = jnp.floor(u + jnp.asarray(offset, u.dtype)).astype(jnp.int32)
+        inside = jnp.all((ijk >= 0) & (ijk < shape), axis=-1)
+        ijk = jnp.clip(ijk, 0, shape - 1)
+        obstacle_all = obstacle_all & inside & obstacle[ijk[..., 0], ijk[..., 1], ijk[..., 2]]
+        inside_all = inside_all & inside
+    return obstacle_all, inside_all
 
 
 def predict_obstacles(perception: Perception, state, points: jax.Array, point_mask: jax.Array,

@@ -44,3 +44,21 @@ def test_combine_names_bad_input(tmp_path):
     a = _run(tmp_path / "a", "A", ["success"])
     with pytest.raises(SystemExit, match="--labels: 2 labels for 1 runs"):
         combine.combine(combine.CombineArgs(out=tmp_path / "o", runs=(a,), labels=("x", "y")))
+
+
+def test_labels_rename_one_method_of_a_run_or_keep_a_runs_own(tmp_path):
+    """METHOD=LABEL renames only that method of a run of several; - keeps a run's labels; a method the run does not
+    hold, or a plain label for a run of several methods, is an error naming the run."""
+    a = tmp_path / "a"
+    a.mkdir()
+    records = [_trial("OMEGA", 0, "success"), _trial("AGR", 0, "collision")]
+    (a / "trials.json").write_text(json.dumps(records))
+    (a / "results.json").write_text(json.dumps({"meta": {}, "rows": []}))
+    b = _run(tmp_path / "b", "OMEGA", ["timeout"])
+    result = combine.combine(combine.CombineArgs(out=tmp_path / "o", runs=(a, b), labels=("-", "OMEGA=OMEGA (view)")))
+    assert sorted((t["method"], t["outcome"]) for t in result["trials"]) == [
+        ("AGR", "collision"), ("OMEGA", "success"), ("OMEGA (view)", "timeout")]
+    with pytest.raises(SystemExit, match="holds no method 'SCONet'"):
+        combine.combine(combine.CombineArgs(out=tmp_path / "o", runs=(a,), labels=("SCONet=x",)))
+    with pytest.raises(SystemExit, match="name the method"):
+        combine.combine(combine.CombineArgs(out=tmp_path / "o", runs=(a,), labels=("x",)))

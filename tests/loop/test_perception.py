@@ -105,7 +105,8 @@ def test_perception_grid_round_trip():
     marked, covered = perception.to_local_map(net_cfg, mcfg, m, occ.astype(bool), pos, yaw, wheel)
     flat, inside = local_map.voxel_index(mcfg, m, pts[:2])
     assert bool(jnp.all(inside)) and bool(jnp.all(marked.ravel()[flat]))
-    assert 2 * 8 <= int(marked.sum()) <= 2 * 27  # one 0.2 m voxel covers 8 map voxels (more when straddling)
+    # One 0.2 m voxel alone: 2 x 2 map centres across, 1 up (the centres on its floor and top face are ties: free).
+    assert int(marked.sum()) == 2 * 4
     # The footprint: map voxels whose centres, in the virtual LiDAR frame (numpy: turned back by -yaw about the
     # sensor), fall in the network's box; here the half of the map ahead of the robot (+y), floor to top.
     c = np.asarray(local_map.voxel_centres(mcfg, m)).reshape(-1, 3)
@@ -116,7 +117,8 @@ def test_perception_grid_round_trip():
     lo = np.asarray(net_cfg.origin)
     hi = lo + np.asarray(net_cfg.grid_shape) * net_cfg.voxel_size
     box = np.all((local >= lo) & (local < hi), axis=1)
-    clear = np.min(np.abs(np.concatenate([local - lo, local - hi], axis=1)), axis=1) > 1e-4  # centres on a face
+    near_face = perception.FACE_TIE * net_cfg.voxel_size + 1e-4  # centres on (or within a tie of) a face
+    clear = np.min(np.abs(np.concatenate([local - lo, local - hi], axis=1)), axis=1) > near_face
     np.testing.assert_array_equal(np.asarray(covered).ravel()[clear], box[clear])  # round either way in float32
     assert clear.mean() > 0.95
     assert 0.4 < box.mean() < 0.6 and not np.asarray(marked).ravel()[~box].any()
@@ -124,6 +126,51 @@ def test_perception_grid_round_trip():
     assert not obstacle[0] and not obstacle[9] and obstacle[13] and obstacle[14] and obstacle[5]
     static = perception.obstacle_classes(20, movers=False)  # SemanticKITTI's 1-8: vehicles and people
     np.testing.assert_array_equal(static, obstacle & (np.arange(20) > 8))
+
+
+def _map_obstacles_by_faces(net_cfg, centres, obstacle, pos, yaw, wheel):
+    """numpy float64 reference of ``to_local_map``'s rule: a map centre's grid voxel, or, on a grid voxel's face
+    (within 1e-6 voxels), both voxels beside it (an obstacle only if every one is); and which centres lie within
+    1e-6..2 FACE_TIE voxels of a face (where float32 may decide either way)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    origin = np.array([pos[0], pos[1], wheel + robot.LIDAR_OFFSET[2]]) + rot @ np.array([*robot.LIDAR_OFFSET[:2], 0.0])
+    u = ((centres - origin) @ rot - np.asarray(net_cfg.origin)) / net_cfg.voxel_size
+    gap = np.abs(u - np.round(u))
+    on_face = gap < 1e-6
+    ambiguous = np.any((gap >= 1e-6) & (gap <= 2 * perception.FACE_TIE), axis=-1)
+    shape = np.asarray(net_cfg.grid_shape)
+    want = np.ones(u.shape[:-1], bool)
+    for lo_side in np.ndindex(2, 2, 2):
+        ijk = np.where(on_face, np.round(u) - np.asarray(lo_side), np.floor(u)).astype(int)
+        inside = np.all((ijk >= 0) & (ijk < shape), axis=-1)
+        ijk = np.clip(ijk, 0, shape - 1)
+        want &= inside & obstacle[ijk[..., 0], ijk[..., 1], ijk[..., 2]]
+    return want, ambiguous
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_map_lookup_splits_ties_at_grid_faces_the_same_everywhere(seed):
+    """``to_local_map`` against the float64 reference on a random obstacle grid at a random pose of a robot on
+    its wheels (so every other map centre lies on a grid face in z), and unchanged when the pose moves by 1e-5 m
+    or 1e-6 rad (the last bits of rounding): one answer on every device."""
+    net_cfg = types.SimpleNamespace(**perception.GRID)
+    rng = np.random.default_rng(seed)
+    obstacle = rng.random(net_cfg.grid_shape) < 0.5
+    mcfg = loop_config.MAP
+    wheel = 0.1
+    pos = np.array([*rng.uniform(-5, 5, 2), wheel])
+    yaw = float(rng.uniform(-np.pi, np.pi)) if seed else 0.0  # seed 0: axis-aligned, faces in x and y too
+    m = local_map.empty_map(mcfg, jnp.asarray(pos).at[2].set(0.0))
+    centres = np.asarray(local_map.voxel_centres(mcfg, m), np.float64)
+    want, ambiguous = _map_obstacles_by_faces(net_cfg, centres, obstacle, pos, yaw, wheel)
+    lookup = jax.jit(lambda p, y: perception.to_local_map(net_cfg, mcfg, m, jnp.asarray(obstacle), p, y, wheel)[0])
+    got = np.asarray(lookup(jnp.asarray(pos, jnp.float32), jnp.asarray(yaw, jnp.float32)))
+    assert want.sum() > 1000 and ambiguous.mean() < 0.2
+    np.testing.assert_array_equal(got[~ambiguous], want[~ambiguous])
+    for dp, dy in ((1e-5, 0.0), (-1e-5, 1e-6), (0.0, -1e-6)):
+        moved = np.asarray(lookup(jnp.asarray(pos + dp, jnp.float32), jnp.asarray(yaw + dy, jnp.float32)))
+        np.testing.assert_array_equal(moved[~ambiguous], got[~ambiguous])
 
 
 def test_oracle_obstacles_are_the_true_scene_in_the_networks_grid():
