@@ -6,7 +6,7 @@ machines): the trial records pooled, the summary, failures by cause and the pair
 Each RUN_DIR holds a ``rollout.py`` run's ``trials.json`` and ``results.json``. ``--labels`` renames each run's
 methods (one label per run, for runs that differ only in their options, e.g. the movers' source), so that the
 runs' rows stay apart: ``LABEL`` renames the one method of a run, ``METHOD=LABEL`` only that method of a run of
-several, ``-`` keeps a run's own labels. The runs' ``meta`` (command, machine, latency model) are kept in the
+several (``A=X;B=Y`` two of them), ``-`` keeps a run's own labels. The runs' ``meta`` (command, machine, latency model) are kept in the
 combined results.json under ``meta.runs``.
 """
 
@@ -27,7 +27,8 @@ __all__ = ["CombineArgs", "combine", "main"]
 class CombineArgs:
     out: Path  # the combined results folder
     runs: tuple[Path, ...]  # rollout.py output folders (each with trials.json and results.json)
-    # one per run: LABEL (a run of one method), METHOD=LABEL (one method of a run), - (keep); default: the runs' own
+    # one per run: LABEL (a run of one method), METHOD=LABEL[;METHOD=LABEL] (methods of a run), - (keep); default:
+    # the runs' own
     labels: tuple[str, ...] = ()
 
 
@@ -54,10 +55,11 @@ def combine(args: CombineArgs) -> dict:
         methods = sorted({t["method"] for t in records})
         label = args.labels[i] if args.labels else "-"
         if "=" in label:
-            old, new = label.split("=", 1)
-            if old not in methods:
-                raise SystemExit(f"--labels: {run} holds no method {old!r} (it holds {methods})")
-            records = [{**t, "method": new} if t["method"] == old else t for t in records]
+            renames = dict(part.split("=", 1) for part in label.split(";"))
+            for old in renames:
+                if old not in methods:
+                    raise SystemExit(f"--labels: {run} holds no method {old!r} (it holds {methods})")
+            records = [{**t, "method": renames.get(t["method"], t["method"])} for t in records]
         elif label != "-":
             if len(methods) != 1:
                 raise SystemExit(f"--labels: {run} holds {len(methods)} methods ({methods}); label runs of one method "

@@ -47,7 +47,7 @@ def test_combine_names_bad_input(tmp_path):
 
 
 def test_labels_rename_one_method_of_a_run_or_keep_a_runs_own(tmp_path):
-    """METHOD=LABEL renames only that method of a run of several; - keeps a run's labels; a method the run does not
+    """METHOD=LABEL renames only that method of a run of several (two with ;); - keeps a run's labels; a method the run does not
     hold, or a plain label for a run of several methods, is an error naming the run."""
     a = tmp_path / "a"
     a.mkdir()
@@ -58,6 +58,8 @@ def test_labels_rename_one_method_of_a_run_or_keep_a_runs_own(tmp_path):
     result = combine.combine(combine.CombineArgs(out=tmp_path / "o", runs=(a, b), labels=("-", "OMEGA=OMEGA (view)")))
     assert sorted((t["method"], t["outcome"]) for t in result["trials"]) == [
         ("AGR", "collision"), ("OMEGA", "success"), ("OMEGA (view)", "timeout")]
+    both = combine.combine(combine.CombineArgs(out=tmp_path / "o", runs=(a,), labels=("OMEGA=X;AGR=Y",)))
+    assert sorted(t["method"] for t in both["trials"]) == ["X", "Y"]
     with pytest.raises(SystemExit, match="holds no method 'SCONet'"):
         combine.combine(combine.CombineArgs(out=tmp_path / "o", runs=(a,), labels=("SCONet=x",)))
     with pytest.raises(SystemExit, match="name the method"):
