@@ -246,6 +246,10 @@ def fit(config: TrainConfig, resume: bool = False, progress: bool = True, device
     another count. Raises NonFiniteLoss when a step is not finite.
     """
     mesh = training_mesh(config, devices)
+    ckpts = checkpoint.open_checkpoints(config.run_dir)
+    # Before the data and the model are built: a run that would overwrite another's checkpoints stops at once.
+    if not resume and ckpts.last.latest_step() is not None:
+        raise FileExistsError(f"{config.run_dir}: holds checkpoints; pass --resume to continue, or another --run-dir")
     session = open_session(config)
     train_frames = session.frames("train")
     per_epoch = train_step.steps_per_epoch(len(train_frames), config.batch_size)
@@ -257,11 +261,8 @@ def fit(config: TrainConfig, resume: bool = False, progress: bool = True, device
     # grain's default reads ahead 500 elements; here an element is a batch (~40 MB at the paper's grid).
     read = grain.ReadOptions(num_threads=config.loader_threads, prefetch_buffer_size=config.prefetch_batches)
     batches = iter(dataset.to_iter_dataset(read))
-    ckpts = checkpoint.open_checkpoints(config.run_dir)
     if resume:
         state = _resume(ckpts, state, batches, config)
-    elif ckpts.last.latest_step() is not None:
-        raise FileExistsError(f"{config.run_dir}: holds checkpoints; pass --resume to continue, or another --run-dir")
     # Fresh and restored states alike go to the mesh, so a fresh and a resumed run compile the same program (and
     # share its compilation-cache entry).
     state = parallel.replicate(state, mesh)
