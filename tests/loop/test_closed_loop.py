@@ -207,11 +207,15 @@ def test_view_region_fuses_only_inside_the_cameras_field_of_view():
     ahead = np.where(rel[..., 0] > 0, rel[..., 0], 1.0)
     inside = ((rel[..., 0] > 0) & (np.abs(rel[..., 1]) / ahead < th) & (np.abs(rel[..., 2]) / ahead < tv)
               & (np.linalg.norm(rel, axis=-1) <= config.CAMERA.max_range))
+    # Centres within 1e-4 of the frustum's faces or range (in tangent, m) may fall either way in float32.
+    edge = np.minimum.reduce([np.abs(np.abs(rel[..., 1]) / ahead - th), np.abs(np.abs(rel[..., 2]) / ahead - tv),
+                              np.abs(np.linalg.norm(rel, axis=-1) - config.CAMERA.max_range), np.abs(rel[..., 0])])
+    clear = edge > 1e-4
     new = lambda m: (m.logodds > 0) & ~before.observed  # noqa: E731 (the fused predictions)
     assert new(grid).sum() > 50 and (new(grid) & ~inside).sum() > 10
-    assert (new(view) & inside).sum() > 10
-    np.testing.assert_array_equal(new(view), new(grid) & inside)
-    assert not (view.completed & ~inside).any() and view.completed.sum() < grid.completed.sum()
+    assert (new(view) & inside).sum() > 10 and clear.mean() > 0.99
+    np.testing.assert_array_equal(new(view)[clear], (new(grid) & inside)[clear])
+    assert not (view.completed & ~inside & clear).any() and view.completed.sum() < grid.completed.sum()
 
 
 def test_tracker_from_returns_follows_the_movers():
