@@ -201,10 +201,12 @@ def check_args(args: ProtocolConfig) -> tuple[tuple[str, ...], str | None]:
     return tuple(names), (args.perception if uses_net else None)
 
 
-def method_label(method: str, net: str | None, oracle_movers: bool = False) -> str:
+def method_label(method: str, net: str | None, oracle_movers: bool | str = False) -> str:
     """A method's row label; ``oracle_movers``: the run's movers come from the simulator's states (a ground-truth
-    bound), said in the label."""
-    suffix = " + oracle movers" if oracle_movers else ""
+    bound), said in the label: True or "oracle" those seen ("+ oracle movers"), "oracle_all" all of them ("+ all
+    movers (oracle)")."""
+    suffix = {False: "", True: " + oracle movers", "oracle": " + oracle movers",
+              "oracle_all": " + all movers (oracle)"}[oracle_movers]
     planner_name = {"agr": "AGR-Planner", "esdf": "ESDF"}[METHODS[method][0]]
     if method == "omega":
         return ("OMEGA" if net == "occmamba" else f"OMEGA ({net})") + suffix
@@ -216,12 +218,13 @@ def method_label(method: str, net: str | None, oracle_movers: bool = False) -> s
     return (f"{planner_name} + {net}" if completion else f"{planner_name} (no perception)") + suffix
 
 
-def oracle_movers(args: ProtocolConfig) -> bool:
+def oracle_movers(args: ProtocolConfig) -> str | bool:
     """Whether a run's labels name oracle movers: the simulator's mover states stand in for a tracker
-    (``loop.movers.source`` "oracle") and a world kind of the run has movers. One label for every world kind of a
-    run, so that its rows over all kinds stay one method."""
+    (``loop.movers.source`` "oracle" or "oracle_all", returned) and a world kind of the run has movers; False if
+    not. One label for every world kind of a run, so that its rows over all kinds stay one method."""
     movers = any(worlds.world_config(kind).n_movers for kind in args.worlds)
-    return movers and args.loop.movers.track and args.loop.movers.source == "oracle"
+    source = args.loop.movers.source
+    return source if movers and args.loop.movers.track and source.startswith("oracle") else False
 
 
 def method_latency(args: ProtocolConfig, planner_kind: str, completion: str | None) -> LatencyConfig:

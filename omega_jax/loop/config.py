@@ -22,7 +22,7 @@ __all__ = ["MOVER_SOURCES", "COMPLETIONS", "ORACLE_COMPLETIONS", "FUSION_REGIONS
            "UNKNOWN_RULES", "SensingConfig", "FusionConfig", "UnknownConfig", "TargetConfig", "SafetyConfig", "MoverConfig", "LatencyConfig",
            "BatchingConfig", "LoopConfig", "ROBOT_SENSES"]
 
-MOVER_SOURCES = ("oracle", "tracker")
+MOVER_SOURCES = ("oracle", "oracle_all", "tracker")
 COMPLETIONS = ("network", "oracle", "oracle_map")
 ORACLE_COMPLETIONS = ("oracle", "oracle_map")
 FUSION_REGIONS = ("grid", "view")
@@ -163,7 +163,9 @@ class MoverConfig:
     """How the loop knows and avoids the movers (``loop.tracking``)."""
 
     track: bool = True  # track the movers the sensor saw (off: movers are only what the map holds)
-    source: str = "oracle"  # "oracle": the simulator's states of the movers seen; "tracker": tracks from returns
+    # "oracle": the simulator's states of the movers seen; "oracle_all": of every mover, seen or not (the bound of
+    # any mover sensing); "tracker": tracks from returns
+    source: str = "oracle"
     tracker: tracker.TrackerConfig = tracker.TrackerConfig()  # the tracker of source "tracker"
     memory: float = 0.0  # s a track out of sight coasts at its last velocity (0: only movers seen this tick)
     horizon: float = 0.0  # s of constant-velocity motion each track blocks in the planner's map (0: its disc now)

@@ -1,9 +1,10 @@
 """The loop's knowledge of the movers: sightings, a tracker's memory, and what the planner gets of them.
 
-Two sources (``MoverConfig.source``). ``"oracle"`` (a labelled ground-truth bound): the simulator's mover states
+Three sources (``MoverConfig.source``). ``"oracle"`` (a labelled ground-truth bound): the simulator's mover states
 stand in for a tracker; a mover counts as seen when a return of the mover class lies on it, and is then known
 exactly (position, velocity), as a perfect track would be; a track out of sight coasts at its last velocity for
-``MoverConfig.memory`` s. ``"tracker"``: the tracks of :mod:`omega_jax.mapping.tracker`, built from the scans'
+``MoverConfig.memory`` s. ``"oracle_all"`` (the bound of any sensor and tracker): every mover counts as seen at
+every tick, wherever it is. ``"tracker"``: the tracks of :mod:`omega_jax.mapping.tracker`, built from the scans'
 returns alone, enter here as :class:`Movers` (its confirmed tracks). Shapes are one world's; M is the number of
 tracks (``LoopConfig.num_tracks``), K = ``LoopConfig.num_planner_movers``.
 """
@@ -43,7 +44,9 @@ class Tracks:
 def seen_movers(cfg: LoopConfig, xy: jax.Array, vel: jax.Array, points: jax.Array, hit: jax.Array,
                 cls: jax.Array) -> Movers:
     """The movers at ``xy`` (M, 2) m moving at ``vel`` (M, 2) m/s that a scan (world points (R, 3), hit (R,),
-    class (R,)) saw: some mover-class return within 0.1 m of a mover's surface."""
+    class (R,)) saw: some mover-class return within 0.1 m of a mover's surface (source ``"oracle_all"``: all)."""
+    if cfg.movers.source == "oracle_all":
+        return Movers(xy, vel, jnp.ones(xy.shape[0], bool))
     mover = hit & (cls == worlds.CLASS_NAMES.index("mover"))
     d = jnp.linalg.norm(points[None, :, :2] - xy[:, None], axis=-1)
     return Movers(xy, vel, jnp.any(mover[None] & (d < cfg.sim.world.mover_radius + 0.1), axis=1))

@@ -110,6 +110,11 @@ def test_labels_name_oracle_movers_in_runs_with_movers():
     assert protocol.method_label("agr", None, True) == "AGR-Planner (no perception) + oracle movers"
     assert protocol.method_label("agr_oracle", None) == "AGR-Planner + oracle completion"
     assert protocol.method_label("esdf_occmamba", "sconet") == "ESDF + sconet"
+    every = LoopConfig(movers=config.MoverConfig(source="oracle_all"))
+    assert protocol.oracle_movers(protocol.ProtocolConfig(loop=every)) == "oracle_all"
+    assert protocol.method_label("agr", None, "oracle_all") == "AGR-Planner (no perception) + all movers (oracle)"
+    tracked = LoopConfig(movers=config.MoverConfig(source="tracker"))
+    assert not protocol.oracle_movers(protocol.ProtocolConfig(loop=tracked))
 
 
 def _with_movers(problems: state.PlanProblem, seed: int = 3) -> state.PlanProblem:

@@ -41,6 +41,12 @@ def test_seen_movers_needs_a_mover_return_on_it():
     cls = jnp.array([mover, wall, mover, mover])  # a wall return, a missed ray, a mover return 1 m off
     got = tracking.seen_movers(cfg, xy, jnp.zeros_like(xy), points, hit, cls)
     np.testing.assert_array_equal(np.asarray(got.seen), [True, False, False])
+    # The all-seeing oracle sees every mover, with or without a return on it, and keeps their states.
+    everything = dataclasses.replace(cfg, movers=config.MoverConfig(source="oracle_all"))
+    vel = jnp.array([[0.5, 0.0], [0.0, -0.2], [0.1, 0.1]])
+    got = tracking.seen_movers(everything, xy, vel, points, jnp.zeros_like(hit), cls)
+    np.testing.assert_array_equal(np.asarray(got.seen), [True, True, True])
+    np.testing.assert_array_equal(np.asarray(got.vel), np.asarray(vel))
 
 
 def test_tracks_coast_out_of_sight_for_track_memory():
