@@ -61,7 +61,7 @@ from omega_jax.loop.policy import (
     target_velocity,
     trajectory_unsafe,
 )
-from omega_jax.loop.replan import Motion, planning_latency, replan_pooled, replan_world, replan_worlds
+from omega_jax.loop.replan import Motion, plan_start, planning_latency, replan_pooled, replan_world, replan_worlds
 from omega_jax.loop.sim_dataset import FRAME_STRIDE, POINT_IDS, VOXEL, VOXEL_IDS, ExportArgs, export, main
 from omega_jax.loop.state import (
     COLLISION,
@@ -101,7 +101,7 @@ __all__ = [
     "Tracks", "VOXEL", "VOXEL_IDS", "WorldState", "airborne_height", "checkpoint_perception", "escape_start",
     "evade_point", "export", "hold_point", "hold_spline", "inflated_grid", "init_world", "load_perception",
     "local_target", "main", "mover_sweep", "network_inputs", "no_tracks", "obstacle_classes", "oracle_obstacles",
-    "planner_grid", "planner_inputs", "planner_movers", "planning_latency", "predict_obstacles",
+    "plan_start", "planner_grid", "planner_inputs", "planner_movers", "planning_latency", "predict_obstacles",
     "random_perception", "replan_pooled", "replan_world", "replan_worlds", "seen_movers", "spline_clear",
     "spline_from_guide", "spline_from_plan", "target_velocity", "to_local_map", "tracked_movers",
     "trajectory_unsafe", "trial_metrics", "update_tracks",

@@ -152,9 +152,13 @@ class SafetyConfig:
     evade_time: float = 2.0  # s; a robot whose plan failed holds where movers stay farthest this long (0: in place)
     evade_height: float = 0.0  # m above the driving height a grounded robot hovers to evade (0: stays on its wheels)
     guide_fallback: bool = False  # when the back end fails, track the search's path if it is clear (off: as published)
+    # m; with planner latency, a robot farther than this from its reference plans from its measured state, not from
+    # the reference ahead (0: always the reference)
+    track_error: float = 0.0
 
     def __post_init__(self):
-        _check(self, positive=("time", "mover_time"), non_negative=("escape_radius", "evade_time", "evade_height"),
+        _check(self, positive=("time", "mover_time"),
+               non_negative=("escape_radius", "evade_time", "evade_height", "track_error"),
                at_least_one=("samples",))
 
 

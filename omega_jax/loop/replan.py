@@ -26,7 +26,7 @@ from omega_jax.mapping import local_map
 from omega_jax.planning import inflated_map, kinodynamic_astar, planner
 from omega_jax.sim import control
 
-__all__ = ["Motion", "replan_world", "replan_pooled", "replan_worlds", "planning_latency", "planning_times"]
+__all__ = ["Motion", "plan_start", "replan_world", "replan_pooled", "replan_worlds", "planning_latency", "planning_times"]
 
 
 def _plan(cfg: LoopConfig, problem: PlanProblem) -> planner.PlanResult:
@@ -57,23 +57,30 @@ class Motion:
     movers: Movers | None = None
 
 
-def _start_state(cfg: LoopConfig, ws: WorldState, motion: Motion):
-    """Planner start (pos, vel, acc) from the measured state and the reference acceleration, or, with planner
-    latency L, the current trajectory's reference L s ahead, where the robot will be when the answer takes effect
-    (EGO-Planner's start on its trajectory ahead); on the ground z is the driving height and vertical velocity
-    zero. Also whether the robot is on the ground."""
-    pos, vel = motion.qpos[:3], motion.qvel[:3]
-    t = motion.t - ws.plan_t0
+def plan_start(cfg: LoopConfig, spline: control.Spline, plan_t0: jax.Array, qpos: jax.Array, qvel: jax.Array,
+               t: jax.Array):
+    """Planner start (pos (3,) m, vel (3,) m/s, acc (3,) m/s^2) and whether the robot is on the ground, for a robot
+    at ``qpos[:3]`` moving at ``qvel[:3]`` at time t (s) on ``spline`` (started at ``plan_t0``). The measured state
+    with the reference acceleration; or, with planner latency L, the trajectory's reference L s ahead, where the
+    robot will be when the answer takes effect (EGO-Planner's start on its trajectory ahead), unless the robot is
+    more than ``safety.track_error`` m from its reference now: then its measured state (a plan from where the robot
+    is not would be checked against movers and walls at the wrong place). On the ground z is the driving height
+    and vertical velocity zero."""
+    pos, vel = qpos[:3], qvel[:3]
+    ts = t - plan_t0
+    ref = control.reference_at(spline, ts + cfg.latency.planner)
+    acc = ref.acc
     if cfg.latency.planner > 0:
-        t = t + cfg.latency.planner
-    ref = control.reference_at(ws.spline, t)
-    if cfg.latency.planner > 0:
-        pos, vel = ref.pos, ref.vel
+        on_track = jnp.asarray(True)
+        if cfg.safety.track_error > 0:
+            on_track = jnp.linalg.norm(control.reference_at(spline, ts).pos - pos) <= cfg.safety.track_error
+        pos, vel = jnp.where(on_track, ref.pos, pos), jnp.where(on_track, ref.vel, vel)
+        acc = jnp.where(on_track, ref.acc, 0.0)
     wheel = cfg.sim.robot.wheel_radius
     ground = pos[2] < wheel + cfg.planner.ground_judge
     pos = jnp.where(ground, pos.at[2].set(wheel), pos)
     vel = jnp.where(ground, vel.at[2].set(0.0), vel)
-    acc = jnp.where(ground, ref.acc.at[2].set(0.0), ref.acc)
+    acc = jnp.where(ground, acc.at[2].set(0.0), acc)
     return pos, vel, acc, ground
 
 
@@ -99,7 +106,7 @@ def _replan_request(cfg: LoopConfig, ws: WorldState, motion: Motion, periodic: j
     need = (periodic | unsafe) & (ws.outcome == RUNNING)
     if ws.pending is not None:  # one planner call at a time: none while an answer is pending
         need &= ~ws.pending.active
-    pos, vel, acc, ground = _start_state(cfg, ws, motion)
+    pos, vel, acc, ground = plan_start(cfg, ws.spline, ws.plan_t0, motion.qpos, motion.qvel, motion.t)
     start = policy.escape_start(cfg, om, pos, motion.goal)
     escaped = jnp.any(start != pos)
     vel, acc = jnp.where(escaped, 0.0, vel), jnp.where(escaped, 0.0, acc)
