@@ -35,7 +35,7 @@ from omega_jax.sim import simulator, worlds
 from omega_jax.ssc import registry
 
 __all__ = ["METHODS", "PROTOCOLS", "KIND_SEED", "LATENCY_MODELS", "REFERENCE_FPS", "REFERENCE_PLANNER_S",
-           "ProtocolConfig", "protocol_defaults", "parse_args", "check_args", "method_label", "oracle_movers", "method_latency", "latency_description", "planner_config",
+           "ProtocolConfig", "protocol_defaults", "parse_args", "check_args", "ORACLE_MOVER_SUFFIX", "method_label", "oracle_movers", "method_latency", "latency_description", "planner_config",
            "planner_params_meta", "loop_config", "recorded_problems", "write_problems",
            "paired_planning_time", "run_kind", "write_figures", "write_videos", "save_traces", "run"]
 
@@ -201,12 +201,13 @@ def check_args(args: ProtocolConfig) -> tuple[tuple[str, ...], str | None]:
     return tuple(names), (args.perception if uses_net else None)
 
 
-def method_label(method: str, net: str | None, oracle_movers: bool | str = False) -> str:
-    """A method's row label; ``oracle_movers``: the run's movers come from the simulator's states (a ground-truth
-    bound), said in the label: True or "oracle" those seen ("+ oracle movers"), "oracle_all" all of them ("+ all
-    movers (oracle)")."""
-    suffix = {False: "", True: " + oracle movers", "oracle": " + oracle movers",
-              "oracle_all": " + all movers (oracle)"}[oracle_movers]
+ORACLE_MOVER_SUFFIX = {"": "", "oracle": " + oracle movers", "oracle_all": " + all movers (oracle)"}
+
+
+def method_label(method: str, net: str | None, oracle_movers: str = "") -> str:
+    """A method's row label; ``oracle_movers`` (:func:`oracle_movers`): the mover source when the run's movers come
+    from the simulator's states (a ground-truth bound), said in the label (``ORACLE_MOVER_SUFFIX``), else ""."""
+    suffix = ORACLE_MOVER_SUFFIX[oracle_movers]
     planner_name = {"agr": "AGR-Planner", "esdf": "ESDF"}[METHODS[method][0]]
     if method == "omega":
         return ("OMEGA" if net == "occmamba" else f"OMEGA ({net})") + suffix
@@ -218,13 +219,13 @@ def method_label(method: str, net: str | None, oracle_movers: bool | str = False
     return (f"{planner_name} + {net}" if completion else f"{planner_name} (no perception)") + suffix
 
 
-def oracle_movers(args: ProtocolConfig) -> str | bool:
-    """Whether a run's labels name oracle movers: the simulator's mover states stand in for a tracker
-    (``loop.movers.source`` "oracle" or "oracle_all", returned) and a world kind of the run has movers; False if
-    not. One label for every world kind of a run, so that its rows over all kinds stay one method."""
+def oracle_movers(args: ProtocolConfig) -> str:
+    """The mover source a run's labels name ("oracle" or "oracle_all": the simulator's mover states stand in for a
+    tracker) when a world kind of the run has movers and they are tracked that way, else "". One label for every
+    world kind of a run, so that its rows over all kinds stay one method."""
     movers = any(worlds.world_config(kind).n_movers for kind in args.worlds)
     source = args.loop.movers.source
-    return source if movers and args.loop.movers.track and source.startswith("oracle") else False
+    return source if movers and args.loop.movers.track and source in ORACLE_MOVER_SUFFIX else ""
 
 
 def method_latency(args: ProtocolConfig, planner_kind: str, completion: str | None) -> LatencyConfig:

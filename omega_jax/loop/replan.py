@@ -63,8 +63,8 @@ def plan_start(cfg: LoopConfig, spline: control.Spline, plan_t0: jax.Array, qpos
     at ``qpos[:3]`` moving at ``qvel[:3]`` at time t (s) on ``spline`` (started at ``plan_t0``). The measured state
     with the reference acceleration; or, with planner latency L, the trajectory's reference L s ahead, where the
     robot will be when the answer takes effect (EGO-Planner's start on its trajectory ahead), unless the robot is
-    more than ``safety.track_error`` m from its reference now: then its measured state (a plan from where the robot
-    is not would be checked against movers and walls at the wrong place). On the ground z is the driving height
+    more than ``safety.track_error`` m from its reference now: then its measured state at rest acceleration (a plan
+    from where the robot is not would be checked against movers and walls at the wrong place). On the ground z is the driving height
     and vertical velocity zero."""
     pos, vel = qpos[:3], qvel[:3]
     ts = t - plan_t0

@@ -106,8 +106,8 @@ def test_labels_name_oracle_movers_in_runs_with_movers():
     assert not protocol.oracle_movers(protocol.ProtocolConfig(worlds=("static",)))  # no movers anywhere
     untracked = LoopConfig(movers=config.MoverConfig(track=False))
     assert not protocol.oracle_movers(protocol.ProtocolConfig(loop=untracked))
-    assert protocol.method_label("omega", "occmamba", True) == "OMEGA + oracle movers"
-    assert protocol.method_label("agr", None, True) == "AGR-Planner (no perception) + oracle movers"
+    assert protocol.method_label("omega", "occmamba", "oracle") == "OMEGA + oracle movers"
+    assert protocol.method_label("agr", None, "oracle") == "AGR-Planner (no perception) + oracle movers"
     assert protocol.method_label("agr_oracle", None) == "AGR-Planner + oracle completion"
     assert protocol.method_label("esdf_occmamba", "sconet") == "ESDF + sconet"
     every = LoopConfig(movers=config.MoverConfig(source="oracle_all"))
