@@ -45,7 +45,7 @@ def trial_records(method: str, world: str, seeds: Sequence[int], metrics: dict[s
     for i, seed in enumerate(seeds):
         rec = {"method": method, "world": world, "seed": int(seed),
                "outcome": state.OUTCOMES[int(metrics["outcome"][i])], "success": bool(metrics["success"][i])}
-        for key in ("moving_time", "path_length", "energy", "air_time", "min_clearance"):
+        for key in ("moving_time", "path_length", "energy", "air_time", "waited", "min_clearance"):
             value = float(metrics[key][i])
             rec[key] = value if math.isfinite(value) else None
         rec.update({key: int(metrics[key][i]) for key in _INT_METRICS})

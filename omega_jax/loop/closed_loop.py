@@ -171,30 +171,44 @@ def _fuse_due(cfg: LoopConfig, ws: WorldState) -> WorldState:
 
 def _physics(cfg: LoopConfig, s: simulator.Sim, ws: WorldState) -> WorldState:
     """``sensing.sensor_steps`` steps of control and physics of one world; accumulates its time in the air. A
-    pending planner answer is tracked from the physics step at its t0 on, and then becomes the trajectory."""
+    pending planner answer is tracked from the physics step at its t0 on, and then becomes the trajectory. With
+    ``safety.wait_turn`` the trajectory's clock runs, on the ground, at the rate the ground controller lets its
+    push through (``control.ground_heading``; ``plan_t0`` moves on by what the clock lost): the reference waits
+    for a robot turning to face its way, and the plan checks (``trajectory_unsafe``, the next plan's start) read
+    the waited clock."""
     airborne_z = airborne_height(cfg)
 
-    def reference(t):
-        ref = control.reference_at(ws.spline, t - ws.plan_t0)
+    def switch(spline, t0, pending_t0, t):
+        """The trajectory in effect at t: the pending answer from its t0 on."""
         if ws.pending is None:
-            return ref
-        due = t >= ws.pending.t0  # the pending answer is in effect from its t0 on
-        new = control.reference_at(ws.pending.spline, jnp.where(due, t - ws.pending.t0, 0.0))
-        return jax.tree.map(lambda a, b: jnp.where(due, a, b), new, ref)
+            return spline, t0, pending_t0
+        due = t >= pending_t0
+        spline = jax.tree.map(lambda a, b: jnp.where(due, a, b), ws.pending.spline, spline)
+        return spline, jnp.where(due, pending_t0, t0), jnp.where(due, jnp.inf, pending_t0)
 
     def body(carry, _):
-        state, air = carry
-        state = simulator.step(s, state, reference(state.t))
-        return (state, air + jnp.where(state.data.qpos[2] > airborne_z, cfg.sim.dt, 0.0)), None
+        state, air, waited, spline, t0, pending_t0 = carry
+        spline, t0, pending_t0 = switch(spline, t0, pending_t0, state.t)
+        ref = control.reference_at(spline, state.t - t0)
+        if cfg.safety.wait_turn:
+            heading = control.body_heading(control.quat_to_rot(state.data.qpos[3:7]))
+            _, align = control.ground_heading(cfg.sim.control, ref, state.data.qpos[:3], heading)
+            lost = jnp.where(ref.ground, 1.0 - align, 0.0) * cfg.sim.dt
+            t0, waited = t0 + lost, waited + lost
+        state = simulator.step(s, state, ref)
+        air = air + jnp.where(state.data.qpos[2] > airborne_z, cfg.sim.dt, 0.0)
+        return (state, air, waited, spline, t0, pending_t0), None
 
-    (state, air), _ = jax.lax.scan(body, (ws.sim, ws.stats.air_time), None, length=cfg.sensing.sensor_steps)
-    ws = ws.replace(sim=state, stats=ws.stats.replace(air_time=air))
+    pending_t0 = jnp.inf if ws.pending is None else ws.pending.t0
+    carry = (ws.sim, ws.stats.air_time, ws.stats.waited, ws.spline, ws.plan_t0, pending_t0)
+    (state, air, waited, spline, t0, pending_t0), _ = jax.lax.scan(body, carry, None,
+                                                                  length=cfg.sensing.sensor_steps)
+    # An answer due by the tick's end becomes the trajectory now, as the next tick's first step would take it.
+    spline, t0, pending_t0 = switch(spline, t0, pending_t0, state.t)
+    ws = ws.replace(sim=state, stats=ws.stats.replace(air_time=air, waited=waited), spline=spline, plan_t0=t0)
     if ws.pending is None:
         return ws
-    due = ws.pending.t0 <= state.t  # took effect during the tick: it becomes the trajectory tracked
-    return ws.replace(spline=jax.tree.map(lambda a, b: jnp.where(due, a, b), ws.pending.spline, ws.spline),
-                      plan_t0=jnp.where(due, ws.pending.t0, ws.plan_t0),
-                      pending=ws.pending.replace(t0=jnp.where(due, jnp.inf, ws.pending.t0)))
+    return ws.replace(pending=ws.pending.replace(t0=pending_t0))
 
 
 def _score(cfg: LoopConfig, before: WorldState, ws: WorldState, last: jax.Array) -> WorldState:
@@ -425,7 +439,7 @@ class ClosedLoop:
 
 def trial_metrics(ws: WorldState) -> dict[str, np.ndarray]:
     """Per-world results (W,) of final states: outcome (code), success, moving_time (s, NaN unless success),
-    path_length (m), energy (J), air_time (s), replans, plan_failures, guide_plans, escapes, nan_plans, unsafe, stops,
+    path_length (m), energy (J), air_time (s), waited (s), replans, plan_failures, guide_plans, escapes, nan_plans, unsafe, stops,
     perceptions, nan_perceptions, min_clearance (m), collided_with (the first collision's obstacle class,
     ``worlds.CLASS_NAMES``; 0: none), statuses (W, 6) planner calls per status code."""
     outcome = np.asarray(ws.outcome)
@@ -437,6 +451,7 @@ def trial_metrics(ws: WorldState) -> dict[str, np.ndarray]:
         "path_length": np.asarray(ws.stats.path_length),
         "energy": np.asarray(ws.sim.energy),
         "air_time": np.asarray(ws.stats.air_time),
+        "waited": np.asarray(ws.stats.waited),
         "min_clearance": np.asarray(ws.sim.min_clearance),
         "collided_with": np.asarray(ws.sim.collided_with),
     }

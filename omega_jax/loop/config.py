@@ -155,10 +155,17 @@ class SafetyConfig:
     # m; with planner latency, a robot farther than this from its reference plans from its measured state, not from
     # the reference ahead (0: always the reference)
     track_error: float = 0.0
+    # while the robot turns on its wheels, the trajectory's clock runs only as fast as the ground controller lets
+    # its push through (``sim.control.ground_heading``'s align), so the reference does not run on while the robot
+    # turns to face its way (off: the clock runs with the world's)
+    wait_turn: bool = False
+    # m/s; a robot sent to hold elsewhere goes there from the plan's start along a straight trajectory at this mean
+    # speed, and the evade point is scored by the movers' gaps along that way (0: the reference jumps to the point)
+    hold_speed: float = 0.0
 
     def __post_init__(self):
         _check(self, positive=("time", "mover_time"),
-               non_negative=("escape_radius", "evade_time", "evade_height", "track_error"),
+               non_negative=("escape_radius", "evade_time", "evade_height", "track_error", "hold_speed"),
                at_least_one=("samples",))
 
 

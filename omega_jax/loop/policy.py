@@ -16,7 +16,7 @@ from omega_jax.loop.config import LoopConfig
 from omega_jax.loop.tracking import Movers, mover_sweep, planner_movers
 from omega_jax.mapping import local_map
 from omega_jax.planning import inflated_map, planner
-from omega_jax.planning.movers import dynamic_hits, least_gaps
+from omega_jax.planning.movers import dynamic_hits, least_gaps, mover_gaps
 from omega_jax.sim import control
 
 __all__ = ["hold_spline", "spline_from_plan", "spline_from_guide", "spline_clear", "planner_grid", "inflated_grid",
@@ -24,10 +24,17 @@ __all__ = ["hold_spline", "spline_from_plan", "spline_from_guide", "spline_clear
            "planner_inputs"]
 
 
-def hold_spline(cfg: LoopConfig, pos: jax.Array, ground: jax.Array) -> control.Spline:
-    """A trajectory that stays at ``pos`` (3,), on the ground or hovering."""
+def hold_spline(cfg: LoopConfig, pos: jax.Array, ground: jax.Array, start: jax.Array | None = None) -> control.Spline:
+    """A trajectory that stays at ``pos`` (3,), on the ground or hovering; with ``start`` (3,) and
+    ``safety.hold_speed``, one that first goes from ``start`` to ``pos`` in a straight line at that mean speed,
+    from rest to rest (the control points step evenly between three copies of each end)."""
     n = cfg.planner.num_ctrl
-    return control.Spline(jnp.broadcast_to(pos, (n, 3)).astype(jnp.float32), jnp.asarray(0.5, jnp.float32),
+    if start is None or cfg.safety.hold_speed == 0:
+        return control.Spline(jnp.broadcast_to(pos, (n, 3)).astype(jnp.float32), jnp.asarray(0.5, jnp.float32),
+                              jnp.full(n - 3, ground))
+    s = jnp.clip((jnp.arange(n) - 2.0) / (n - 5), 0.0, 1.0)[:, None]
+    dt = jnp.maximum(jnp.linalg.norm(pos - start) / (cfg.safety.hold_speed * (n - 3)), 0.02)
+    return control.Spline((start + s * (pos - start)).astype(jnp.float32), dt.astype(jnp.float32),
                           jnp.full(n - 3, ground))
 
 
@@ -159,9 +166,17 @@ def evade_point(cfg: LoopConfig, om: inflated_map.OccupancyMap, pos: jax.Array, 
     around it (4 radii x 16 angles, same height) outside the inflated map, the one whose least gap to the predicted
     movers (``planner.plan``'s (M, 5)) over the next ``safety.evade_time`` s is largest, gaps counted up to 0.5 m
     (beyond that every point is as good, and the nearest wins). Standing where a mover is about to pass gets the
-    robot hit."""
+    robot hit. With ``safety.hold_speed`` the gap of a point is the least along the way to it: the robot leaves
+    ``pos`` at once and moves in a straight line at that speed, then stands there."""
     cand, r, _ = _around(pos, cfg.safety.escape_radius * jnp.arange(5) / 4)
-    least = jnp.minimum(least_gaps(movers, cand[:, :2], cfg.safety.evade_time, 9), 0.5)
+    if cfg.safety.hold_speed == 0:
+        least = least_gaps(movers, cand[:, :2], cfg.safety.evade_time, 9)
+    else:
+        ts = jnp.linspace(0.0, cfg.safety.evade_time, 9)
+        way = lambda t: pos[:2] + jnp.minimum(t * cfg.safety.hold_speed / jnp.maximum(r, 1e-6), 1.0)[:, None] * (  # noqa: E731
+            cand[:, :2] - pos[:2])
+        least = jnp.min(jax.vmap(lambda t: mover_gaps(movers, way(t), jnp.full(r.shape, t)))(ts), axis=(0, 2))
+    least = jnp.minimum(least, 0.5)
     score = jnp.where(inflated_map.is_occupied(om, cand) & (r > 0), -jnp.inf, least - 1e-3 * r)
     return cand[jnp.argmax(score)]
 

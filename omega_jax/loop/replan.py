@@ -133,7 +133,7 @@ def _replan_apply(cfg: LoopConfig, ws: WorldState, t: jax.Array, req: _Request, 
     stop = need & ~ok & unsafe
     hold, hold_ground = policy.hold_point(cfg, om, start, req.ground, predicted)
     spline = jax.tree.map(lambda a, b, c: jnp.where(ok, a, jnp.where(stop, b, c)),
-                          planned, policy.hold_spline(cfg, hold, hold_ground), ws.spline)
+                          planned, policy.hold_spline(cfg, hold, hold_ground, start), ws.spline)
     i32 = lambda x: x.astype(jnp.int32)  # noqa: E731
     st = ws.stats
     stats = st.replace(
@@ -147,7 +147,7 @@ def _replan_apply(cfg: LoopConfig, ws: WorldState, t: jax.Array, req: _Request, 
         stops=st.stops + i32(stop),
     )
     if ws.pending is not None:  # the answer takes effect after the planner's latency
-        answer = jax.tree.map(lambda a, b: jnp.where(ok, a, b), planned, policy.hold_spline(cfg, hold, hold_ground))
+        answer = jax.tree.map(lambda a, b: jnp.where(ok, a, b), planned, policy.hold_spline(cfg, hold, hold_ground, start))
         pending = ws.pending.replace(
             spline=jax.tree.map(lambda a, b: jnp.where(ok | stop, a, b), answer, ws.pending.spline),
             t0=jnp.where(ok | stop, t + cfg.latency.planner, ws.pending.t0))

@@ -54,7 +54,8 @@ class Stats:
     plans started from a free point beside a robot inside the inflated map; statuses (S,): planner calls per
     ``planner`` status code; nan_plans: calls with non-finite output; unsafe: ticks whose trajectory crossed the
     map or a mover's prediction; stops: emergency stops; perceptions: network runs fused into the map;
-    nan_perceptions: those with non-finite logits.
+    nan_perceptions: those with non-finite logits; waited: s the trajectory's clock lost waiting for the robot to
+    turn (``SafetyConfig.wait_turn``).
     """
 
     path_length: jax.Array
@@ -69,6 +70,7 @@ class Stats:
     stops: jax.Array
     perceptions: jax.Array
     nan_perceptions: jax.Array
+    waited: jax.Array
 
     @classmethod
     def zeros(cls) -> Stats:
@@ -76,7 +78,7 @@ class Stats:
         zero, i = jnp.asarray(0.0, jnp.float32), jnp.asarray(0, jnp.int32)
         return cls(path_length=zero, air_time=zero, replans=i, plan_failures=i, guide_plans=i, escapes=i,
                    statuses=jnp.zeros(STATUS_COUNT, jnp.int32), nan_plans=i, unsafe=i, stops=i, perceptions=i,
-                   nan_perceptions=i)
+                   nan_perceptions=i, waited=zero)
 
 
 @flax.struct.dataclass

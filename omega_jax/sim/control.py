@@ -23,7 +23,9 @@ __all__ = [
     "ControlConfig",
     "Reference",
     "Spline",
+    "body_heading",
     "desired_force",
+    "ground_heading",
     "mix",
     "mixer_matrix",
     "quat_to_rot",
@@ -129,6 +131,30 @@ def _desired_rot(b3, yaw):
     return jnp.stack([jnp.cross(b2, b3), b2, b3], axis=1)
 
 
+def ground_heading(cfg: ControlConfig, ref: Reference, pos: jax.Array, heading: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The ground controller's desired yaw () rad for a robot at ``pos`` (3,) m heading along ``heading`` (3,)
+    (unit, horizontal) and how far its push is let through, align () in [0, 1]: 1 within a heading error of 0,
+    fading (cosine) to 0 at ``align_angle``. The heading follows the reference velocity turned toward the lateral
+    position error, forwards or backwards whichever is nearer (with ``cfg.reverse``; off: always forwards); below
+    ``heading_speed`` the robot keeps its yaw. The wheels roll only along the heading: pushing while the heading
+    is far from the way to go drives the robot sideways off its path, so it turns first."""
+    current = jnp.arctan2(heading[1], heading[0])
+    steer = (ref.vel - cfg.heading_gain * (pos - ref.pos))[:2]
+    fast = jnp.linalg.norm(steer) > cfg.heading_speed
+    along = jnp.arctan2(steer[1], steer[0])
+    behind = (jnp.abs(_wrap(along - current)) > np.pi / 2) & cfg.reverse
+    along = jnp.where(behind, along + np.pi, along)
+    yaw = jnp.where(fast, along, current)
+    off = np.cos(cfg.align_angle)
+    return yaw, jnp.clip((jnp.cos(yaw - current) - off) / (1.0 - off), 0.0, 1.0)
+
+
+def body_heading(rot: jax.Array) -> jax.Array:
+    """(3,) the unit horizontal direction the wheels roll along: body x of ``rot`` (3, 3) projected."""
+    heading = jnp.array([rot[0, 0], rot[1, 0], 0.0])
+    return heading / jnp.maximum(jnp.linalg.norm(heading), 1e-6)
+
+
 def desired_force(
     cfg: ControlConfig, robot: RobotConfig, ref: Reference, pos: jax.Array, vel: jax.Array, heading: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
@@ -149,16 +175,7 @@ def desired_force(
     e_p, e_v = pos - ref.pos, vel - ref.vel
     f_air = -cfg.kp * e_p - cfg.kv * e_v + m * ref.acc + m * GRAVITY * _E3
     current = jnp.arctan2(heading[1], heading[0])
-    steer = (ref.vel - cfg.heading_gain * e_p)[:2]
-    fast = jnp.linalg.norm(steer) > cfg.heading_speed
-    along = jnp.arctan2(steer[1], steer[0])
-    behind = (jnp.abs(_wrap(along - current)) > np.pi / 2) & cfg.reverse
-    along = jnp.where(behind, along + np.pi, along)
-    yaw_ground = jnp.where(fast, along, current)
-    # The wheels roll only along the heading: pushing while the heading is far from the way to go drives the
-    # robot sideways off its path. So it turns first; braking is never held back.
-    off = np.cos(cfg.align_angle)
-    align = jnp.clip((jnp.cos(yaw_ground - current) - off) / (1.0 - off), 0.0, 1.0)
+    yaw_ground, align = ground_heading(cfg, ref, pos, heading)
     yaw_air = jnp.where(jnp.linalg.norm(ref.vel[:2]) > cfg.heading_speed, ref.yaw, current)
     max_push = cfg.max_lift * m * GRAVITY * np.tan(cfg.max_tilt)
     push = jnp.clip((-cfg.ground_kp * e_p - cfg.ground_kv * e_v + m * ref.acc) @ heading, -max_push, max_push)
@@ -181,8 +198,7 @@ def rotor_thrusts(
 ) -> jax.Array:
     """(4,) rotor thrusts (N, within [0, thrust_max]) tracking ``ref`` from the state pos (3,), rot (3, 3),
     vel (3,) world frame and omega_body (3,) body frame."""
-    heading = jnp.array([rot[0, 0], rot[1, 0], 0.0])
-    heading = heading / jnp.maximum(jnp.linalg.norm(heading), 1e-6)
+    heading = body_heading(rot)
     force, yaw = desired_force(cfg, robot, ref, pos, vel, heading)
     # The geometric controller's attitude error fades to zero, tilt and yaw parts both, as the yaw error nears pi
     # (the robot then neither turns nor leans): the yaw is approached at most max_yaw_error at a time.

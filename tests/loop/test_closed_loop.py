@@ -422,3 +422,39 @@ def test_perception_latency_fuses_a_run_later_where_the_map_has_moved():
     for name in ("logodds", "observed", "completed"):
         np.testing.assert_array_equal(np.asarray(getattr(fused.map, name)), np.asarray(getattr(want, name)))
     assert (np.asarray(fused.map.logodds) != np.asarray(moved.logodds)).any()
+
+
+def test_the_trajectory_clock_waits_for_a_robot_that_turns():
+    """With ``safety.wait_turn``, a robot on its wheels whose trajectory leaves behind it (no reversing: it turns
+    on the spot first) is not left behind: the clock runs at the controller's alignment (``plan_t0`` moves on by
+    the wait, counted in ``stats.waited``), so the reference stays near while the robot turns and then drives off;
+    without it the reference runs away. A robot facing its way leaves the clock alone."""
+    base = config.LoopConfig(sim=simulator.SimConfig(world=worlds.world_config("toy"),
+                                                     control=control.ControlConfig(reverse=False)))
+    s = simulator.make_sim(base.sim)
+    layout = jax.tree.map(lambda a: a[0], simulator.sample_layouts(s, jax.random.key(0), 1))
+    ws0 = state.init_world(base, s, layout)
+    start = np.asarray(ws0.sim.data.qpos[:3])
+    ahead = np.asarray(control.body_heading(control.quat_to_rot(ws0.sim.data.qpos[3:7])))
+    k = base.planner.num_ctrl - 4
+
+    def line(direction):
+        return control.spline_through(start + np.outer(np.arange(k) * 0.1, direction), 0.1, np.ones(k + 1, bool))
+
+    runs = {}
+    for name, wait, direction in (("behind_off", False, -ahead), ("behind_on", True, -ahead), ("ahead_on", True, ahead)):
+        cfg = dataclasses.replace(base, safety=config.SafetyConfig(wait_turn=wait))
+        physics = jax.jit(lambda w, cfg=cfg: closed_loop._physics(cfg, s, w))
+        ws = ws0.replace(spline=line(direction))
+        worst = 0.0
+        for _ in range(20):  # 2 s
+            ws = physics(ws)
+            ref = control.reference_at(ws.spline, ws.sim.t - ws.plan_t0)
+            worst = max(worst, float(np.linalg.norm(np.asarray(ws.sim.data.qpos[:3] - ref.pos))))
+        assert float(ws.stats.waited) == pytest.approx(float(ws.plan_t0), abs=1e-5)  # what the clock lost
+        moved = float((np.asarray(ws.sim.data.qpos[:3]) - start) @ direction)
+        runs[name] = worst, float(ws.plan_t0), moved
+    behind_off, behind_on, ahead_on = runs["behind_off"], runs["behind_on"], runs["ahead_on"]
+    assert behind_off[1] == 0.0 and behind_off[0] > 0.8, runs
+    assert behind_on[1] > 0.3 and behind_on[0] < 0.5 * behind_off[0] and behind_on[2] > 0.3, runs  # it drove off
+    assert ahead_on[1] < 0.05 and ahead_on[0] < 0.3, runs

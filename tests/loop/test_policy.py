@@ -9,7 +9,7 @@ import pytest
 from omega_jax.loop import config, policy, tracking
 from omega_jax.mapping import local_map
 from omega_jax.planning import inflated_map
-from omega_jax.sim import simulator, worlds
+from omega_jax.sim import control, simulator, worlds
 
 
 def test_local_target_keeps_its_clearance():
@@ -173,6 +173,62 @@ def test_evade_point_steps_out_of_a_movers_path():
     assert np.linalg.norm(got - np.asarray(pos)) <= cfg.safety.escape_radius + 1e-6
     far = jnp.array([[50.0, 0.0, -1.0, 0.0, reach]])
     np.testing.assert_allclose(np.asarray(policy.evade_point(cfg, om, pos, far)), np.asarray(pos))
+
+
+def test_hold_spline_goes_to_the_point_at_hold_speed():
+    """With ``safety.hold_speed`` and a start, the hold trajectory leaves the start at rest, moves in a straight
+    line to the hold point at about that mean speed, and stays there; without either it stands at the point."""
+    cfg = config.LoopConfig(safety=config.SafetyConfig(hold_speed=0.8))
+    start, hold = jnp.array([1.0, 2.0, 0.1]), jnp.array([1.6, 1.2, 0.1])
+    sp = policy.hold_spline(cfg, hold, jnp.asarray(True), start)
+    ts = np.linspace(0.0, float(sp.duration) + 1.0, 400)
+    refs = [control.reference_at(sp, jnp.asarray(t)) for t in ts]
+    pos = np.array([np.asarray(r.pos) for r in refs])
+    speed = np.array([np.linalg.norm(np.asarray(r.vel)) for r in refs])
+    np.testing.assert_allclose(pos[0], start, atol=1e-6)
+    np.testing.assert_allclose(pos[-1], hold, atol=1e-6)
+    assert speed[0] < 1e-6 and speed[-1] == 0.0
+    line = (pos - np.asarray(start)) @ np.asarray(hold - start) / 1.0**2
+    off = pos - np.asarray(start) - np.outer(line, np.asarray(hold - start))
+    assert np.abs(off).max() < 1e-5  # on the segment
+    assert float(sp.duration) == pytest.approx(1.0 / 0.8, rel=1e-5)  # 1 m at 0.8 m/s
+    assert 0.8 <= speed.max() <= 0.8 * 1.15
+    assert bool(np.all(np.asarray(sp.ground)))
+    for c, st in ((cfg, None), (config.LoopConfig(), start)):
+        still = policy.hold_spline(c, hold, jnp.asarray(False), st)
+        np.testing.assert_array_equal(np.asarray(still.ctrl), np.broadcast_to(np.asarray(hold), still.ctrl.shape))
+
+
+def test_evade_point_along_the_way_is_the_best_candidate():
+    """With ``safety.hold_speed`` the evade point maximises the least gap (capped at 0.5 m) along the straight way
+    to it over evade_time, against a brute-force numpy search of the same candidates on a fine time grid; in the
+    case below the point chosen as if the robot stood there at once is worse along the way."""
+    base = config.LoopConfig(sim=simulator.SimConfig(world=worlds.world_config("dynamic")))
+    cfg = dataclasses.replace(base, safety=config.SafetyConfig(hold_speed=0.5))
+    om = policy.inflated_grid(cfg, jnp.zeros(cfg.map.shape, bool), jnp.array([-3.2, -3.2, 0.05]))
+    pos = np.array([0.0, 0.0, 0.1])
+    reach = cfg.sim.world.mover_radius + cfg.planner.robot_radius
+    angles = np.arange(16) * 2 * np.pi / 16
+    cands = np.array([[r * np.cos(a), r * np.sin(a)] for r in 0.8 * np.arange(5) / 4 for a in angles])
+    ts = np.linspace(0.0, cfg.safety.evade_time, 401)
+
+    def way_gap(p, movers):
+        r = np.linalg.norm(p)
+        xy = np.minimum(ts * 0.5 / max(r, 1e-6), 1.0)[:, None] * p[None]
+        at = movers[:, None, :2] + ts[None, :, None] * movers[:, None, 2:4]
+        return min((np.linalg.norm(xy[None] - at, axis=-1) - movers[:, None, 4]).min(), 0.5)
+
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        n = rng.integers(1, 4)
+        movers = np.concatenate([rng.uniform(-2.5, 2.5, (n, 2)), rng.uniform(-1, 1, (n, 2)), np.full((n, 1), reach)], 1)
+        got = np.asarray(policy.evade_point(cfg, om, jnp.asarray(pos), jnp.asarray(movers, jnp.float32)))
+        best = max(way_gap(c, movers) for c in cands)
+        assert way_gap(got[:2], movers) >= best - 0.02, (movers, got)
+    movers = np.array([[0.25, 1.04, 0.29, -0.93, reach]])
+    along = np.asarray(policy.evade_point(cfg, om, jnp.asarray(pos), jnp.asarray(movers, jnp.float32)))
+    at_once = np.asarray(policy.evade_point(base, om, jnp.asarray(pos), jnp.asarray(movers, jnp.float32)))
+    assert way_gap(along[:2], movers) > way_gap(at_once[:2], movers) + 0.1
 
 
 def test_hold_point_takes_off_only_to_evade():
