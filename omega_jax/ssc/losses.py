@@ -123,13 +123,20 @@ def _lovasz_row_fwd(errors, fg):
 def _lovasz_row_bwd(keys, g):
     # d loss / d error of the element at sorted position k is jaccard[k] - jaccard[k-1]. Elements with equal
     # keys share their block's mean, a convex combination of the per-order gradients and so a valid subgradient
-    # (the reference breaks ties in an arbitrary order); the ranks come from binary search, not an argsort.
+    # (the reference breaks ties in an arbitrary order). One sort carries each key's position along, the blocks
+    # of equal keys are found in sorted order by running max / min, and the gradients go back by that permutation:
+    # binary searches of every key (jnp.searchsorted) were a third of a GPU train step.
     dtype = jnp.float64 if keys.dtype == jnp.int64 else jnp.float32
-    sorted_keys, _, jaccard = _sorted_curve(keys, dtype)
+    n = keys.shape[0]
+    pos = jnp.arange(n, dtype=jnp.int32)
+    sorted_keys, perm = jax.lax.sort((keys, pos), num_keys=1)
+    jaccard = _jaccard_curve(_unpack(sorted_keys, dtype)[1])
     padded = jnp.concatenate([jnp.zeros_like(jaccard[:1]), jaccard])
-    lo = jnp.searchsorted(sorted_keys, keys, side="left")
-    hi = jnp.searchsorted(sorted_keys, keys, side="right")
-    return g * (padded[hi] - padded[lo]) / (hi - lo).astype(dtype), None
+    change = sorted_keys[1:] != sorted_keys[:-1]
+    lo = jax.lax.cummax(jnp.where(jnp.concatenate([jnp.ones(1, bool), change]), pos, 0))  # block start
+    hi = jax.lax.cummin(jnp.where(jnp.concatenate([change, jnp.ones(1, bool)]), pos + 1, n), reverse=True)  # its end
+    grad = (padded[hi] - padded[lo]) / (hi - lo).astype(dtype)
+    return g * jnp.zeros(n, dtype).at[perm].set(grad, unique_indices=True), None
 
 
 _lovasz_row.defvjp(_lovasz_row_fwd, _lovasz_row_bwd)

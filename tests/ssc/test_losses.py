@@ -174,3 +174,22 @@ def test_gradient_matches_finite_differences():
         eps = 1e-6
         fd = (float(f(x + eps * direction)) - float(f(x - eps * direction))) / (2 * eps)
     assert float((g * direction).sum()) == pytest.approx(fd, rel=1e-4)
+
+
+def test_lovasz_row_gradient_with_ties_is_the_block_mean():
+    """Elements with equal errors and labels share one gradient, the mean of the Jaccard curve's steps over their
+    block of the sorted order: against the same block found by binary search (numpy) on inputs with many ties."""
+    rng = np.random.default_rng(11)
+    n = 3000
+    errors = jnp.asarray(rng.integers(0, 9, n) / 8.0, jnp.float32)  # 9 levels: blocks of hundreds
+    fg = jnp.asarray(rng.integers(0, 2, n), jnp.float32)
+    _, vjp = jax.vjp(losses._lovasz_row, errors, fg)
+    got = np.asarray(vjp(jnp.asarray(1.0, jnp.float32))[0])
+    keys = np.asarray(losses._packed_keys(errors, fg))
+    sorted_keys = np.sort(keys)
+    _, _, jaccard = losses._sorted_curve(jnp.asarray(keys), jnp.float32)
+    padded = np.concatenate([[0.0], np.asarray(jaccard, np.float64)])
+    lo, hi = np.searchsorted(sorted_keys, keys, "left"), np.searchsorted(sorted_keys, keys, "right")
+    want = (padded[hi] - padded[lo]) / (hi - lo)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
+    assert len(np.unique(keys)) < 20 and np.abs(got).max() > 0
