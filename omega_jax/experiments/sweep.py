@@ -101,8 +101,9 @@ def _compiled(program, args):
 
 def distance_fields(problems: Problems, batch: int = 64) -> np.ndarray:
     """(B, X, Y, Z) float16 m: ``metrics.distance_field`` of every problem (computed in chunks of ``batch``;
-    float16 keeps 10,000 fields of 64 x 64 x 16 voxels in 1.3 GB, to 1e-3 relative)."""
-    fn = jax.jit(jax.vmap(distance_field))
+    float16 keeps 10,000 fields of 64 x 64 x 16 voxels in 1.3 GB, to 1e-3 relative). One field after another
+    inside each chunk (``lax.map``): vmapped, the transform's loops ran 2.8x slower per field on a CPU."""
+    fn = jax.jit(lambda *grids: jax.lax.map(lambda g: distance_field(*g), grids))
     out = []
     for lo in range(0, len(problems), batch):
         part = planner_inputs(problems.subset(slice(lo, lo + batch)))

@@ -104,3 +104,15 @@ def test_a_batched_padded_pooled_sweep_equals_its_chunks_planned_by_vmap():
         wants += [_reference(jax.tree.map(lambda a, k=k: a[k], results), problems, i)
                   for k, i in enumerate(idx[: len(problems) - lo])]
     _check(got, wants)
+
+
+def test_distance_fields_are_each_problems_field_in_chunks():
+    """``distance_fields`` over chunks (the last one short) equals ``distance_field`` of each problem alone, to
+    float16 rounding."""
+    problems = random_problems(3, 3)
+    got = sweep.distance_fields(problems, batch=2)
+    occ, origin, resolution = sweep.planner_inputs(problems)[:3]
+    for i in range(3):
+        want = np.asarray(distance_field(occ[i], origin[i], resolution[i]))
+        np.testing.assert_allclose(got[i].astype(np.float32), want, rtol=2e-3, atol=1e-3)
+    assert got.shape == (3, *want.shape) and got.dtype == np.float16
