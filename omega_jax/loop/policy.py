@@ -172,10 +172,11 @@ def evade_point(cfg: LoopConfig, om: inflated_map.OccupancyMap, pos: jax.Array, 
     if cfg.safety.hold_speed == 0:
         least = least_gaps(movers, cand[:, :2], cfg.safety.evade_time, 9)
     else:
-        ts = jnp.linspace(0.0, cfg.safety.evade_time, 9)
-        way = lambda t: pos[:2] + jnp.minimum(t * cfg.safety.hold_speed / jnp.maximum(r, 1e-6), 1.0)[:, None] * (  # noqa: E731
-            cand[:, :2] - pos[:2])
-        least = jnp.min(jax.vmap(lambda t: mover_gaps(movers, way(t), jnp.full(r.shape, t)))(ts), axis=(0, 2))
+        def gaps_at(t):  # (K, M) at time t, each candidate's way covered at hold_speed
+            done = jnp.minimum(t * cfg.safety.hold_speed / jnp.maximum(r, 1e-6), 1.0)
+            return mover_gaps(movers, pos[:2] + done[:, None] * (cand[:, :2] - pos[:2]), jnp.full(r.shape, t))
+
+        least = jnp.min(jax.vmap(gaps_at)(jnp.linspace(0.0, cfg.safety.evade_time, 9)), axis=(0, 2))
     least = jnp.minimum(least, 0.5)
     score = jnp.where(inflated_map.is_occupied(om, cand) & (r > 0), -jnp.inf, least - 1e-3 * r)
     return cand[jnp.argmax(score)]

@@ -133,8 +133,8 @@ def _desired_rot(b3, yaw):
 
 def ground_heading(cfg: ControlConfig, ref: Reference, pos: jax.Array, heading: jax.Array) -> tuple[jax.Array, jax.Array]:
     """The ground controller's desired yaw () rad for a robot at ``pos`` (3,) m heading along ``heading`` (3,)
-    (unit, horizontal) and how far its push is let through, align () in [0, 1]: 1 within a heading error of 0,
-    fading (cosine) to 0 at ``align_angle``. The heading follows the reference velocity turned toward the lateral
+    (unit, horizontal) and how far its push is let through, align () in [0, 1]: 1 facing the desired yaw,
+    fading (cosine) to 0 at a heading error of ``align_angle``. The heading follows the reference velocity turned toward the lateral
     position error, forwards or backwards whichever is nearer (with ``cfg.reverse``; off: always forwards); below
     ``heading_speed`` the robot keeps its yaw. The wheels roll only along the heading: pushing while the heading
     is far from the way to go drives the robot sideways off its path, so it turns first."""
