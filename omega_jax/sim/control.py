@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from omega_jax.geometry.bspline import locate_segment, segment_coefficients, segment_derivatives
-from omega_jax.sim.robot import GRAVITY, RobotConfig
+from omega_jax.sim.robot import GRAVITY, RobotConfig, body_heading
 
 __all__ = [
     "ControlConfig",
@@ -147,12 +147,6 @@ def ground_heading(cfg: ControlConfig, ref: Reference, pos: jax.Array, heading: 
     yaw = jnp.where(fast, along, current)
     off = np.cos(cfg.align_angle)
     return yaw, jnp.clip((jnp.cos(yaw - current) - off) / (1.0 - off), 0.0, 1.0)
-
-
-def body_heading(rot: jax.Array) -> jax.Array:
-    """(3,) the unit horizontal direction the wheels roll along: body x of ``rot`` (3, 3) projected."""
-    heading = jnp.array([rot[0, 0], rot[1, 0], 0.0])
-    return heading / jnp.maximum(jnp.linalg.norm(heading), 1e-6)
 
 
 def desired_force(

@@ -13,7 +13,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["LIDAR_OFFSET", "GRAVITY", "RobotConfig", "robot_xml", "wheel_wrench"]
+__all__ = ["LIDAR_OFFSET", "GRAVITY", "RobotConfig", "body_heading", "robot_xml", "wheel_wrench"]
 
 # Where the LiDAR sits on the robot (body frame, m): on its centre, 0.25 m above the floor.
 LIDAR_OFFSET = (0.0, 0.0, 0.15)
@@ -88,6 +88,12 @@ def robot_xml(cfg: RobotConfig, name: str = "agr") -> tuple[str, str]:
     return body, f"  <actuator>\n{motors}\n  </actuator>"
 
 
+def body_heading(rot: jnp.ndarray) -> jnp.ndarray:
+    """(3,) the unit horizontal direction the wheels roll along: body x of ``rot`` (3, 3) projected."""
+    heading = jnp.array([rot[0, 0], rot[1, 0], 0.0])
+    return heading / jnp.maximum(jnp.linalg.norm(heading), 1e-6)
+
+
 def _wheel_contact_points(cfg: RobotConfig, pos: jnp.ndarray, rot: jnp.ndarray) -> jnp.ndarray:
     """(2, 3) world-frame lowest points of the two wheel discs."""
     centres = pos + jnp.asarray(cfg.wheel_offsets()) @ rot.T
@@ -118,8 +124,7 @@ def wheel_wrench(
     v_contact = vel + jnp.cross(omega, arm)
     pen = -contact[:, 2]
     normal = jnp.where(pen > 0, jnp.maximum(cfg.wheel_stiffness * pen - cfg.wheel_damping * v_contact[:, 2], 0.0), 0.0)
-    fwd = jnp.array([rot[0, 0], rot[1, 0], 0.0])
-    fwd = fwd / jnp.maximum(jnp.linalg.norm(fwd), 1e-6)
+    fwd = body_heading(rot)
     lat = jnp.array([-fwd[1], fwd[0], 0.0])
     v_fwd = v_contact @ fwd
     v_lat = v_contact @ lat
